@@ -1,0 +1,45 @@
+"""The `tacvla` command. Thin on purpose: each subcommand lives beside the code it drives
+and is imported only when called, so `tacvla serve` never imports MuJoCo and
+`tacvla sim` never imports transformers."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> ("module:function", one-line help). Each function takes argv (list[str]).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("tacvla.train:main", "fine-tune a policy on LeRobot v3 datasets"),
+    "eval": ("tacvla.evaluate:main", "evaluate a policy on the simulated tasks"),
+    "benchmark": ("tacvla.benchmark:main", "collect, train and evaluate every method"),
+    "collect": ("tacvla.data.collect:main", "record scripted demonstrations (LeRobot v3)"),
+    "sim": ("tacvla.sim.cli:main", "render episodes and benchmark the simulator"),
+    "serve": ("tacvla.serve.server:main", "serve a policy over the openpi protocol"),
+    "bench": ("tacvla.model.bench:main", "model benchmarks (latency)"),
+    "tactile": ("tacvla.hardware.cli:main", "read a serial tactile array"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: tacvla <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "`tacvla <command> --help` describes each one."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"tacvla: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        raise SystemExit(2)
+    module_name, function_name = COMMANDS[name][0].split(":")
+    command = getattr(importlib.import_module(module_name), function_name)
+    command(rest)
+
+
+if __name__ == "__main__":
+    main()
