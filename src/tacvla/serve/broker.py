@@ -1,0 +1,71 @@
+"""Open-loop execution of action chunks, network-independent (eval loop and robot alike).
+
+Same semantics as `openpi_client.action_chunk_broker.ActionChunkBroker`: infer a chunk of H
+actions, hand them out one per step, re-infer once `execute_steps` of them have been used.
+Ours hands out the contact flag and tactile activity the gate saw with every step, so a
+controller or a log can tell contact phases apart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, TypedDict
+
+import numpy as np
+
+from tacvla import keys
+from tacvla.interface import ChunkPolicy, InferResult
+
+
+class BrokerStep(TypedDict):
+    """One control step handed out by `ActionChunkBroker.step`."""
+
+    action: np.ndarray  # (A,) float32, robot units
+    contact: bool  # the contact flag of the chunk this action comes from
+    tactile_activity: float
+    chunk_step: int  # index of this action inside its chunk (0 = freshly inferred)
+
+
+class ActionChunkBroker:
+    """Executes `execute_steps` actions of each chunk, then asks `policy` for a new one.
+
+    Args:
+        policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
+        execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
+    """
+
+    def __init__(self, policy: ChunkPolicy, execute_steps: int) -> None:
+        if execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
+        self.policy = policy
+        self.execute_steps = execute_steps
+        self._chunk: InferResult | None = None
+        self._next = 0
+
+    def step(self, observation: Mapping[str, Any]) -> BrokerStep:
+        """The action for this control step; `observation` is used only when a new chunk
+        is inferred."""
+        if self._chunk is None:
+            chunk = self.policy.infer(observation)
+            actions = np.asarray(chunk["actions"])  # (H, A)
+            if actions.ndim != 2 or actions.shape[0] < self.execute_steps:
+                raise ValueError(
+                    f"policy returned {keys.ACTION} chunk of shape {list(actions.shape)}; "
+                    f"expected (H, A) with H >= execute_steps = {self.execute_steps}"
+                )
+            self._chunk, self._next = chunk, 0
+        chunk, index = self._chunk, self._next
+        self._next += 1
+        if self._next >= self.execute_steps:
+            self._chunk = None
+        return {
+            "action": np.asarray(chunk["actions"][index], dtype=np.float32),
+            "contact": bool(chunk["contact"]),
+            "tactile_activity": float(chunk["tactile_activity"]),
+            "chunk_step": index,
+        }
+
+    def reset(self) -> None:
+        """Drop the current chunk and reset the policy (call at each episode start)."""
+        self.policy.reset()
+        self._chunk, self._next = None, 0
