@@ -1,0 +1,252 @@
+"""The registry of methods the benchmark compares: TacVLA, its two ablations and the two
+baselines, each a named entry rather than a copied script.
+
+A `Method` says how to build the trainable `PolicyModel` from a named model config and
+normalization statistics, what samples its data loader must produce (`DataSpec`), how to save
+and load it, and how to wrap it as a `ChunkPolicy` for evaluation. TacVLA's ablations differ
+only in `tactile_mode`; the baselines differ only in their builder. Model packages are imported
+when a method is used, so importing this registry never pulls transformers or diffusers.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from tacvla.interface import ChunkPolicy, PolicyModel
+
+METHOD_FILE = "method.json"  # written beside an exported policy so `tacvla eval` can load it
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """What one training sample must hold for a method."""
+
+    n_obs_steps: int  # frames of observation history (1 for TacVLA, 2 for the baselines)
+    action_horizon: int  # H, the chunk length the model predicts
+    point_cloud: bool = False  # DP3 reads `keys.POINT_CLOUD`
+
+
+@dataclass(frozen=True)
+class OptimizerDefaults:
+    """The optimizer each family was published with (REFERENCE sections 2 and 5)."""
+
+    lr: float
+    betas: tuple[float, float]
+    weight_decay: float
+    ema_decay: float | None
+
+
+Builder = Callable[[str, Mapping[str, Any], Mapping[str, Any]], PolicyModel]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One comparable method. `build(config_name, stats, overrides)` returns a fresh model."""
+
+    name: str
+    description: str
+    default_config: str
+    data: DataSpec
+    optimizer: OptimizerDefaults
+    build: Builder
+    save: Callable[[PolicyModel, Path], Any]
+    load: Callable[[Path], PolicyModel]
+    wrap: Callable[[PolicyModel], ChunkPolicy]
+    supports_lora: bool = False
+    fixed_overrides: Mapping[str, Any] = field(default_factory=dict)
+
+    def build_model(
+        self,
+        stats: Mapping[str, Any],
+        config_name: str | None = None,
+        overrides: Mapping[str, Any] | None = None,
+    ) -> PolicyModel:
+        """Build the method's model; the method's own fixed overrides (the ablated part)
+        cannot be changed by the caller."""
+        merged = dict(overrides or {})
+        clash = sorted(set(merged) & set(self.fixed_overrides))
+        if clash:
+            raise ValueError(f"method {self.name!r} fixes {clash}; choose another method instead")
+        merged.update(self.fixed_overrides)
+        return self.build(config_name or self.default_config, stats, merged)
+
+    def export(self, model: PolicyModel, directory: str | Path) -> Path:
+        """Save `model` for evaluation and serving, tagged with this method's name."""
+        directory = Path(directory)
+        self.save(_unwrap(model), directory)
+        (directory / METHOD_FILE).write_text(json.dumps({"method": self.name}, indent=2))
+        return directory
+
+
+_REGISTRY: dict[str, Method] = {}
+
+
+def register(method: Method) -> Method:
+    """Add `method` to the registry (tests register small fakes this way)."""
+    _REGISTRY[method.name] = method
+    return method
+
+
+def get_method(name: str) -> Method:
+    """The registered method called `name`; the error lists the known ones."""
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown method {name!r}; known methods: {sorted(_REGISTRY)}")
+    return _REGISTRY[name]
+
+
+def method_names() -> tuple[str, ...]:
+    """Every registered method id, in registration order."""
+    return tuple(_REGISTRY)
+
+
+def load_exported(directory: str | Path) -> tuple[Method, PolicyModel]:
+    """Read a folder written by `Method.export`: (method, model in eval mode)."""
+    directory = Path(directory)
+    tag = directory / METHOD_FILE
+    if not tag.is_file():
+        raise FileNotFoundError(
+            f"{str(directory)!r} has no {METHOD_FILE}; pass a policy exported by `tacvla train`"
+        )
+    method = get_method(json.loads(tag.read_text())["method"])
+    model = method.load(directory)
+    if isinstance(model, torch.nn.Module):
+        model.eval()
+    return method, model
+
+
+def _unwrap(model: Any) -> Any:
+    # DistributedDataParallel and the trainer's loss wrapper both keep the model in `.module`.
+    while hasattr(model, "module") and isinstance(model.module, torch.nn.Module):
+        model = model.module
+    return model
+
+
+# --- TacVLA and its ablations: one model, three gate settings ------------------------------
+
+
+def _build_tacvla(
+    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+) -> PolicyModel:
+    from tacvla.model import build_policy_model
+
+    return build_policy_model(config_name, stats, **overrides)
+
+
+def _save_tacvla(model: PolicyModel, directory: Path) -> Any:
+    from tacvla.model import save_pretrained
+
+    return save_pretrained(model, directory)
+
+
+def _load_tacvla(directory: Path) -> PolicyModel:
+    from tacvla.model import load_pretrained
+
+    return load_pretrained(directory)
+
+
+def _wrap_tacvla(model: PolicyModel) -> ChunkPolicy:
+    from tacvla.model.inference import TacVLAChunkPolicy
+
+    return TacVLAChunkPolicy(model)
+
+
+# pi0.5 fine-tuning uses AdamW (0.9, 0.95), clip 1.0 and peak 2.5e-5 from pretrained weights.
+_PI05_OPTIMIZER = OptimizerDefaults(
+    lr=2.5e-5, betas=(0.9, 0.95), weight_decay=1e-10, ema_decay=None
+)
+_TACVLA_DATA = DataSpec(n_obs_steps=1, action_horizon=10)
+
+for _name, _mode, _text in (
+    ("tacvla", "gated", "TacVLA: tactile tokens behind the contact-aware gate"),
+    ("no_gating", "ungated", "ablation: tactile tokens always attended (no gate)"),
+    ("no_tactile", "none", "ablation: fine-tuned pi0.5 without tactile tokens"),
+):
+    register(
+        Method(
+            name=_name,
+            description=_text,
+            default_config="tiny",
+            data=_TACVLA_DATA,
+            optimizer=_PI05_OPTIMIZER,
+            build=_build_tacvla,
+            save=_save_tacvla,
+            load=_load_tacvla,
+            wrap=_wrap_tacvla,
+            supports_lora=True,
+            fixed_overrides={"tactile_mode": _mode},
+        )
+    )
+
+
+# --- Baselines: Diffusion Policy and DP3, both with the same tactile input -----------------
+
+
+def _build_diffusion_policy(
+    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+) -> PolicyModel:
+    from tacvla.baselines import build_diffusion_policy
+
+    return build_diffusion_policy(config_name, stats, **overrides)
+
+
+def _build_dp3(
+    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+) -> PolicyModel:
+    from tacvla.baselines import build_dp3
+
+    return build_dp3(config_name, stats, **overrides)
+
+
+def _save_baseline(model: PolicyModel, directory: Path) -> Any:
+    from tacvla.baselines import save_baseline
+
+    return save_baseline(model, directory)
+
+
+def _load_baseline(directory: Path) -> PolicyModel:
+    from tacvla.baselines import load_baseline
+
+    return load_baseline(directory)
+
+
+def _wrap_baseline(model: PolicyModel) -> ChunkPolicy:
+    from tacvla.baselines import DiffusionChunkPolicy
+
+    return DiffusionChunkPolicy(model)
+
+
+# Diffusion Policy's public recipe: AdamW 1e-4, EMA of the weights.
+_DP_OPTIMIZER = OptimizerDefaults(lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6, ema_decay=0.995)
+
+register(
+    Method(
+        name="diffusion_policy",
+        description="Diffusion Policy (CNN) with multi-view images + tactile",
+        default_config="dp_small",
+        data=DataSpec(n_obs_steps=2, action_horizon=16),
+        optimizer=_DP_OPTIMIZER,
+        build=_build_diffusion_policy,
+        save=_save_baseline,
+        load=_load_baseline,
+        wrap=_wrap_baseline,
+    )
+)
+register(
+    Method(
+        name="dp3",
+        description="3D Diffusion Policy with point cloud + tactile",
+        default_config="dp3_small",
+        data=DataSpec(n_obs_steps=2, action_horizon=16, point_cloud=True),
+        optimizer=_DP_OPTIMIZER,
+        build=_build_dp3,
+        save=_save_baseline,
+        load=_load_baseline,
+        wrap=_wrap_baseline,
+    )
+)
