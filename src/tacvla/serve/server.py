@@ -111,6 +111,11 @@ class PolicyServer:
             return self._port
         return self._server.sockets[0].getsockname()[1]
 
+    @property
+    def connection_count(self) -> int:
+        """Open client connections right now."""
+        return 0 if self._server is None else len(self._server.connections)
+
     async def serve_forever(self, started: threading.Event | None = None) -> None:
         """Serve until cancelled. Sets `started` once the socket is bound."""
         # One worker: inference is serialized; see the module docstring.
@@ -172,9 +177,9 @@ class PolicyServer:
             }
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return f"{OBSERVATION_ERROR}: {exc}"
-        except Exception:
+        except Exception as exc:
             log.exception("inference failed")
-            return f"{INTERNAL_ERROR}: {traceback.format_exc()}"
+            return f"{INTERNAL_ERROR}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}"
         total_ms = (time.perf_counter() - start) * 1e3
         reply["server_timing"] = {"infer_ms": infer_ms, "total_ms": total_ms}
         return pack(reply)
@@ -269,16 +274,15 @@ class ServeArgs:
 
 
 def _load_policy(args: ServeArgs) -> ChunkPolicy:
+    if args.checkpoint is None and not (args.config is not None and args.random_init):
+        raise SystemExit("tacvla serve: give --checkpoint DIR, or --config NAME --random-init")
     # Imported here so that the server (and its tests) never need the model stack.
     from tacvla.model import inference
 
     if args.checkpoint is not None:
         return inference.load_policy(args.checkpoint, device=args.device)
-    if args.config is not None and args.random_init:
-        return inference.random_policy(
-            args.config, args.state_dim, args.action_dim, prompt=args.prompt
-        )
-    raise SystemExit("tacvla serve: give --checkpoint DIR, or --config NAME --random-init")
+    assert args.config is not None
+    return inference.random_policy(args.config, args.state_dim, args.action_dim, prompt=args.prompt)
 
 
 def main(argv: list[str]) -> None:

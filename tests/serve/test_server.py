@@ -1,0 +1,194 @@
+import http.client
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+import websockets.exceptions
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from websockets.sync.client import connect
+
+from tacvla import keys
+from tacvla.serve.protocol import pack, unpack
+from tacvla.serve.server import PolicyServer, main, serve_in_background
+from tacvla.serve.testing import EchoPolicy
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _wait_until(condition, timeout_s=5.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_openpi_client_round_trip(server, policy):
+    client = WebsocketClientPolicy(server.url)
+    metadata = client.get_server_metadata()
+    assert metadata["action_horizon"] == 6 and metadata["action_dim"] == 3
+    assert metadata["observation_spec"][keys.TACTILE] == {"shape": [15, 8], "dtype": "float32"}
+
+    # a client can build a valid request from the metadata alone
+    request = {
+        key: np.zeros(entry["shape"], entry["dtype"])
+        for key, entry in metadata["observation_spec"].items()
+    }
+    request[keys.STATE][0] = 7.0
+    request[keys.TACTILE][:2, :2] = 50.0
+    reply = client.infer(request)
+    assert reply["actions"].dtype == np.float32 and reply["actions"].shape == (6, 3)
+    np.testing.assert_array_equal(reply["actions"][:, 0], 7.0 + np.arange(6))
+    assert reply["contact"] is True and reply["tactile_activity"] == 4.0
+    assert 0 <= reply["server_timing"]["infer_ms"] <= reply["server_timing"]["total_ms"]
+    client._ws.close()
+
+
+def test_healthz_answers_200_without_a_key(policy):
+    with serve_in_background(policy, api_key="secret") as server:
+        connection = http.client.HTTPConnection("127.0.0.1", server.server.port, timeout=5)
+        connection.request("GET", "/healthz")
+        assert connection.getresponse().status == 200
+
+
+def test_api_key_is_required_and_checked(policy):
+    with serve_in_background(policy, api_key="secret") as server:
+        for key in (None, "wrong", "secret-but-longer"):
+            with pytest.raises(websockets.exceptions.InvalidStatus) as exc:
+                WebsocketClientPolicy(server.url, api_key=key)
+            assert exc.value.response.status_code == 401
+        client = WebsocketClientPolicy(server.url, api_key="secret")
+        assert client.infer(policy.fake_observation(2.0))["actions"][0, 0] == 2.0
+        client._ws.close()
+
+
+def test_bad_requests_get_a_clear_error_and_the_connection_stays_usable(server, policy):
+    client = WebsocketClientPolicy(server.url)
+    bad = policy.fake_observation() | {keys.STATE: np.zeros(5, np.float32)}
+    with pytest.raises(
+        RuntimeError, match=r"ObservationError: 'observation.state'.*\[4\], got \[5\]"
+    ):
+        client.infer(bad)
+    client._ws.send(b"\x93\x01")  # truncated msgpack
+    assert client._ws.recv().startswith("ObservationError: not a valid msgpack")
+    client._ws.send("a text frame")
+    assert "binary" in client._ws.recv()
+    assert client.infer(policy.fake_observation(3.0))["actions"][0, 0] == 3.0
+    client._ws.close()
+
+
+def test_policy_failures_are_reported_and_survived(policy):
+    class FailingOnMarker(EchoPolicy):
+        def infer(self, observation):
+            if observation[keys.STATE][0] == 13:
+                raise RuntimeError("boom")
+            if observation[keys.STATE][0] == 14:
+                raise ValueError("state out of range")
+            return super().infer(observation)
+
+    failing = FailingOnMarker(state_dim=4, image_shape=(8, 8, 3))
+    with serve_in_background(failing) as server:
+        client = WebsocketClientPolicy(server.url)
+        with pytest.raises(RuntimeError, match=r"InternalError: RuntimeError: boom"):
+            client.infer(failing.fake_observation(13.0))
+        with pytest.raises(RuntimeError, match=r"ObservationError: state out of range"):
+            client.infer(failing.fake_observation(14.0))
+        assert client.infer(failing.fake_observation(1.0))["actions"][0, 0] == 1.0
+        client._ws.close()
+
+
+def test_oversized_message_closes_only_that_connection(server, policy):
+    with connect(server.url, max_size=None) as raw:
+        unpack(raw.recv())  # metadata
+        raw.send(b"\0" * (2**20 + 1))
+        with pytest.raises(websockets.exceptions.ConnectionClosed) as exc:
+            raw.recv()
+        assert exc.value.rcvd is not None and exc.value.rcvd.code == 1009
+    client = WebsocketClientPolicy(server.url)
+    assert client.infer(policy.fake_observation(5.0))["actions"][0, 0] == 5.0
+    client._ws.close()
+
+
+def test_client_vanishing_mid_request_harms_nobody(caplog):
+    slow = EchoPolicy(state_dim=4, image_shape=(8, 8, 3), delay_s=0.2)
+    with caplog.at_level(logging.INFO), serve_in_background(slow) as server:
+        raw = connect(server.url)
+        raw.recv()
+        raw.send(pack(slow.fake_observation(1.0)))
+        raw.socket.close()  # abrupt: no closing handshake while the policy still runs
+        client = WebsocketClientPolicy(server.url)
+        assert client.infer(slow.fake_observation(2.0))["actions"][0, 0] == 2.0
+        assert slow.calls == 2  # the orphaned request ran; its reply went nowhere
+        client._ws.close()
+        assert _wait_until(lambda: server.server.connection_count == 0)
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def _hammer(url, policy, clients, requests):
+    """`clients` threads x `requests` each; every reply must echo its own marker."""
+    errors: list[str] = []
+
+    def run(client_id: int) -> None:
+        client = WebsocketClientPolicy(url)
+        try:
+            for i in range(requests):
+                marker = float(client_id * 10_000 + i)
+                actions = client.infer(policy.fake_observation(marker))["actions"]
+                if actions[0, 0] != marker or actions[-1, 0] != marker + len(actions) - 1:
+                    errors.append(f"client {client_id} request {i} got {actions[0, 0]}")
+        except Exception as exc:
+            errors.append(f"client {client_id}: {exc!r}")
+        finally:
+            client._ws.close()
+
+    threads = [threading.Thread(target=run, args=(c,)) for c in range(clients)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(120)
+    assert not any(thread.is_alive() for thread in threads)
+    return errors
+
+
+def _check_concurrent_clients(server, policy, requests):
+    calls_before = policy.calls
+    assert not _hammer(server.url, policy, clients=8, requests=5)  # warm-up
+    threads_before = threading.active_count()
+    assert not _hammer(server.url, policy, clients=8, requests=requests)
+    assert policy.calls - calls_before == 8 * (5 + requests)
+    assert _wait_until(lambda: server.server.connection_count == 0)
+    assert _wait_until(lambda: threading.active_count() <= threads_before)
+
+
+def test_concurrent_clients_get_their_own_replies(server, policy):
+    _check_concurrent_clients(server, policy, requests=30)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_concurrent_clients_full_load_without_leaks(server, policy):
+    import tracemalloc
+
+    tracemalloc.start()
+    _check_concurrent_clients(server, policy, requests=20)
+    before = tracemalloc.get_traced_memory()[0]
+    _check_concurrent_clients(server, policy, requests=200)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 5 * 2**20, f"traced memory grew by {grown / 2**20:.1f} MiB"
+
+
+def test_metadata_must_describe_the_observation():
+    class NoSpec(EchoPolicy):
+        @property
+        def metadata(self):
+            return {"action_horizon": 1, "action_dim": 1, "prompt": ""}
+
+    with pytest.raises(ValueError, match="observation_spec"):
+        PolicyServer(NoSpec())
+
+
+def test_cli_without_a_policy_source_explains_itself():
+    with pytest.raises(SystemExit, match="--checkpoint"):
+        main([])
