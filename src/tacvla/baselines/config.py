@@ -1,0 +1,99 @@
+"""Configuration pieces shared by the Diffusion Policy and DP3 baselines.
+
+Every config is a frozen dataclass; the method configs (`DiffusionPolicyConfig`,
+`DP3Config`) nest these and live in a named registry beside their model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar
+
+
+@dataclass(frozen=True)
+class UnetConfig:
+    """`ConditionalUnet1D` sizes. Defaults are Diffusion Policy's and DP3's public ones."""
+
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    step_embed_dim: int = 128
+    kernel_size: int = 5
+    groups: int = 8
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """The diffusers scheduler used for training and sampling.
+
+    Diffusion Policy: DDPM, 100 train and 100 inference steps, epsilon prediction.
+    DP3: DDIM, 100 train and 10 inference steps, sample prediction.
+    """
+
+    scheduler: Literal["ddpm", "ddim"] = "ddpm"
+    train_steps: int = 100
+    inference_steps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: Literal["epsilon", "sample"] = "epsilon"
+    clip_sample: bool = True  # the public configs clip the predicted x0 to [-1, 1]
+
+
+@dataclass(frozen=True)
+class TactileConfig:
+    """`TactileEncoder` sizes, identical for both baselines by default."""
+
+    channels: int = 16
+    feature_dim: int = 64
+    # Normalization range used when the dataset stats have no tactile entry: the sensor's
+    # calibrated 0-255 count scale.
+    default_range: tuple[float, float] = (0.0, 255.0)
+
+
+@dataclass(frozen=True)
+class TrainingDefaults:
+    """What the public code trains these baselines with, for the training loop to read
+    (the loop owns the optimizer, the schedule and the EMA copy)."""
+
+    learning_rate: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    batch_size: int = 64
+    # diffusion_policy's EMAModel: decay = 1 - (1 + step) ** -power, capped at max_decay.
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+
+
+Config = TypeVar("Config")
+
+
+def config_from_dict(cls: type[Config], values: Mapping[str, Any]) -> Config:
+    """Rebuild a (nested) frozen config dataclass from `dataclasses.asdict` output that went
+    through JSON (lists back to tuples, dicts back to dataclasses). Unknown fields raise."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no fields {unknown}")
+    kwargs: dict[str, Any] = {}
+    for name, value in values.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
+            kwargs[name] = config_from_dict(hint, value)  # type: ignore[arg-type]
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def resolve_config(
+    registry: Mapping[str, Config], config: str | Config, overrides: Mapping[str, Any]
+) -> Config:
+    """A registry name or a config instance, with `overrides` applied to its fields."""
+    if isinstance(config, str):
+        if config not in registry:
+            raise ValueError(f"unknown config {config!r}; known: {sorted(registry)}")
+        config = registry[config]
+    return dataclasses.replace(config, **overrides)  # type: ignore[type-var]

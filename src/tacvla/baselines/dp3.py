@@ -1,0 +1,126 @@
+"""3D Diffusion Policy (DP3) + tactile.
+
+Ze et al., "3D Diffusion Policy", RSS 2024, with the paper's tactile protocol: per
+observation step, the point cloud through DP3's point encoder (64-d), the normalized
+state through DP3's state MLP (64, 64) and the tactile map through the same
+`TactileEncoder` as Diffusion Policy are concatenated into the U-Net's global condition.
+Point clouds arrive precomputed (depth -> cloud -> farthest point sampling in the simulator).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from einops import rearrange
+from torch import Tensor, nn
+
+from tacvla import keys
+from tacvla.baselines.config import (
+    NoiseConfig,
+    TactileConfig,
+    TrainingDefaults,
+    UnetConfig,
+    resolve_config,
+)
+from tacvla.baselines.encoders import PointCloudEncoder, TactileEncoder, mlp
+from tacvla.baselines.normalize import MinMaxNormalizer, feature_size
+from tacvla.baselines.policy import DiffusionBaseline, FrameSpec
+
+# DP3's public scheduler: DDIM, 100 train / 10 inference steps, predicting the clean sample.
+DP3_NOISE = NoiseConfig(scheduler="ddim", inference_steps=10, prediction_type="sample")
+
+
+@dataclass(frozen=True)
+class DP3Config:
+    """Defaults are DP3's public `dp3.yaml` (U-Net [512, 1024, 2048], step embedding 128)."""
+
+    method: ClassVar[str] = "dp3"
+
+    horizon: int = 16
+    n_obs_steps: int = 2
+    execute_steps: int = 8
+    num_points: int = 512
+    point_hidden: tuple[int, ...] = (64, 128, 256)
+    point_feature_dim: int = 64
+    state_hidden: tuple[int, ...] = (64, 64)
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    unet: UnetConfig = field(default_factory=UnetConfig)
+    noise: NoiseConfig = DP3_NOISE
+    # DP3 trains with AdamW 1e-4 and EMA like Diffusion Policy; its batch size is 128.
+    training: TrainingDefaults = field(default_factory=lambda: TrainingDefaults(batch_size=128))
+
+
+CONFIGS: dict[str, DP3Config] = {
+    "dp3_default": DP3Config(),
+    # The point and state encoders are already small; only the U-Net shrinks for the CPU.
+    "dp3_small": DP3Config(
+        tactile=TactileConfig(channels=8, feature_dim=32),
+        unet=UnetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
+        training=TrainingDefaults(batch_size=32),
+    ),
+}
+
+
+class PointTactileEncoder(nn.Module):
+    """Point cloud + state + tactile, (B, T, ...) raw -> (B, T * per-step features)."""
+
+    def __init__(self, config: DP3Config, stats: Mapping[str, Mapping[str, Any]]) -> None:
+        super().__init__()
+        self.num_points = config.num_points
+        self.state_dim = feature_size(stats, keys.STATE)
+        self.state_normalizer = MinMaxNormalizer.from_stats(stats, keys.STATE, (self.state_dim,))
+        self.tactile_normalizer = MinMaxNormalizer.scalar_from_stats(
+            stats, keys.TACTILE, config.tactile.default_range
+        )
+        # DP3 normalizes x, y, z by their limits over the data; a dataset without cloud
+        # stats keeps metres (world-frame workspaces are about a metre across).
+        if keys.POINT_CLOUD in stats:
+            self.point_normalizer = MinMaxNormalizer.from_stats(stats, keys.POINT_CLOUD, (3,))
+        else:
+            self.point_normalizer = MinMaxNormalizer(torch.full((3,), -1.0), torch.ones(3))
+        self.point_encoder = PointCloudEncoder(config.point_hidden, config.point_feature_dim)
+        self.state_encoder = mlp(self.state_dim, config.state_hidden)
+        self.tactile_encoder = TactileEncoder(config.tactile.channels, config.tactile.feature_dim)
+        per_step = config.point_feature_dim + config.state_hidden[-1] + config.tactile.feature_dim
+        self.cond_dim = config.n_obs_steps * per_step
+
+    def frame_spec(self) -> FrameSpec:
+        return {
+            keys.POINT_CLOUD: ((self.num_points, 3), torch.float32),
+            keys.STATE: ((self.state_dim,), torch.float32),
+            keys.TACTILE: (keys.TACTILE_SHAPE, torch.float32),
+        }
+
+    def forward(self, observations: Mapping[str, Tensor]) -> Tensor:
+        batch = observations[keys.STATE].shape[0]
+        points = self.point_normalizer(observations[keys.POINT_CLOUD])
+        state = self.state_normalizer(observations[keys.STATE])
+        tactile = self.tactile_normalizer(observations[keys.TACTILE])
+        per_step = torch.cat(
+            [
+                self.point_encoder(rearrange(points, "b t n xyz -> (b t) n xyz")),
+                self.state_encoder(rearrange(state, "b t s -> (b t) s")),
+                self.tactile_encoder(rearrange(tactile, "b t r c -> (b t) r c")),
+            ],
+            dim=-1,
+        )  # (B*T, D)
+        return rearrange(per_step, "(b t) d -> b (t d)", b=batch)
+
+
+def build_dp3(
+    config: str | DP3Config, stats: Mapping[str, Mapping[str, Any]], **overrides: Any
+) -> DiffusionBaseline:
+    """DP3 + tactile from a registry name (`dp3_default`, `dp3_small`) or config,
+    normalization `stats` (action and state required; tactile and point cloud optional)
+    and field overrides."""
+    config = resolve_config(CONFIGS, config, overrides)
+    action_dim = feature_size(stats, keys.ACTION)
+    return DiffusionBaseline(
+        config,
+        PointTactileEncoder(config, stats),
+        MinMaxNormalizer.from_stats(stats, keys.ACTION, (action_dim,)),
+        action_dim,
+    )
