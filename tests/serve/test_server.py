@@ -162,7 +162,7 @@ def _check_concurrent_clients(server, policy, requests):
 
 
 def test_concurrent_clients_get_their_own_replies(server, policy):
-    _check_concurrent_clients(server, policy, requests=30)
+    _check_concurrent_clients(server, policy, requests=200)
 
 
 @pytest.mark.slow

@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from tacvla.serve.broker import ActionChunkBroker
+from tacvla.serve.testing import EchoPolicy
+
+
+def _policy() -> EchoPolicy:
+    return EchoPolicy(action_horizon=5, state_dim=2, action_dim=2, image_shape=(4, 4, 3))
+
+
+def test_executes_k_actions_per_chunk_then_reinfers():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=3)
+    steps = [broker.step(policy.fake_observation(marker=100.0 * t)) for t in range(7)]
+    assert policy.calls == 3  # chunks inferred at steps 0, 3, 6
+    # the observation is only read when a chunk starts: step t uses chunk (t // 3) * 3
+    expected = [100.0 * (t // 3 * 3) + t % 3 for t in range(7)]
+    assert [s["action"][0] for s in steps] == expected
+    assert [s["chunk_step"] for s in steps] == [0, 1, 2, 0, 1, 2, 0]
+    assert steps[0]["action"].shape == (2,) and steps[0]["action"].dtype == np.float32
+
+
+def test_contact_flag_follows_the_chunk_it_came_from():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=2)
+    flags = [broker.step(policy.fake_observation(pressed=t >= 2))["contact"] for t in range(5)]
+    assert flags == [False, False, True, True, True]
+    assert broker.step(policy.fake_observation(pressed=True))["tactile_activity"] == 9.0
+
+
+def test_reset_drops_the_current_chunk():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=5)
+    broker.step(policy.fake_observation(1.0))
+    broker.reset()
+    assert broker.step(policy.fake_observation(50.0))["action"][0] == 50.0
+    assert policy.calls == 2
+
+
+def test_execute_steps_must_fit_the_chunk():
+    with pytest.raises(ValueError, match="execute_steps"):
+        ActionChunkBroker(_policy(), execute_steps=0)
+    policy = _policy()
+    with pytest.raises(ValueError, match=r"H >= execute_steps = 6"):
+        ActionChunkBroker(policy, execute_steps=6).step(policy.fake_observation())
