@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable, Mapping
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -292,10 +293,10 @@ class LeRobotV3Writer:
         fps: int,
         features: Mapping[str, Mapping[str, Any]],
         robot_type: str | None = None,
-        video: VideoEncoding = VideoEncoding(),
+        video: VideoEncoding | None = None,
     ):
         self.root = Path(root)
-        self.video_encoding = video
+        self.video_encoding = video or VideoEncoding()
         user_features = _check_features(features)
         self._user_keys = list(user_features)
         self._video_keys = [k for k, ft in user_features.items() if ft["dtype"] == "video"]
@@ -360,8 +361,8 @@ class LeRobotV3Writer:
             referenced.add(self._path(EPISODES_PATH, ep, "meta/episodes"))
             for key in self._video_keys:
                 referenced.add(self._path(VIDEO_PATH, ep, f"videos/{key}", video_key=key))
-        for folder, pattern in (("data", "*.parquet"), ("meta/episodes", "*.parquet"), ("videos", "*.mp4")):  # fmt: skip
-            for path in (self.root / folder).rglob(pattern + "*"):
+        for folder in ("data", "meta/episodes", "videos"):
+            for path in (self.root / folder).rglob("file-*"):
                 if path not in referenced:
                     path.unlink()
 
@@ -421,9 +422,7 @@ class LeRobotV3Writer:
         row.update(dataset_from_index=start, dataset_to_index=start + length)
         for key in self._video_keys:
             path = self.root / VIDEO_PATH.format(video_key=key, **location)
-            _write_atomic(
-                path, lambda tmp, k=key: encode_video(columns[k], tmp, self.info["fps"], self.video_encoding)
-            )  # fmt: skip
+            _write_atomic(path, partial(self._encode, columns[key]))
             row.update({f"videos/{key}/{k}": v for k, v in location.items()})
             row[f"videos/{key}/from_timestamp"] = 0.0
             row[f"videos/{key}/to_timestamp"] = video_duration(path)
@@ -446,6 +445,9 @@ class LeRobotV3Writer:
         self._update_totals(start + length)
         self.clear_episode()
         return episode_index
+
+    def _encode(self, frames: np.ndarray, path: Path) -> None:
+        encode_video(frames, path, self.info["fps"], self.video_encoding)
 
     def _update_totals(self, total_frames: int) -> None:
         self.info["total_episodes"] = len(self._episode_stats)
