@@ -132,6 +132,7 @@ def build_diffusion_policy(
     action_dim = feature_size(stats, keys.ACTION)
     return DiffusionBaseline(
         config,
+        stats,
         ImageTactileEncoder(config, stats),
         MinMaxNormalizer.from_stats(stats, keys.ACTION, (action_dim,)),
         action_dim,

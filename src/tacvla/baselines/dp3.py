@@ -120,6 +120,7 @@ def build_dp3(
     action_dim = feature_size(stats, keys.ACTION)
     return DiffusionBaseline(
         config,
+        stats,
         PointTactileEncoder(config, stats),
         MinMaxNormalizer.from_stats(stats, keys.ACTION, (action_dim,)),
         action_dim,

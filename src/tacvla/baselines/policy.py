@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, ClassVar, Protocol
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -27,6 +28,9 @@ from tacvla.baselines.normalize import MinMaxNormalizer
 
 # A frame shape with None where any size is accepted (image height / width).
 FrameShape = tuple[int | None, ...]
+# The only statistics the baselines read, and the only ones their checkpoints keep.
+STATS_KEYS = (keys.ACTION, keys.STATE, keys.TACTILE, keys.POINT_CLOUD)
+BOUNDS = ("min", "max")
 FrameSpec = dict[str, tuple[FrameShape, torch.dtype]]
 
 
@@ -66,12 +70,19 @@ class DiffusionBaseline(nn.Module):
     def __init__(
         self,
         config: BaselineConfig,
+        stats: Mapping[str, Mapping[str, Any]],
         encoder: nn.Module,
         action_normalizer: MinMaxNormalizer,
         action_dim: int,
     ) -> None:
         super().__init__()
         self.config = config
+        # the min/max the model was built from, JSON-ready, for `save_baseline`
+        self.stats = {
+            key: {bound: np.asarray(stats[key][bound], float).ravel().tolist() for bound in BOUNDS}
+            for key in STATS_KEYS
+            if key in stats
+        }
         self.horizon, self.n_obs_steps = config.horizon, config.n_obs_steps
         self.encoder = encoder
         self.action_normalizer = action_normalizer
@@ -92,10 +103,10 @@ class DiffusionBaseline(nn.Module):
         cond = self._condition(batch)
         batch_size = cond.shape[0]
         chunk = (batch_size, self.horizon)
-        actions = _checked(
+        actions = checked_tensor(
             batch, keys.ACTION, (*chunk, self.action_dim), cond.device, torch.float32
         )
-        is_pad = _checked(batch, keys.ACTION_IS_PAD, chunk, cond.device, torch.bool)
+        is_pad = checked_tensor(batch, keys.ACTION_IS_PAD, chunk, cond.device, torch.bool)
         return self.head.loss(self.action_normalizer(actions), cond, ~is_pad)
 
     @torch.no_grad()
@@ -113,12 +124,12 @@ class DiffusionBaseline(nn.Module):
         batch_size = None
         for key, (frame, dtype) in self.frame_spec().items():
             shape = (batch_size, self.n_obs_steps, *frame)
-            observations[key] = _checked(batch, key, shape, device, dtype)
+            observations[key] = checked_tensor(batch, key, shape, device, dtype)
             batch_size = observations[key].shape[0]
         return self.encoder(observations)  # (B, G)
 
 
-def _checked(
+def checked_tensor(
     batch: Mapping[str, Any],
     key: str,
     shape: tuple[int | None, ...],
