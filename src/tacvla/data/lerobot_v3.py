@@ -398,8 +398,10 @@ class LeRobotV3Writer:
         """Drop the frames buffered for the episode in progress."""
         self._buffer = {key: [] for key in self._user_keys}
 
-    def save_episode(self, task: str) -> int:
-        """Write the buffered frames as one episode with prompt `task`; returns its index."""
+    def save_episode(self, task: str, extra: Mapping[str, int | float | str] | None = None) -> int:
+        """Write the buffered frames as one episode with prompt `task`; returns its index.
+        `extra` adds columns to the episode row (LeRobot keeps unknown columns; namespace
+        them, e.g. `tacvla/seed`, and give every episode the same ones)."""
         length = len(self._buffer[self._user_keys[0]])
         if length == 0:
             raise ValueError("save_episode called with no frames added")
@@ -433,6 +435,7 @@ class LeRobotV3Writer:
             self.root / DATA_PATH.format(**location), lambda tmp: pq.write_table(table, tmp)
         )
         row.update({f"meta/episodes/{k}": v for k, v in location.items()})
+        row.update(extra or {})
         for key, feature_stat in stats.items():
             row.update({f"stats/{key}/{name}": v.tolist() for name, v in feature_stat.items()})
         episode_table = pa.Table.from_pylist([row])

@@ -1,0 +1,173 @@
+"""`tacvla collect`: record scripted-expert demonstrations from the simulator as a LeRobot
+v3.0 dataset.
+
+    tacvla collect --task tight_shaft --episodes 50 --out cache/data/tight_shaft
+
+Attempt k runs seed `seed_start + k` (demonstration seeds stay below
+`seeds.EVAL_SEED_START`). Episodes where the expert fails are dropped and counted. Each saved
+episode's seed is kept in its episode row (`tacvla/seed`), so re-running with the same
+`--out` continues from the seed after the last saved one: an interrupted and resumed run
+records the same dataset as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from tacvla import keys
+from tacvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
+from tacvla.data.seeds import DEMO_SEED_START, check_demo_seed
+
+SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
+ROBOT_TYPE = "panda"
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Record scripted demonstrations of one simulated task."""
+
+    task: str  # one of tacvla.sim.TASKS
+    episodes: int  # successful episodes wanted in the dataset (existing ones count)
+    out: Path  # dataset folder; an existing one is resumed
+    seed_start: int = DEMO_SEED_START  # seed of the first attempt
+    image_size: int = 96
+    point_cloud: bool = False  # also record observation.point_cloud (512, 3) for DP3
+    max_failures: int = 100  # give up after this many failed attempts in one run
+
+
+@dataclass(frozen=True)
+class CollectReport:
+    saved: int  # episodes saved by this run
+    failed: int  # failed attempts in this run (dropped)
+    total_episodes: int  # episodes in the dataset now
+    seconds_per_episode: float  # wall time per attempt in this run
+    next_seed: int
+
+
+def dataset_features(
+    observation: dict[str, Any],
+    action_dim: int,
+    state_names: list[str] | None = None,
+    action_names: list[str] | None = None,
+    point_cloud: bool = False,
+) -> dict[str, dict[str, Any]]:
+    """LeRobot features for our frames, shaped after one simulator observation."""
+    features: dict[str, dict[str, Any]] = {
+        key: {
+            "dtype": "video",
+            "shape": list(observation[key].shape),
+            "names": ["height", "width", "channels"],
+        }
+        for key in keys.IMAGE_KEYS
+    }
+    state_dim = observation[keys.STATE].shape[0]
+    features[keys.STATE] = {"dtype": "float32", "shape": [state_dim], "names": state_names}
+    features[keys.TACTILE] = {
+        "dtype": "float32",
+        "shape": list(keys.TACTILE_SHAPE),
+        "names": ["rows", "columns"],
+    }
+    if point_cloud:
+        num_points = observation[keys.POINT_CLOUD].shape[0]
+        features[keys.POINT_CLOUD] = {
+            "dtype": "float32",
+            "shape": [num_points, 3],
+            "names": ["points", "xyz"],
+        }
+    features[keys.ACTION] = {"dtype": "float32", "shape": [action_dim], "names": action_names}
+    return features
+
+
+def _next_seed(out: Path, prompt: str, seed_start: int) -> int:
+    if not (out / "meta" / "info.json").exists():
+        return seed_start
+    existing = LeRobotV3Dataset(out)
+    if existing.tasks and existing.tasks != [prompt]:
+        raise ValueError(f"{out} holds {existing.tasks}, not this task's prompt {prompt!r}")
+    if not existing.episodes:
+        return seed_start
+    if SEED_COLUMN not in existing.episodes[-1]:
+        raise ValueError(f"{out} was not recorded by tacvla collect (no {SEED_COLUMN!r} column)")
+    return int(existing.episodes[-1][SEED_COLUMN]) + 1
+
+
+def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectReport:
+    """Run the expert until `config.out` holds `config.episodes` successful episodes.
+    `sim` provides make_env / make_expert / TASKS / STATE_NAMES / ACTION_NAMES
+    (default: `tacvla.sim`)."""
+    if sim is None:
+        import tacvla.sim as sim
+    if config.task not in sim.TASKS:
+        raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
+    prompt = sim.TASKS[config.task].prompt
+    seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
+    env = sim.make_env(config.task, image_size=config.image_size, point_cloud=config.point_cloud)
+    expert = sim.make_expert(env)
+    observation, _ = env.reset(seed=seed)
+    features = dataset_features(
+        observation,
+        env.action_space.shape[0],
+        list(sim.STATE_NAMES),
+        list(sim.ACTION_NAMES),
+        config.point_cloud,
+    )
+    feature_keys = [key for key in features if key != keys.ACTION]
+    saved = failed = 0
+    started = time.perf_counter()
+    with LeRobotV3Writer(config.out, keys.FPS, features, robot_type=ROBOT_TYPE) as writer:
+        progress = tqdm(
+            total=config.episodes, initial=min(writer.num_episodes, config.episodes),
+            desc=f"collect {config.task}", unit="episode",
+        )  # fmt: skip
+        while writer.num_episodes < config.episodes:
+            if failed >= config.max_failures:
+                raise RuntimeError(
+                    f"{config.task}: the expert failed {failed} times (last seed {seed - 1}); "
+                    f"{writer.num_episodes} of {config.episodes} episodes recorded"
+                )
+            check_demo_seed(seed)
+            if saved + failed > 0:
+                observation, _ = env.reset(seed=seed)
+            expert.reset(seed=seed)
+            done, info = False, {}
+            while not done:
+                action = np.asarray(expert.act(observation), dtype=np.float32)
+                writer.add_frame({**{k: observation[k] for k in feature_keys}, keys.ACTION: action})
+                observation, _, terminated, truncated, info = env.step(action)
+                done = terminated or truncated
+            if info.get("success", False):
+                writer.save_episode(prompt, extra={SEED_COLUMN: seed})
+                saved += 1
+                progress.update(1)
+            else:
+                writer.clear_episode()
+                failed += 1
+            progress.set_postfix(failed=failed, seed=seed)
+            seed += 1
+        progress.close()
+    attempts = saved + failed
+    return CollectReport(
+        saved=saved,
+        failed=failed,
+        total_episodes=writer.num_episodes,
+        seconds_per_episode=(time.perf_counter() - started) / attempts if attempts else 0.0,
+        next_seed=seed,
+    )
+
+
+def main(argv: list[str]) -> None:
+    config = tyro.cli(CollectConfig, args=argv)
+    report = collect(config)
+    print(
+        f"{config.task}: saved {report.saved} episodes, dropped {report.failed} failed attempts, "
+        f"{report.total_episodes} in {config.out}; {report.seconds_per_episode:.2f} s per "
+        f"attempt; next seed {report.next_seed}"
+    )

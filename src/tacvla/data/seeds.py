@@ -1,0 +1,19 @@
+"""Seed ranges that keep demonstrations and evaluation apart.
+
+A demonstration with seed s is recorded from `env.reset(seed=s)`; evaluation resets with
+seeds from `EVAL_SEED_START` up. The ranges are disjoint, so no policy is evaluated on an
+initial state it was trained on.
+"""
+
+DEMO_SEED_START = 0  # `tacvla collect --seed-start` default
+EVAL_SEED_START = 1_000_000  # demonstration seeds must stay below this
+
+
+def check_demo_seed(seed: int) -> int:
+    """`seed` if it is a valid demonstration seed; ValueError otherwise."""
+    if not DEMO_SEED_START <= seed < EVAL_SEED_START:
+        raise ValueError(
+            f"demonstration seed {seed} outside [{DEMO_SEED_START}, {EVAL_SEED_START}): seeds "
+            f">= {EVAL_SEED_START} are reserved for evaluation"
+        )
+    return seed
