@@ -50,6 +50,7 @@ class Method:
     """One comparable method. `build(config_name, stats, overrides)` returns a fresh model."""
 
     name: str
+    label: str  # the name tables and figures print
     description: str
     default_config: str
     data: DataSpec
@@ -58,6 +59,7 @@ class Method:
     save: Callable[[PolicyModel, Path], Any]
     load: Callable[[Path], PolicyModel]
     wrap: Callable[[PolicyModel], ChunkPolicy]
+    execute_steps: int  # k of the H predicted actions run open-loop before re-planning
     supports_lora: bool = False
     fixed_overrides: Mapping[str, Any] = field(default_factory=dict)
 
@@ -162,14 +164,15 @@ _PI05_OPTIMIZER = OptimizerDefaults(
 )
 _TACVLA_DATA = DataSpec(n_obs_steps=1, action_horizon=10)
 
-for _name, _mode, _text in (
-    ("tacvla", "gated", "TacVLA: tactile tokens behind the contact-aware gate"),
-    ("no_gating", "ungated", "ablation: tactile tokens always attended (no gate)"),
-    ("no_tactile", "none", "ablation: fine-tuned pi0.5 without tactile tokens"),
+for _name, _label, _mode, _text in (
+    ("tacvla", "TacVLA", "gated", "tactile tokens behind the contact-aware gate"),
+    ("no_gating", "pi0.5 + tactile, no gating", "ungated", "tactile tokens always attended"),
+    ("no_tactile", "pi0.5 (no tactile)", "none", "fine-tuned pi0.5 without tactile tokens"),
 ):
     register(
         Method(
             name=_name,
+            label=_label,
             description=_text,
             default_config="tiny",
             data=_TACVLA_DATA,
@@ -178,6 +181,7 @@ for _name, _mode, _text in (
             save=_save_tacvla,
             load=_load_tacvla,
             wrap=_wrap_tacvla,
+            execute_steps=5,
             supports_lora=True,
             fixed_overrides={"tactile_mode": _mode},
         )
@@ -227,6 +231,7 @@ _DP_OPTIMIZER = OptimizerDefaults(lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-
 register(
     Method(
         name="diffusion_policy",
+        label="Diffusion Policy + tactile",
         description="Diffusion Policy (CNN) with multi-view images + tactile",
         default_config="dp_small",
         data=DataSpec(n_obs_steps=2, action_horizon=16),
@@ -235,11 +240,13 @@ register(
         save=_save_baseline,
         load=_load_baseline,
         wrap=_wrap_baseline,
+        execute_steps=8,  # Diffusion Policy's published 8 of 16
     )
 )
 register(
     Method(
         name="dp3",
+        label="3D Diffusion Policy + tactile",
         description="3D Diffusion Policy with point cloud + tactile",
         default_config="dp3_small",
         data=DataSpec(n_obs_steps=2, action_horizon=16, point_cloud=True),
@@ -248,5 +255,6 @@ register(
         save=_save_baseline,
         load=_load_baseline,
         wrap=_wrap_baseline,
+        execute_steps=8,  # Diffusion Policy's published 8 of 16
     )
 )

@@ -78,6 +78,7 @@ def _load(directory: Path):
 def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
     return Method(
         name="fake",
+        label="Fake",
         description="test double",
         default_config="fake",
         data=DataSpec(n_obs_steps=1, action_horizon=HORIZON),
@@ -88,4 +89,5 @@ def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
         save=_save,
         load=_load,
         wrap=lambda model: model,
+        execute_steps=2,
     )

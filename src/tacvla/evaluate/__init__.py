@@ -1,0 +1,108 @@
+"""`tacvla eval`: success rates of one policy on the simulated tasks, per condition.
+
+    tacvla eval outputs/train/policy --tasks tight_shaft in_box \\
+        --conditions nominal block_camera --episodes 20 --workers 2
+    tacvla eval --remote ws://robot-pc:8000 --tasks in_box --conditions human_disturbance
+
+Writes to `--output-dir`: `episodes.jsonl` (one record per episode; a rerun resumes),
+`results.md` (k/N with 95% Wilson intervals per condition), `cells.json`, `conditions.png`
+(grouped bars per task, nominal vs each other condition) and `videos/`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import tyro
+
+from tacvla.evaluate.report import Cell, cells_from_records, plot_condition_bars, success_table
+from tacvla.evaluate.rollout import EpisodeRecord, run_episode
+from tacvla.evaluate.runner import ALL_TASKS, EvalPlan, PolicySource, evaluate
+from tacvla.evaluate.wilson import wilson_interval
+
+__all__ = [
+    "Cell",
+    "EpisodeRecord",
+    "EvalPlan",
+    "PolicySource",
+    "cells_from_records",
+    "evaluate",
+    "main",
+    "run_episode",
+    "wilson_interval",
+    "write_report",
+]
+
+
+@dataclass(frozen=True)
+class EvalArgs:
+    """Evaluate a policy folder or a remote policy server."""
+
+    policy: tyro.conf.Positional[str | None] = None
+    """Exported policy folder (`<train output>/policy`)."""
+    remote: str | None = None
+    """ws://HOST:PORT of a running `tacvla serve` instead of a folder."""
+    api_key: str | None = None
+    tasks: tuple[str, ...] = ALL_TASKS
+    conditions: tuple[str, ...] = ("nominal",)
+    """Any of nominal, block_camera, human_disturbance, dim_light."""
+    episodes: int = 20
+    seed_start: int | None = None
+    """First evaluation seed; None: `tacvla.data.seeds.EVAL_SEED_START` (disjoint from demos)."""
+    execute_steps: int | None = None
+    max_steps: int | None = None
+    workers: int = 1
+    videos: int = 1
+    """Rollout videos (with the tactile overlay) for the first N seeds of every cell."""
+    image_size: int = 96
+    output_dir: str = "outputs/eval"
+
+
+def eval_seeds(episodes: int, seed_start: int | None = None) -> tuple[int, ...]:
+    """The fixed evaluation seeds: `episodes` consecutive ones from `EVAL_SEED_START`."""
+    if seed_start is None:
+        from tacvla.data.seeds import EVAL_SEED_START
+
+        seed_start = EVAL_SEED_START
+    return tuple(range(seed_start, seed_start + episodes))
+
+
+def write_report(cells: list[Cell], output_dir: Path, methods: list[str]) -> Path:
+    """`results.md`, `cells.json` and `conditions.png` for `cells`; returns results.md."""
+    conditions = list(dict.fromkeys(c.condition for c in cells))
+    sections = ["# Evaluation", ""]
+    for condition in conditions:
+        sections += [f"## {condition}", "", success_table(cells, condition, methods), ""]
+    sections.append("Cells read k/N, rate, [95% Wilson interval] in percent.")
+    (output_dir / "results.md").write_text("\n".join(sections) + "\n")
+    (output_dir / "cells.json").write_text(json.dumps([asdict(c) for c in cells], indent=2))
+    others = [c for c in conditions if c != "nominal"]
+    if "nominal" in conditions and others:
+        tasks = list(dict.fromkeys(c.task for c in cells))
+        for other in others:
+            name = "conditions.png" if other == others[0] else f"conditions_{other}.png"
+            plot_condition_bars(cells, output_dir / name, methods, ("nominal", other), tasks)
+    return output_dir / "results.md"
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = tyro.cli(EvalArgs, args=sys.argv[1:] if argv is None else argv)
+    source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=args.api_key)
+    plan = EvalPlan(
+        tasks=args.tasks,
+        conditions=args.conditions,
+        seeds=eval_seeds(args.episodes, args.seed_start),
+        execute_steps=args.execute_steps,
+        max_steps=args.max_steps,
+        image_size=args.image_size,
+        workers=args.workers,
+        video_episodes=args.videos,
+    )
+    output = Path(args.output_dir)
+    records = evaluate(source, plan, output)
+    cells = cells_from_records(records)
+    report = write_report(cells, output, list(dict.fromkeys(c.method for c in cells)))
+    print(report.read_text())

@@ -1,0 +1,80 @@
+"""One evaluation episode: a `ChunkPolicy` behind an `ActionChunkBroker` drives one env from
+a fixed seed until success, failure or the time limit."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tacvla import keys
+from tacvla.interface import ChunkPolicy
+from tacvla.serve.broker import ActionChunkBroker, BrokerStep
+from tacvla.sim.tactile_pad import contact_flag
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One line of `episodes.jsonl`."""
+
+    method: str
+    task: str
+    condition: str
+    seed: int
+    success: bool
+    steps: int
+    first_contact_step: int | None  # first step whose tactile frame passes the contact rule
+    gate_open_steps: int  # steps the policy's gate reported contact (0 without a gate)
+    wall_s: float
+
+    @property
+    def cell(self) -> tuple[str, str, str]:
+        return self.method, self.task, self.condition
+
+
+FrameHook = Callable[[Mapping[str, Any], BrokerStep], None]
+
+
+def run_episode(
+    policy: ChunkPolicy,
+    env: Any,
+    seed: int,
+    execute_steps: int,
+    prompt: str,
+    max_steps: int | None = None,
+    on_step: FrameHook | None = None,
+) -> dict[str, Any]:
+    """Roll out one episode from `env.reset(seed=seed)`; returns the record's episode fields
+    (seed, success, steps, first_contact_step, gate_open_steps, wall_s).
+
+    Executes `execute_steps` actions of every chunk, then re-plans. `on_step(obs, step)` sees
+    every observation with the action chosen for it (rollout videos)."""
+    start = time.perf_counter()
+    broker = ActionChunkBroker(policy, execute_steps)
+    broker.reset()
+    obs, info = env.reset(seed=seed)
+    success, steps, first_contact, gate_open = bool(info.get("success", False)), 0, None, 0
+    while not success and (max_steps is None or steps < max_steps):
+        observation = {**obs, keys.PROMPT: prompt}
+        if first_contact is None and contact_flag(np.asarray(obs[keys.TACTILE])):
+            first_contact = steps
+        step = broker.step(observation)
+        gate_open += step["contact"]
+        if on_step is not None:
+            on_step(observation, step)
+        obs, _, terminated, truncated, info = env.step(step["action"])
+        steps += 1
+        success = bool(info.get("success", False))
+        if terminated or truncated:
+            break
+    return {
+        "seed": seed,
+        "success": success,
+        "steps": steps,
+        "first_contact_step": first_contact,
+        "gate_open_steps": int(gate_open),
+        "wall_s": time.perf_counter() - start,
+    }

@@ -1,0 +1,164 @@
+"""Evaluate one policy over task x condition x seed, resumably and optionally in parallel.
+
+Each (task, condition, seed) is one job. Finished jobs are appended to `episodes.jsonl` as
+they complete, and a rerun skips the ones already there, so a killed evaluation continues
+per episode. With `workers > 1` jobs run in spawned processes (one torch thread each), each
+loading the policy once.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from tacvla.evaluate.report import append_record, read_records
+from tacvla.evaluate.rollout import EpisodeRecord, run_episode
+from tacvla.interface import ChunkPolicy
+
+EPISODES_FILE = "episodes.jsonl"
+ALL_TASKS: tuple[str, ...] = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """Where the policy comes from: an exported folder (`tacvla train`'s `policy/`) or a
+    running `tacvla serve` at `remote` (ws://HOST:PORT)."""
+
+    checkpoint: str | None = None
+    remote: str | None = None
+    api_key: str | None = None
+
+    def open(self) -> tuple[ChunkPolicy, str, int, bool]:
+        """(policy, method id, default execute steps, needs point clouds)."""
+        if (self.checkpoint is None) == (self.remote is None):
+            raise ValueError("give exactly one of a policy folder or --remote ws://HOST:PORT")
+        if self.remote is not None:
+            from tacvla.serve.client import RemotePolicy
+
+            policy = RemotePolicy(self.remote, api_key=self.api_key)
+            meta = policy.metadata
+            needs_cloud = any("point_cloud" in key for key in meta.get("observation_spec", {}))
+            return policy, "remote", max(1, int(meta["action_horizon"]) // 2), needs_cloud
+        from tacvla.methods import load_exported
+
+        method, model = load_exported(self.checkpoint)
+        return method.wrap(model), method.name, method.execute_steps, method.data.point_cloud
+
+
+# (task, condition, image_size, point_cloud) -> (env, prompt)
+EnvFactory = Callable[[str, str, int, bool], tuple[Any, str]]
+
+
+def sim_env(task: str, condition: str, image_size: int, point_cloud: bool) -> tuple[Any, str]:
+    """The simulated task under `condition`, and the task's prompt."""
+    from tacvla.sim import TASKS, make_env
+
+    env = make_env(task, image_size=image_size, condition=condition, point_cloud=point_cloud)
+    return env, TASKS[task].prompt
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    """What to run; see `tacvla eval --help` for the fields as flags."""
+
+    tasks: tuple[str, ...] = ALL_TASKS
+    conditions: tuple[str, ...] = ("nominal",)
+    seeds: tuple[int, ...] = ()
+    execute_steps: int | None = None  # None: the method's own (TacVLA 5 of 10, DP 8 of 16)
+    max_steps: int | None = None  # None: the task's own time limit
+    image_size: int = 96
+    workers: int = 1
+    method_label: str | None = None  # the id written in the records; None: the policy's
+    video_episodes: int = 0  # render the first N episodes (lowest seed) per cell as mp4
+    env_factory: EnvFactory = field(default=sim_env)
+
+
+def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> list[EpisodeRecord]:
+    """Run every job of `plan` missing from `output_dir/episodes.jsonl`; returns all records
+    of this plan's jobs (earlier ones included)."""
+    output = Path(output_dir)
+    path = output / EPISODES_FILE
+    jobs = [(t, c, s) for t in plan.tasks for c in plan.conditions for s in plan.seeds]
+    done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
+    todo = [job for job in jobs if job not in done]
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
+    if todo:
+        if plan.workers <= 1:
+            _init_worker(source, plan, output, limit_threads=False)
+            results = map(_run_job, todo)
+        else:
+            context = multiprocessing.get_context("spawn")
+            pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))
+            results = pool.imap_unordered(_run_job, todo)
+        successes = sum(r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs)
+        for record in results:
+            append_record(path, record)
+            done[(record.task, record.condition, record.seed)] = record
+            successes += record.success
+            bar.update(1)
+            bar.set_postfix(success=f"{successes}/{bar.n}")
+        if plan.workers > 1:
+            pool.close()
+            pool.join()
+    bar.close()
+    return [done[job] for job in jobs]
+
+
+# --- worker side: one policy and a cache of envs per process --------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, limit_threads: bool):
+    if limit_threads:
+        torch.set_num_threads(1)  # workers share the cores; one thread each avoids thrashing
+    policy, method, execute_steps, point_cloud = source.open()
+    _WORKER.clear()
+    _WORKER.update(
+        policy=policy,
+        method=plan.method_label or method,
+        execute_steps=plan.execute_steps or execute_steps,
+        point_cloud=point_cloud,
+        plan=plan,
+        output=output,
+        envs={},
+    )
+
+
+def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
+    task, condition, seed = job
+    plan: EvalPlan = _WORKER["plan"]
+    envs: dict[tuple[str, str], tuple[Any, str]] = _WORKER["envs"]
+    if (task, condition) not in envs:
+        envs[(task, condition)] = plan.env_factory(
+            task, condition, plan.image_size, _WORKER["point_cloud"]
+        )
+    env, prompt = envs[(task, condition)]
+    video = _video_recorder(plan, task, condition, seed)
+    fields = run_episode(
+        _WORKER["policy"],
+        env,
+        seed,
+        _WORKER["execute_steps"],
+        prompt,
+        plan.max_steps,
+        on_step=video.add if video else None,
+    )
+    if video is not None:
+        video.write(_WORKER["output"] / "videos" / f"{task}_{condition}_seed{seed}.mp4")
+    return EpisodeRecord(method=_WORKER["method"], task=task, condition=condition, **fields)
+
+
+def _video_recorder(plan: EvalPlan, task: str, condition: str, seed: int) -> Any:
+    first_seeds: Sequence[int] = sorted(plan.seeds)[: plan.video_episodes]
+    if seed not in first_seeds:
+        return None
+    from tacvla.sim.video import RolloutVideo
+
+    return RolloutVideo(title=f"{_WORKER['method']} | {task} | {condition} | seed {seed}")

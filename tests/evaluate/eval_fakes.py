@@ -1,0 +1,75 @@
+"""A one-dimensional 'reach' env and a scripted chunk policy for the evaluation loop."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacvla import keys
+from tacvla.methods import DataSpec, Method, OptimizerDefaults, register
+
+HORIZON, ACTION_DIM, STEP = 4, 7, 0.1
+TIME_LIMIT = 30
+
+
+class ReachEnv:
+    """x starts at 0 and moves by action[0]; the pad touches when x > 0.55; success at the
+    seed's goal. Even seeds put the goal at 1.0 (reached at step 10), odd ones out of reach."""
+
+    def reset(self, seed: int):
+        self.x, self.t = 0.0, 0
+        self.goal = 1.0 if seed % 2 == 0 else 10.0
+        return self._obs(), {"success": False}
+
+    def step(self, action):
+        self.x += float(action[0])
+        self.t += 1
+        success = self.x >= self.goal - 1e-6
+        return self._obs(), 0.0, success, self.t >= TIME_LIMIT, {"success": success}
+
+    def _obs(self):
+        tactile = np.zeros(keys.TACTILE_SHAPE, np.float32)
+        if self.x > 0.55:
+            tactile[:2, :2] = 50.0  # four taxels well above the contact threshold
+        return {keys.STATE: np.array([self.x], np.float32), keys.TACTILE: tactile}
+
+
+def reach_env(task: str, condition: str, image_size: int, point_cloud: bool):
+    return ReachEnv(), f"reach ({task}, {condition})"
+
+
+class ScriptedPolicy:
+    """Always moves forward by STEP; reports contact from the tactile frame."""
+
+    infer_calls = 0
+
+    @property
+    def metadata(self):
+        return {"action_horizon": HORIZON, "action_dim": ACTION_DIM}
+
+    def infer(self, observation):
+        assert observation[keys.PROMPT].startswith("reach")
+        ScriptedPolicy.infer_calls += 1
+        actions = np.zeros((HORIZON, ACTION_DIM), np.float32)
+        actions[:, 0] = STEP
+        active = float(np.count_nonzero(observation[keys.TACTILE] > 5.0))
+        return {"actions": actions, "contact": active > 2, "tactile_activity": active}
+
+    def reset(self):
+        pass
+
+
+SCRIPTED = register(
+    Method(
+        name="scripted",
+        label="Scripted",
+        description="test double for the evaluation loop",
+        default_config="none",
+        data=DataSpec(n_obs_steps=1, action_horizon=HORIZON),
+        optimizer=OptimizerDefaults(lr=0.0, betas=(0.9, 0.9), weight_decay=0.0, ema_decay=None),
+        build=lambda name, stats, overrides: None,
+        save=lambda model, directory: directory.mkdir(parents=True, exist_ok=True),
+        load=lambda directory: None,
+        wrap=lambda model: ScriptedPolicy(),
+        execute_steps=3,
+    )
+)

@@ -1,0 +1,87 @@
+import json
+from dataclasses import replace
+
+import pytest
+from eval_fakes import SCRIPTED, ReachEnv, ScriptedPolicy, reach_env
+
+from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
+from tacvla.evaluate.report import cells_from_records, read_records
+
+
+def test_episode_counts_steps_contact_and_replans():
+    ScriptedPolicy.infer_calls = 0
+    fields = run_episode(ScriptedPolicy(), ReachEnv(), seed=0, execute_steps=3, prompt="reach")
+    assert fields["success"] and fields["steps"] == 10
+    assert fields["first_contact_step"] == 6  # x = 0.6 is observed before the 7th action
+    assert fields["gate_open_steps"] == 4  # chunks inferred at x = 0.6 and 0.9 (3 + 1 steps)
+    assert ScriptedPolicy.infer_calls == 4  # ceil(10 / 3) chunks
+
+
+def test_failed_episode_stops_at_the_time_limit_or_max_steps():
+    fields = run_episode(ScriptedPolicy(), ReachEnv(), seed=1, execute_steps=4, prompt="reach")
+    assert not fields["success"] and fields["steps"] == 30
+    fields = run_episode(ScriptedPolicy(), ReachEnv(), 1, 4, "reach", max_steps=7)
+    assert fields["steps"] == 7
+
+
+@pytest.fixture
+def exported(tmp_path):
+    return str(SCRIPTED.export(None, tmp_path / "policy"))
+
+
+def _plan(**kw):
+    base = dict(
+        tasks=("tight_shaft", "in_box"),
+        conditions=("nominal", "block_camera"),
+        seeds=(100, 101, 102),
+        env_factory=reach_env,
+    )
+    return EvalPlan(**{**base, **kw})
+
+
+def test_evaluation_resumes_per_episode(tmp_path, exported):
+    records = evaluate(PolicySource(checkpoint=exported), _plan(), tmp_path / "eval")
+    assert len(records) == 12
+    cells = cells_from_records(records)
+    assert {(c.successes, c.episodes) for c in cells} == {(2, 3)}  # seeds 100 and 102 succeed
+
+    path = tmp_path / "eval" / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-2]) + "\n" + lines[-2][:10])  # killed mid-write
+    ScriptedPolicy.infer_calls = 0
+    again = evaluate(PolicySource(checkpoint=exported), _plan(), tmp_path / "eval")
+    assert [(r.task, r.condition, r.seed) for r in again] == [
+        (r.task, r.condition, r.seed) for r in records
+    ]
+    assert 0 < ScriptedPolicy.infer_calls <= 2 * 10  # only the two lost episodes reran
+    assert len(read_records(path)) == 12
+
+
+def test_parallel_workers_give_the_same_records(tmp_path, exported):
+    plan = _plan(conditions=("nominal",))
+    serial = evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "serial")
+    parallel = evaluate(
+        PolicySource(checkpoint=exported), replace(plan, workers=2), tmp_path / "parallel"
+    )
+
+    def key(r):
+        return (r.task, r.seed, r.success, r.steps, r.first_contact_step)
+
+    assert sorted(map(key, serial)) == sorted(map(key, parallel))
+    assert {r.method for r in parallel} == {"scripted"}
+
+
+def test_report_writes_tables_with_intervals_and_the_figure(tmp_path, exported):
+    records = evaluate(PolicySource(checkpoint=exported), _plan(), tmp_path)
+    report = write_report(cells_from_records(records), tmp_path, ["scripted"])
+    text = report.read_text()
+    assert "| Scripted | 2/3 67% [21, 94] | 66.7% | 2/3 67% [21, 94] |" in text
+    assert "## block_camera" in text
+    assert (tmp_path / "conditions.png").stat().st_size > 1000
+    cells = json.loads((tmp_path / "cells.json").read_text())
+    assert {c["condition"] for c in cells} == {"nominal", "block_camera"}
+
+
+def test_policy_source_needs_exactly_one_origin():
+    with pytest.raises(ValueError, match="exactly one"):
+        PolicySource().open()
