@@ -1,0 +1,135 @@
+"""The vision-language backbone: SigLIP vision tower + linear projector + Gemma (or Gemma 3)
+language model, assembled from `transformers` modules under PaliGemma's parameter names.
+
+Key layout (`lerobot/pi05_base` without its leading `model.`):
+    paligemma_with_expert.paligemma.model.vision_tower.vision_model.*   (HF SiglipVisionModel)
+    paligemma_with_expert.paligemma.model.multi_modal_projector.linear.{weight,bias}
+    paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight
+    paligemma_with_expert.paligemma.model.language_model.layers.N.self_attn.{q,k,v,o}_proj.weight
+    paligemma_with_expert.paligemma.model.language_model.layers.N.mlp.{gate,up,down}_proj.weight
+    paligemma_with_expert.paligemma.model.language_model.layers.N.{input,post_attention}_layernorm.weight
+    paligemma_with_expert.paligemma.model.language_model.norm.weight
+Gemma 3 layers add self_attn.{q,k}_norm and {pre,post}_feedforward_layernorm.
+The language model's final `norm` is kept for that layout, but pi0.5 never reads the prefix
+output (only its keys and values), so it is not applied.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import transformers
+from torch import nn
+from transformers.models.gemma.modeling_gemma import GemmaDecoderLayer, GemmaRMSNorm
+from transformers.models.gemma3.modeling_gemma3 import Gemma3DecoderLayer
+
+from tacvla.model.configs import GemmaConfig, VisionConfig
+
+
+def hf_text_config(g: GemmaConfig, vocab_size: int = 1) -> transformers.PretrainedConfig:
+    """The `transformers` config of one Gemma-family transformer."""
+    common = dict(
+        hidden_size=g.width,
+        intermediate_size=g.mlp_dim,
+        num_hidden_layers=g.depth,
+        num_attention_heads=g.num_heads,
+        num_key_value_heads=g.num_kv_heads,
+        head_dim=g.head_dim,
+        vocab_size=vocab_size,
+        rms_norm_eps=g.rms_norm_eps,
+    )
+    if g.family == "gemma3":
+        return transformers.Gemma3TextConfig(
+            **common,
+            query_pre_attn_scalar=g.head_dim,
+            sliding_window_pattern=g.sliding_window_pattern,
+        )
+    return transformers.GemmaConfig(**common, hidden_act="gelu_pytorch_tanh")
+
+
+class GemmaJointLayer(GemmaDecoderLayer):
+    """A Gemma decoder layer split around its attention, for joint attention."""
+
+    def attention_input(
+        self, x: torch.Tensor, cond: torch.Tensor | None
+    ) -> tuple[torch.Tensor, None]:
+        return self.input_layernorm(x), None
+
+    def attention_output(
+        self, x: torch.Tensor, attended: torch.Tensor, gate: None, cond: torch.Tensor | None
+    ) -> torch.Tensor:
+        x = x + self.self_attn.o_proj(attended)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+class Gemma3JointLayer(Gemma3DecoderLayer):
+    """A Gemma 3 decoder layer (sandwich norms around attention and MLP), split the same way."""
+
+    def attention_input(
+        self, x: torch.Tensor, cond: torch.Tensor | None
+    ) -> tuple[torch.Tensor, None]:
+        return self.input_layernorm(x), None
+
+    def attention_output(
+        self, x: torch.Tensor, attended: torch.Tensor, gate: None, cond: torch.Tensor | None
+    ) -> torch.Tensor:
+        x = x + self.post_attention_layernorm(self.self_attn.o_proj(attended))
+        return x + self.post_feedforward_layernorm(self.mlp(self.pre_feedforward_layernorm(x)))
+
+
+class LanguageModel(nn.Module):
+    """Token embedding + decoder layers (+ the unused final norm, see module docstring)."""
+
+    def __init__(self, g: GemmaConfig, vocab_size: int) -> None:
+        super().__init__()
+        config = hf_text_config(g, vocab_size)
+        layer_cls = Gemma3JointLayer if g.family == "gemma3" else GemmaJointLayer
+        self.embed_tokens = nn.Embedding(vocab_size, g.width)
+        self.layers = nn.ModuleList([layer_cls(config, i) for i in range(g.depth)])
+        self.norm = GemmaRMSNorm(g.width, eps=g.rms_norm_eps)
+        self.width = g.width
+
+    def embed(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, L) ids -> (B, L, D) embeddings scaled by sqrt(D), as Gemma does."""
+        return self.embed_tokens(tokens) * math.sqrt(self.width)
+
+
+class Projector(nn.Module):
+    """PaliGemma's multi-modal projector: one linear map from vision to language width."""
+
+    def __init__(self, vision_width: int, width: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(vision_width, width)
+
+
+class PaliGemmaModel(nn.Module):
+    """Vision tower + projector + language model."""
+
+    def __init__(self, vision: VisionConfig, language: GemmaConfig, vocab_size: int) -> None:
+        super().__init__()
+        vision_config = transformers.SiglipVisionConfig(
+            hidden_size=vision.width,
+            intermediate_size=vision.mlp_dim,
+            num_hidden_layers=vision.depth,
+            num_attention_heads=vision.num_heads,
+            image_size=vision.image_size,
+            patch_size=vision.patch_size,
+            vision_use_head=False,  # PaliGemma reads the patch tokens, not a pooled vector
+        )
+        self.vision_tower = transformers.SiglipVisionModel(vision_config)
+        self.multi_modal_projector = Projector(vision.width, language.width)
+        self.language_model = LanguageModel(language, vocab_size)
+
+    def embed_image(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, R, R) in [-1, 1] -> (B, N, D) image tokens (not scaled, as in PaliGemma)."""
+        patches = self.vision_tower(pixel_values=pixels).last_hidden_state  # (B, N, Dv)
+        return self.multi_modal_projector.linear(patches)
+
+
+class PaliGemma(nn.Module):
+    """Holds `model` so parameter names read `paligemma.model.*` as in PaliGemma."""
+
+    def __init__(self, vision: VisionConfig, language: GemmaConfig, vocab_size: int) -> None:
+        super().__init__()
+        self.model = PaliGemmaModel(vision, language, vocab_size)

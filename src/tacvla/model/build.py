@@ -1,0 +1,88 @@
+"""Building, saving and loading TacVLA models.
+
+`build_policy_model(config, stats, **overrides)` is what the training loop calls for the
+methods `tacvla`, `no_gating` and `no_tactile` (they differ only in `tactile_mode`).
+Checkpoints go through `tacvla.checkpoint` (safetensors + JSON, never pickle); the JSON holds
+the config and the normalization statistics, so a checkpoint rebuilds on its own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from tacvla.checkpoint import load_checkpoint, save_checkpoint
+from tacvla.model import configs
+from tacvla.model.configs import ModelConfig, get_config
+from tacvla.model.normalize import Stats
+from tacvla.model.policy import TacVLAPolicyModel
+
+FORMAT = "tacvla-policy-v1"
+
+
+def apply_overrides(config: ModelConfig, overrides: Mapping[str, Any]) -> ModelConfig:
+    """`config` with `overrides` applied; nested fields by dotted name
+    (`{"tactile_mode": "none", "tactile.contact_threshold": 30.0}`)."""
+    for name, value in overrides.items():
+        head, _, rest = name.partition(".")
+        if not hasattr(config, head):
+            fields = [f.name for f in dataclasses.fields(config)]
+            raise ValueError(f"override {name!r}: ModelConfig has no field {head!r}; got {fields}")
+        if rest:
+            inner = getattr(config, head)
+            if not dataclasses.is_dataclass(inner) or not hasattr(inner, rest):
+                raise ValueError(f"override {name!r}: {head} has no field {rest!r}")
+            value = dataclasses.replace(inner, **{rest: value})  # type: ignore[type-var]
+        config = config.replace(**{head: value})
+    return config
+
+
+def build_policy_model(
+    config: str | ModelConfig, stats: Stats, **overrides: Any
+) -> TacVLAPolicyModel:
+    """A freshly initialized model for `config` (a name from `configs.CONFIGS` or a config)."""
+    base = get_config(config) if isinstance(config, str) else config
+    return TacVLAPolicyModel(apply_overrides(base, overrides), stats)
+
+
+def config_to_dict(config: ModelConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(data: Mapping[str, Any]) -> ModelConfig:
+    """Inverse of `config_to_dict` (JSON turns tuples into lists; they are restored)."""
+    hints = typing.get_type_hints(ModelConfig, vars(configs))
+    nested = {"vision": configs.VisionConfig, "language": configs.GemmaConfig,
+              "expert": configs.GemmaConfig, "tactile": configs.TactileConfig}  # fmt: skip
+    values: dict[str, Any] = {}
+    for name, value in data.items():
+        if name in nested:
+            inner_cls = nested[name]
+            inner = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+            values[name] = inner_cls(**inner)
+        elif isinstance(value, list) and "tuple" in str(hints.get(name)):
+            values[name] = tuple(value)
+        else:
+            values[name] = value
+    return ModelConfig(**values)
+
+
+def save_pretrained(model: TacVLAPolicyModel, directory: str | Path) -> Path:
+    """Write `model` (weights, normalization buffers, config, stats) to `directory`."""
+    meta = {"format": FORMAT, "config": config_to_dict(model.config), "stats": model.stats}
+    return save_checkpoint(directory, model.state_dict(), meta)
+
+
+def load_pretrained(directory: str | Path, device: str = "cpu") -> TacVLAPolicyModel:
+    """Rebuild the model saved by `save_pretrained` (strict: every tensor must match)."""
+    tensors, meta = load_checkpoint(directory)
+    if meta.get("format") != FORMAT:
+        raise ValueError(
+            f"{str(directory)!r}: expected a {FORMAT} checkpoint, got format {meta.get('format')!r}"
+        )
+    model = TacVLAPolicyModel(config_from_dict(meta["config"]), meta["stats"])
+    model.load_state_dict(tensors, strict=True)
+    return model.to(device).eval()

@@ -1,0 +1,290 @@
+"""Named TacVLA model configurations (frozen dataclasses) and what follows from them.
+
+A config fixes every dimension of the model; everything else is derived from it: the
+tokenizer kind, the RoPE base of every layer, which modules LoRA wraps and which train fully,
+and a reduced-width copy for tests (`ModelConfig.reduced()`). Registry: `CONFIGS`, looked up
+by `get_config(name)`.
+
+- `tiny`: trains on two CPU cores in minutes (64 px images, patch 16, width 128, 2 layers).
+- `gemma3-270m`: the language backbone has Gemma 3 270M's dimensions (real weights load from
+  the PyPI GGUF package); SigLIP vision and the action expert start from scratch.
+- `pi05`: pi0.5's full dimensions (SigLIP So400m/14 at 224 px, Gemma 2B, Gemma 300M expert),
+  the layout of `lerobot/pi05_base`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+from tacvla import keys
+
+TactileMode = Literal["gated", "ungated", "none"]
+GemmaFamily = Literal["gemma", "gemma3"]
+TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
+NormalizationMode = Literal["quantile", "zscore"]
+
+# The projections LoRA wraps in both transformers (REFERENCE section 2).
+LORA_PROJECTIONS: tuple[str, ...] = (
+    "q_proj",
+    "k_proj",
+    "v_proj",
+    "o_proj",
+    "gate_proj",
+    "up_proj",
+    "down_proj",
+)
+BACKBONE_PREFIX = "paligemma_with_expert.paligemma.model"
+LANGUAGE_PREFIX = f"{BACKBONE_PREFIX}.language_model"
+VISION_PREFIXES = (f"{BACKBONE_PREFIX}.vision_tower", f"{BACKBONE_PREFIX}.multi_modal_projector")
+EXPERT_PREFIX = "paligemma_with_expert.gemma_expert.model"
+HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
+TACTILE_PREFIX = "tactile_encoder"
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """SigLIP vision tower. Tokens per image = (image_size // patch_size) ** 2."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    image_size: int
+    patch_size: int
+
+    @property
+    def tokens_per_image(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+@dataclass(frozen=True)
+class GemmaConfig:
+    """One Gemma-style transformer (the language backbone or the action expert).
+
+    Both transformers share attention in every layer, so the expert must match the backbone in
+    depth, head count, KV head count and head_dim; only width and MLP size differ.
+    """
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    family: GemmaFamily = "gemma"
+    rms_norm_eps: float = 1e-6
+    # Gemma 3 alternates 5 sliding-window (local) layers with 1 global layer, each with its own
+    # RoPE base. The prefix is shorter than the 512-token window, so only the base differs.
+    sliding_window_pattern: int = 6
+    rope_theta: float = 10_000.0
+    global_rope_theta: float = 1_000_000.0
+
+    def layer_rope_thetas(self) -> tuple[float, ...]:
+        """RoPE max wavelength of each layer."""
+        if self.family == "gemma":
+            return (self.rope_theta,) * self.depth
+        pattern = self.sliding_window_pattern
+        return tuple(
+            self.global_rope_theta if (i + 1) % pattern == 0 else self.rope_theta
+            for i in range(self.depth)
+        )
+
+
+@dataclass(frozen=True)
+class TactileConfig:
+    """Tactile tokenizer and contact detector (paper section III-B)."""
+
+    num_tokens: int = 36  # laid out on a token_grid for the 2D sin-cos positional embedding
+    token_grid: tuple[int, int] = (6, 6)
+    hidden_dim: int = 256  # MLP width of the tactile tokenizer
+    token_dim: int = 64  # per-token width before the projection to the backbone width
+    # Contact = more than `contact_min_count` taxels above `contact_threshold` (raw sensor
+    # units, 0-255 scale). The paper does not publish either value.
+    contact_threshold: float = 20.0
+    contact_min_count: int = 3
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every dimension of a TacVLA model."""
+
+    name: str
+    vision: VisionConfig
+    language: GemmaConfig
+    expert: GemmaConfig
+    vocab_size: int
+    tokenizer: TokenizerKind
+    max_prompt_len: int
+    tactile: TactileConfig = field(default_factory=TactileConfig)
+    tactile_mode: TactileMode = "gated"
+    cameras: tuple[str, ...] = keys.CAMERAS
+    action_horizon: int = 10
+    max_action_dim: int = 32
+    max_state_dim: int = 32
+    num_sampling_steps: int = 10
+    normalization: NormalizationMode = "quantile"
+    # True when the vision tower comes pretrained (pi05_base), so LoRA runs may freeze it.
+    vision_pretrained: bool = False
+
+    def __post_init__(self) -> None:
+        lm, ex = self.language, self.expert
+        shared = ("depth", "num_heads", "num_kv_heads", "head_dim")
+        mismatched = [f for f in shared if getattr(lm, f) != getattr(ex, f)]
+        if mismatched:
+            raise ValueError(
+                f"config {self.name!r}: the action expert shares attention with the backbone, so "
+                f"{mismatched} must match; got language {[getattr(lm, f) for f in mismatched]} "
+                f"vs expert {[getattr(ex, f) for f in mismatched]}"
+            )
+        rows, cols = self.tactile.token_grid
+        if rows * cols != self.tactile.num_tokens:
+            raise ValueError(
+                f"tactile.token_grid {self.tactile.token_grid} must hold num_tokens="
+                f"{self.tactile.num_tokens} tokens"
+            )
+
+    @property
+    def num_tactile_tokens(self) -> int:
+        """Tactile tokens in the prefix: 0 in mode "none" (plain pi0.5)."""
+        return 0 if self.tactile_mode == "none" else self.tactile.num_tokens
+
+    @property
+    def prefix_len(self) -> int:
+        """Prefix tokens: images, then prompt, then tactile."""
+        images = len(self.cameras) * self.vision.tokens_per_image
+        return images + self.max_prompt_len + self.num_tactile_tokens
+
+    @property
+    def lora_target_modules(self) -> dict[str, tuple[int, tuple[str, ...]]]:
+        """Module-name prefix -> (LoRA rank = alpha, projection names wrapped under it).
+
+        pi0.5: rank 16 on the language backbone, rank 32 on the action expert.
+        """
+        return {LANGUAGE_PREFIX: (16, LORA_PROJECTIONS), EXPERT_PREFIX: (32, LORA_PROJECTIONS)}
+
+    @property
+    def fully_trained_modules(self) -> tuple[str, ...]:
+        """Module-name prefixes that train fully in a LoRA run: what pi05_base lacks (the
+        tactile encoder, the action and time heads, the adaRMS dense layers of the expert's
+        norms) and the vision tower when it starts from scratch."""
+        modules = (TACTILE_PREFIX, *HEAD_MODULES)
+        if not self.vision_pretrained:
+            modules += VISION_PREFIXES
+        return modules
+
+    def replace(self, **changes: object) -> ModelConfig:
+        """A copy with `changes` applied (e.g. `tactile_mode="none"`)."""
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+    def reduced(self) -> ModelConfig:
+        """The same architecture (family, token topology, head structure ratios) at a width
+        that builds in a unit test: 2 layers, small widths, 32 px images with 4 tokens each."""
+        vision = dataclasses.replace(
+            self.vision, width=32, depth=1, mlp_dim=64, num_heads=2, image_size=32, patch_size=16
+        )
+
+        def shrink(g: GemmaConfig, width: int) -> GemmaConfig:
+            heads = min(g.num_heads, 4)
+            kv = 1 if g.num_kv_heads < g.num_heads else heads
+            return dataclasses.replace(
+                g,
+                width=width,
+                depth=2,
+                mlp_dim=2 * width,
+                num_heads=heads,
+                num_kv_heads=kv,
+                head_dim=16,
+                sliding_window_pattern=2,
+            )
+
+        return self.replace(
+            name=f"{self.name}-reduced",
+            vision=vision,
+            language=shrink(self.language, 64),
+            expert=shrink(self.expert, 32),
+            vocab_size=min(self.vocab_size, 512),
+            tactile=dataclasses.replace(self.tactile, hidden_dim=32, token_dim=16),
+            max_prompt_len=min(self.max_prompt_len, 160),
+            action_horizon=4,
+        )
+
+
+def _tiny() -> ModelConfig:
+    return ModelConfig(
+        name="tiny",
+        vision=VisionConfig(
+            width=128, depth=2, mlp_dim=256, num_heads=4, image_size=64, patch_size=16
+        ),
+        language=GemmaConfig(
+            width=128, depth=2, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32
+        ),
+        expert=GemmaConfig(
+            width=64, depth=2, mlp_dim=192, num_heads=4, num_kv_heads=1, head_dim=32
+        ),
+        vocab_size=259,  # the ascii tokenizer: PAD, BOS, EOS + 256 bytes
+        tokenizer="ascii",
+        max_prompt_len=192,
+        tactile=TactileConfig(hidden_dim=128, token_dim=32),
+        action_horizon=10,
+        max_action_dim=16,
+        max_state_dim=16,
+    )
+
+
+def _gemma3_270m() -> ModelConfig:
+    # Gemma 3 270M text dims (hidden 640, 18 layers, 4 heads, 1 KV head, head_dim 256).
+    language = GemmaConfig(
+        width=640,
+        depth=18,
+        mlp_dim=2048,
+        num_heads=4,
+        num_kv_heads=1,
+        head_dim=256,
+        family="gemma3",
+    )
+    return ModelConfig(
+        name="gemma3-270m",
+        vision=VisionConfig(
+            width=384, depth=6, mlp_dim=1536, num_heads=6, image_size=112, patch_size=14
+        ),
+        language=language,
+        expert=GemmaConfig(
+            width=320, depth=18, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=256
+        ),
+        vocab_size=262_144,
+        tokenizer="gemma3",
+        max_prompt_len=64,
+        action_horizon=10,
+    )
+
+
+def _pi05() -> ModelConfig:
+    return ModelConfig(
+        name="pi05",
+        vision=VisionConfig(
+            width=1152, depth=27, mlp_dim=4304, num_heads=16, image_size=224, patch_size=14
+        ),
+        language=GemmaConfig(
+            width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256
+        ),
+        expert=GemmaConfig(
+            width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256
+        ),
+        vocab_size=257_152,
+        tokenizer="paligemma",
+        max_prompt_len=200,
+        action_horizon=10,
+        vision_pretrained=True,
+    )
+
+
+CONFIGS: dict[str, ModelConfig] = {c.name: c for c in (_tiny(), _gemma3_270m(), _pi05())}
+
+
+def get_config(name: str) -> ModelConfig:
+    """The registered config `name` (one of `CONFIGS`)."""
+    if name not in CONFIGS:
+        raise ValueError(f"unknown model config {name!r}; expected one of {sorted(CONFIGS)}")
+    return CONFIGS[name]

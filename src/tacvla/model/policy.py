@@ -1,0 +1,304 @@
+"""`TacVLAPolicyModel`: prefix/suffix embedding, the flow-matching loss and Euler sampling
+with a prefix KV cache (pi0.5 semantics, openpi: pi0.py; plus the gated tactile tokens).
+
+Sequence: prefix = [image tokens per camera, prompt tokens, 36 tactile tokens] (all ar = 0,
+bidirectional), suffix = H action tokens (ar = 1 on the first: they see the whole prefix and
+each other, the prefix never sees them). The tactile tokens always hold their slots, so the
+action tokens' RoPE positions do not depend on contact; with the gate closed they are zeroed
+and unattendable, or (inference fast path, `drop_closed_tactile`) left out entirely with the
+positions after them unchanged, which gives the same actions.
+
+Top-level parameter names (besides `paligemma_with_expert.*`, see backbone.py / expert.py):
+`action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out` as in pi05_base, and ours,
+`tactile_encoder.*`. Normalization statistics are buffers under `*_normalizer`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tacvla import keys
+from tacvla.model.attention import attention_mask, positions_from_valid
+from tacvla.model.configs import ModelConfig
+from tacvla.model.gate import ContactGate
+from tacvla.model.normalize import Normalizer, Stats
+from tacvla.model.observation import Observation, check_finite
+from tacvla.model.preprocess import as_tensor, make_observation, pad_last
+from tacvla.model.tactile import ContactDetector, TactileEncoder
+from tacvla.model.tokenizer import PromptTokenizer, make_tokenizer
+from tacvla.model.transformer import PaliGemmaWithExpert
+
+
+def sincos_time_embedding(
+    t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0
+) -> torch.Tensor:
+    """(B,) flow time in [0, 1] -> (B, dim) sin-cos embedding (openpi: posemb_sincos)."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angles = t.double()[:, None] * (2 * math.pi / period)[None]  # (B, dim/2)
+    return torch.cat([angles.sin(), angles.cos()], dim=-1).float()
+
+
+@dataclass(frozen=True)
+class Prefix:
+    """The embedded prefix: tokens (B, P, D), attendable (B, P) (padding and closed-gate
+    tokens False), positions (B, P), next_position (B,) = first position after the prefix
+    (dropped tactile slots included), contact (B,) bool, activity (B,) taxels above threshold."""
+
+    tokens: torch.Tensor
+    attendable: torch.Tensor
+    positions: torch.Tensor
+    next_position: torch.Tensor
+    contact: torch.Tensor
+    activity: torch.Tensor
+
+
+@dataclass(frozen=True)
+class Sample:
+    """Sampled chunks: actions (B, H, A) un-normalized, contact (B,), activity (B,)."""
+
+    actions: torch.Tensor
+    contact: torch.Tensor
+    activity: torch.Tensor
+
+
+class TacVLAPolicyModel(nn.Module):
+    """TacVLA (and, by `config.tactile_mode`, its ablations); a `tacvla.interface.PolicyModel`.
+
+    `stats` are LeRobot-style statistics; the real state and action dimensions are read from
+    them (`keys.STATE`, `keys.ACTION`) and padded to the config's maximum dimensions.
+    """
+
+    def __init__(self, config: ModelConfig, stats: Stats) -> None:
+        super().__init__()
+        self.config = config
+        self.stats = {k: {s: list(v) for s, v in d.items()} for k, d in stats.items()}
+        mode = config.normalization
+        self.state_normalizer = Normalizer(keys.STATE, stats, mode)
+        self.action_normalizer = Normalizer(keys.ACTION, stats, mode)
+        self.state_dim, self.action_dim = self.state_normalizer.dim, self.action_normalizer.dim
+        for name, dim, limit in (
+            (keys.STATE, self.state_dim, config.max_state_dim),
+            (keys.ACTION, self.action_dim, config.max_action_dim),
+        ):
+            if dim > limit:
+                raise ValueError(f"{name}: dimension {dim} exceeds the config's maximum {limit}")
+
+        self.paligemma_with_expert = PaliGemmaWithExpert(config)
+        width, expert_width = config.language.width, config.expert.width
+        self.action_in_proj = nn.Linear(config.max_action_dim, expert_width)
+        self.action_out_proj = nn.Linear(expert_width, config.max_action_dim)
+        self.time_mlp_in = nn.Linear(expert_width, expert_width)
+        self.time_mlp_out = nn.Linear(expert_width, expert_width)
+
+        tac = config.tactile
+        self.contact_detector = ContactDetector(tac.contact_threshold, tac.contact_min_count)
+        self.tactile_encoder: TactileEncoder | None = None
+        self.gate: ContactGate | None = None
+        if config.tactile_mode != "none":
+            self.tactile_normalizer = Normalizer(keys.TACTILE, stats, mode, reduce=True)
+            self.tactile_encoder = TactileEncoder(
+                width, tac.num_tokens, tac.token_grid, tac.hidden_dim, tac.token_dim
+            )
+            self.gate = ContactGate(config.tactile_mode)
+        self._tokenizer: PromptTokenizer | None = None
+
+    @property
+    def tokenizer(self) -> PromptTokenizer:
+        """The config's prompt tokenizer, built on first use (it may read files)."""
+        if self._tokenizer is None:
+            tokenizer = make_tokenizer(self.config.tokenizer)
+            if tokenizer.vocab_size > self.config.vocab_size:
+                raise ValueError(
+                    f"tokenizer {self.config.tokenizer!r} has {tokenizer.vocab_size} tokens, "
+                    f"more than the config's vocab_size {self.config.vocab_size}"
+                )
+            self._tokenizer = tokenizer
+        return self._tokenizer
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_in_proj.weight.device
+
+    def make_observation(
+        self, batch: Mapping[str, Any], contact: torch.Tensor | None = None
+    ) -> Observation:
+        """Raw batch -> validated `Observation` (resize, normalize, tokenize)."""
+        return make_observation(batch, self.config, self.tokenizer, self.state_normalizer, contact)
+
+    # --- embedding -------------------------------------------------------------------------
+
+    def detect_contact(self, observation: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """(contact (B,) bool, activity (B,)); a caller-supplied flag overrides the detector."""
+        contact, activity = self.contact_detector(observation.tactile)
+        return (contact if observation.contact is None else observation.contact), activity
+
+    def embed_prefix(self, observation: Observation, drop_closed_tactile: bool = False) -> Prefix:
+        """Images, prompt and (gated) tactile tokens of `observation`."""
+        model = self.paligemma_with_expert.paligemma.model
+        tokens, attendable, structural = [], [], []
+        for cam in self.config.cameras:
+            image_tokens = model.embed_image(observation.images[cam])  # (B, N, D)
+            valid = observation.image_masks[cam][:, None].expand(-1, image_tokens.shape[1])
+            tokens.append(image_tokens)
+            attendable.append(valid)
+            structural.append(valid)
+        # Padding columns no sample uses are dropped: they are masked and do not advance
+        # the positions, so this is exact, and it keeps short prompts cheap.
+        used_columns = observation.prompt_mask.any(dim=0).nonzero()
+        used = int(used_columns.max()) + 1 if len(used_columns) else 0
+        prompt_mask = observation.prompt_mask[:, :used]  # (B, L')
+        tokens.append(model.language_model.embed(observation.prompt_tokens[:, :used]))
+        attendable.append(prompt_mask)
+        structural.append(prompt_mask)
+
+        contact, activity = self.detect_contact(observation)
+        skipped = 0
+        if self.tactile_encoder is not None and self.gate is not None:
+            tactile = self.tactile_normalizer.normalize(observation.tactile)  # (B, 15, 8)
+            gate_open = self.gate.is_open(contact)
+            if drop_closed_tactile and not bool(gate_open.any()):
+                skipped = self.config.tactile.num_tokens  # slots kept for the positions only
+            else:
+                tactile_tokens, tactile_attendable = self.gate(
+                    self.tactile_encoder(tactile), contact
+                )
+                tokens.append(tactile_tokens)  # (B, 36, D)
+                attendable.append(tactile_attendable)
+                # Structurally always present: positions come from padding, never contact.
+                structural.append(torch.ones_like(tactile_attendable))
+        structural_mask = torch.cat(structural, dim=1)  # (B, P)
+        return Prefix(
+            tokens=torch.cat(tokens, dim=1),
+            attendable=torch.cat(attendable, dim=1),
+            positions=positions_from_valid(structural_mask),
+            next_position=structural_mask.sum(dim=1) + skipped,
+            contact=contact,
+            activity=activity,
+        )
+
+    def embed_suffix(
+        self, noisy_actions: torch.Tensor, time: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, H, A) noisy actions, (B,) time -> action tokens (B, H, De), adaRMS cond (B, De)."""
+        time_emb = sincos_time_embedding(time, self.config.expert.width).to(noisy_actions.dtype)
+        cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
+        return self.action_in_proj(noisy_actions), cond
+
+    def _suffix_layout(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mask (B, H, P + H), positions (B, H)) of the action tokens."""
+        batch, horizon = prefix.tokens.shape[0], self.config.action_horizon
+        ar = torch.zeros(batch, prefix.tokens.shape[1] + horizon, dtype=torch.long)
+        ar[:, prefix.tokens.shape[1]] = 1  # the action block starts a new causal segment
+        attendable = F.pad(prefix.attendable, (0, horizon), value=True)
+        mask = attention_mask(ar.to(attendable.device), attendable)[:, -horizon:]
+        steps = torch.arange(horizon, device=prefix.positions.device)
+        return mask, prefix.next_position[:, None] + steps
+
+    def predict_velocity(
+        self,
+        prefix: Prefix,
+        noisy_actions: torch.Tensor,
+        time: torch.Tensor,
+        kv_cache: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> torch.Tensor:
+        """(B, H, A) velocity field; recomputes the prefix unless `kv_cache` holds it."""
+        suffix_tokens, cond = self.embed_suffix(noisy_actions, time)
+        suffix_mask, suffix_positions = self._suffix_layout(prefix)
+        if kv_cache is not None:
+            _, out, _ = self.paligemma_with_expert(
+                None, suffix_tokens, suffix_mask, suffix_positions, cond, kv_cache
+            )
+        else:
+            prefix_mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+            prefix_mask = F.pad(prefix_mask, (0, suffix_tokens.shape[1]), value=False)
+            mask = torch.cat([prefix_mask, suffix_mask], dim=1)  # (B, P + H, P + H)
+            positions = torch.cat([prefix.positions, suffix_positions], dim=1)
+            _, out, _ = self.paligemma_with_expert(
+                prefix.tokens, suffix_tokens, mask, positions, cond
+            )
+        assert out is not None
+        return self.action_out_proj(out)
+
+    # --- training --------------------------------------------------------------------------
+
+    def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Flow-matching MSE on a raw batch (normalized actions; padded dims and
+        `keys.ACTION_IS_PAD` steps excluded)."""
+        observation = self.make_observation(batch)
+        actions = as_tensor(batch, keys.ACTION, self.device).float()
+        expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
+        if tuple(actions.shape) != expected:
+            raise ValueError(
+                f"{keys.ACTION}: expected shape {expected}, got {tuple(actions.shape)}"
+            )
+        check_finite(keys.ACTION, actions)
+        valid_steps = torch.ones(expected[:2], dtype=torch.bool, device=self.device)
+        if keys.ACTION_IS_PAD in batch:
+            valid_steps = ~as_tensor(batch, keys.ACTION_IS_PAD, self.device).bool()
+        actions = pad_last(self.action_normalizer.normalize(actions), self.config.max_action_dim)
+
+        batch_size = actions.shape[0]
+        noise = torch.randn_like(actions)
+        beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
+        time = (beta.sample((batch_size,)) * 0.999 + 0.001).to(self.device)  # (B,)
+        t = time[:, None, None]
+        noisy = t * noise + (1 - t) * actions
+        target = noise - actions
+        velocity = self.predict_velocity(self.embed_prefix(observation), noisy, time)
+
+        dims = torch.arange(self.config.max_action_dim, device=self.device) < self.action_dim
+        weight = (valid_steps[:, :, None] & dims).float()  # (B, H, A_max)
+        return ((velocity - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
+
+    # --- sampling --------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def sample(
+        self,
+        observation: Observation,
+        noise: torch.Tensor | None = None,
+        num_steps: int | None = None,
+        use_kv_cache: bool = True,
+        drop_closed_tactile: bool = False,
+    ) -> Sample:
+        """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
+
+        noise: (B, H, A_max) or None. The prefix runs once into a KV cache and each step runs
+        only the suffix (`use_kv_cache=False` recomputes everything, for tests and benchmarks).
+        """
+        steps = num_steps or self.config.num_sampling_steps
+        batch, horizon = observation.batch_size, self.config.action_horizon
+        shape = (batch, horizon, self.config.max_action_dim)
+        if noise is None:
+            noise = torch.randn(shape, device=self.device)
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
+        prefix = self.embed_prefix(observation, drop_closed_tactile)
+        kv_cache = None
+        if use_kv_cache:
+            mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+            _, _, kv_cache = self.paligemma_with_expert(prefix.tokens, None, mask, prefix.positions)
+        x = noise.to(self.device)
+        dt = -1.0 / steps
+        for i in range(steps):
+            time = torch.full((batch,), 1.0 + i * dt, device=self.device)
+            x = x + dt * self.predict_velocity(prefix, x, time, kv_cache)
+        actions = self.action_normalizer.unnormalize(x[..., : self.action_dim])
+        return Sample(actions=actions, contact=prefix.contact, activity=prefix.activity)
+
+    def sample_actions(
+        self,
+        batch: Mapping[str, Any],
+        noise: torch.Tensor | None = None,
+        num_steps: int | None = None,
+    ) -> torch.Tensor:
+        """(B, H, A) un-normalized action chunks for a raw batch."""
+        return self.sample(self.make_observation(batch), noise, num_steps).actions

@@ -1,0 +1,68 @@
+"""`PaliGemmaWithExpert`: the backbone and the action expert run layer by layer under joint
+attention (see `attention.py`), with an optional prefix KV cache for sampling."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from tacvla.model.attention import KVCache, joint_layer, mask_to_bias, rotary_tables
+from tacvla.model.backbone import PaliGemma
+from tacvla.model.configs import ModelConfig
+from tacvla.model.expert import GemmaExpert
+
+
+class PaliGemmaWithExpert(nn.Module):
+    """Parameter names: `paligemma.model.*` (backbone) and `gemma_expert.model.*` (expert)."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.paligemma = PaliGemma(config.vision, config.language, config.vocab_size)
+        self.gemma_expert = GemmaExpert(config.expert)
+        self.head_dim = config.language.head_dim
+        self.rope_thetas = config.language.layer_rope_thetas()
+
+    def forward(
+        self,
+        prefix: torch.Tensor | None,
+        suffix: torch.Tensor | None,
+        mask: torch.Tensor,
+        positions: torch.Tensor,
+        cond: torch.Tensor | None = None,
+        kv_cache: KVCache | None = None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, KVCache]:
+        """Run the present streams through every layer.
+
+        prefix: (B, P, D) backbone tokens or None; suffix: (B, S, De) action tokens or None.
+        mask: (B, P + S, C + P + S) bool, C = cached prefix length (0 without `kv_cache`).
+        positions: (B, P + S). cond: (B, De) time embedding (needed with a suffix).
+        Returns (prefix out, suffix out after the adaptive final norm, per-layer (k, v) of
+        everything attended: a prefix-only call's result is the KV cache for later calls).
+        """
+        backbone_layers = self.paligemma.model.language_model.layers
+        expert_layers = self.gemma_expert.model.layers
+        hidden = [x for x in (prefix, suffix) if x is not None]
+        if not hidden:
+            raise ValueError("PaliGemmaWithExpert: got neither a prefix nor a suffix")
+        dtype = hidden[0].dtype
+        bias = mask_to_bias(mask, dtype)  # (B, 1, T, C + T)
+        tables = {
+            theta: rotary_tables(positions, self.head_dim, theta, dtype)
+            for theta in set(self.rope_thetas)
+        }
+        new_cache: KVCache = []
+        for i, theta in enumerate(self.rope_thetas):
+            streams = []
+            if prefix is not None:
+                streams.append((backbone_layers[i], hidden[0], None))
+            if suffix is not None:
+                streams.append((expert_layers[i], hidden[-1], cond))
+            cached = None if kv_cache is None else kv_cache[i]
+            hidden, kv = joint_layer(streams, bias, *tables[theta], cached)
+            new_cache.append(kv)
+        prefix_out = hidden[0] if prefix is not None else None
+        suffix_out = None
+        if suffix is not None:
+            assert cond is not None
+            suffix_out, _ = self.gemma_expert.model.norm(hidden[-1], cond)
+        return prefix_out, suffix_out, new_cache
