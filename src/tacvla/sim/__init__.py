@@ -1,0 +1,26 @@
+"""The simulated tactile benchmark: a MuJoCo Panda with a 15 x 8 tactile pad on one finger,
+the paper's five tasks, scripted experts and a gymnasium environment.
+
+    env = make_env("tight_shaft", seed=0)
+    expert = make_expert(env)
+    obs, info = env.reset(); expert.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(expert.act(obs))
+"""
+
+from tacvla.sim.env import TacVLAEnv, make_env
+from tacvla.sim.experts import make_expert
+from tacvla.sim.perturbations import CONDITIONS
+from tacvla.sim.spaces import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES
+from tacvla.sim.tasks import TASKS
+
+__all__ = [
+    "ACTION_DIM",
+    "ACTION_NAMES",
+    "CONDITIONS",
+    "STATE_DIM",
+    "STATE_NAMES",
+    "TASKS",
+    "TacVLAEnv",
+    "make_env",
+    "make_expert",
+]
