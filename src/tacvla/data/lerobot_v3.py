@@ -378,7 +378,8 @@ class LeRobotV3Writer:
     def add_frame(self, frame: Mapping[str, Any]) -> None:
         """Buffer one frame (every feature key; extra keys are ignored). Nothing reaches the
         disk before `save_episode`, so an interrupted episode leaves no trace."""
-        for key in self._user_keys:
+        values = {}
+        for key in self._user_keys:  # validate everything before buffering anything
             if key not in frame:
                 raise KeyError(f"frame lacks feature {key!r}; it has {sorted(frame)}")
             feature = self.info["features"][key]
@@ -392,7 +393,9 @@ class LeRobotV3Writer:
                 raise ValueError(f"{key}: expected dtype {np.dtype(dtype)}, got {value.dtype}")
             if value.dtype.kind == "f" and not np.isfinite(value).all():
                 raise ValueError(f"{key}: non-finite values")
-            self._buffer[key].append(value.copy())
+            values[key] = value.copy()
+        for key, value in values.items():
+            self._buffer[key].append(value)
 
     def clear_episode(self) -> None:
         """Drop the frames buffered for the episode in progress."""
