@@ -1,0 +1,116 @@
+"""`tacvla collect` against a small fake simulator with the real one's API."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tacvla import keys
+from tacvla.data.collect import SEED_COLUMN, CollectConfig, collect
+from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+from tacvla.data.seeds import EVAL_SEED_START
+
+PROMPT = "Disassemble the object from the shaft and place it in the bowl."
+
+
+class FakeEnv:
+    """Episodes of 3-5 steps; the expert fails on seeds with seed % 4 == 2."""
+
+    action_space = SimpleNamespace(shape=(7,))
+
+    def __init__(self, image_size, point_cloud):
+        self.image_size, self.point_cloud = image_size, point_cloud
+
+    def _observation(self):
+        size = self.image_size
+        obs = {
+            keys.FRONT_IMAGE: np.full((size, size, 3), 10 * self.t, np.uint8),
+            keys.WRIST_IMAGE: np.full((size, size, 3), 200 - 10 * self.t, np.uint8),
+            keys.STATE: np.array([self.seed, self.t, 0.5], np.float32),
+            keys.TACTILE: np.full(keys.TACTILE_SHAPE, self.t, np.float32),
+            keys.PROMPT: PROMPT,
+        }
+        if self.point_cloud:
+            obs[keys.POINT_CLOUD] = np.full((8, 3), self.seed, np.float32)
+        return obs
+
+    def reset(self, seed=None):
+        self.seed, self.t = seed, 0
+        self.length = 3 + seed % 3
+        return self._observation(), {}
+
+    def step(self, action):
+        self.t += 1
+        done = self.t >= self.length
+        info = {"success": done and self.seed % 4 != 2}
+        return self._observation(), 0.0, done and info["success"], done, info
+
+
+class FakeExpert:
+    def reset(self, seed=None):
+        self.seed = seed
+
+    def act(self, obs):
+        return np.array([self.seed, obs[keys.STATE][1], 0, 0, 0, 0, 1], np.float32)
+
+
+FAKE_SIM = SimpleNamespace(
+    TASKS={"tight_shaft": SimpleNamespace(prompt=PROMPT)},
+    make_env=lambda task, image_size, point_cloud: FakeEnv(image_size, point_cloud),
+    make_expert=lambda env: FakeExpert(),
+    STATE_NAMES=("seed", "t", "half"),
+    ACTION_NAMES=tuple(f"a{i}" for i in range(7)),
+)
+
+
+def _config(out, episodes, **overrides):
+    return CollectConfig(task="tight_shaft", episodes=episodes, out=out, image_size=16, **overrides)
+
+
+def test_records_successes_only_with_their_seeds(tmp_path):
+    report = collect(_config(tmp_path / "ds", 4, seed_start=1), sim=FAKE_SIM)
+    # seeds 1, 2 (fails), 3, 4, 5
+    assert (report.saved, report.failed, report.next_seed) == (4, 1, 6)
+    dataset = LeRobotV3Dataset(tmp_path / "ds")
+    assert [ep[SEED_COLUMN] for ep in dataset.episodes] == [1, 3, 4, 5]
+    assert [ep["length"] for ep in dataset.episodes] == [4, 3, 4, 5]
+    assert dataset.tasks == [PROMPT] and dataset.info["robot_type"] == "panda"
+    assert dataset.features[keys.STATE]["names"] == ["seed", "t", "half"]
+    episode = dataset.episode(1)
+    # frame t holds the observation at t and the action taken from it
+    np.testing.assert_array_equal(episode[keys.STATE][:, 1], np.arange(3))
+    np.testing.assert_array_equal(episode[keys.ACTION][:, 1], np.arange(3))
+    assert set(episode[keys.ACTION][:, 0]) == {3}
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path):
+    collect(_config(tmp_path / "whole", 5, point_cloud=True), sim=FAKE_SIM)
+    collect(_config(tmp_path / "resumed", 2, point_cloud=True), sim=FAKE_SIM)
+    report = collect(_config(tmp_path / "resumed", 5, point_cloud=True), sim=FAKE_SIM)
+    assert report.saved == 3
+    whole, resumed = LeRobotV3Dataset(tmp_path / "whole"), LeRobotV3Dataset(tmp_path / "resumed")
+    assert [ep[SEED_COLUMN] for ep in whole.episodes] == [
+        ep[SEED_COLUMN] for ep in resumed.episodes
+    ]
+    for key, values in whole.frames().items():
+        np.testing.assert_array_equal(values, resumed.frames()[key], err_msg=key)
+    assert collect(_config(tmp_path / "resumed", 5, point_cloud=True), sim=FAKE_SIM).saved == 0
+
+
+def test_seeds_stay_below_the_evaluation_range(tmp_path):
+    with pytest.raises(ValueError, match="reserved for evaluation"):
+        collect(_config(tmp_path / "ds", 1, seed_start=EVAL_SEED_START), sim=FAKE_SIM)
+
+
+def test_gives_up_when_the_expert_keeps_failing(tmp_path):
+    # seeds 3, 4, 5 succeed, 6 fails: with max_failures=1 that is the end
+    with pytest.raises(RuntimeError, match="failed 1 times"):
+        collect(_config(tmp_path / "ds", 5, seed_start=3, max_failures=1), sim=FAKE_SIM)
+    assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 3  # seeds 3, 4, 5
+
+
+@pytest.mark.slow
+def test_collects_one_real_episode(tmp_path):
+    report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))
+    assert report.total_episodes == 1
+    assert LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.FRONT_IMAGE].shape == (96, 96, 3)
