@@ -83,7 +83,8 @@ class TactileCalibrator:
         return self.baseline is not None
 
     def update(self, raw: np.ndarray, timestamp: float = 0.0) -> CalibratedFrame | None:
-        """Feed one (rows, cols) raw frame. Returns None while the baseline is collected."""
+        """Feed one (rows, cols) raw frame. Returns None for the `baseline_frames` frames
+        that make up the baseline, a calibrated frame afterwards."""
         if raw.shape != self.config.pad_shape:
             raise ValueError(
                 f"raw tactile frame: expected {self.config.pad_shape}, got {raw.shape}"
@@ -95,6 +96,7 @@ class TactileCalibrator:
             self.baseline = np.median(np.stack(self._collected), axis=0)  # (rows, cols)
             self.dead |= self.baseline >= self.config.stuck_value
             self._collected = []
+            return None
         values = self.calibrate(raw)
         # the ContactDetector rule: more than min_count taxels above the threshold
         activity = int((values > self.config.contact_threshold).sum())

@@ -123,13 +123,13 @@ def run_monitor(
                     progress.close()
                 progress = tqdm(total=calibrator.config.baseline_frames, desc="re-zero")
             frame = calibrator.update(reader.read(), timestamp=time.time())
-            if progress is not None:
-                progress.update(1)
-                if frame is not None:
-                    progress.close()
-                    progress = None
             if frame is None:
+                if progress is not None:
+                    progress.update(1)
                 continue
+            if progress is not None:
+                progress.close()
+                progress = None
             calibrated_frames += 1
             now = time.monotonic()
             fps = 0.9 * fps + 0.1 / max(now - last, 1e-6)
