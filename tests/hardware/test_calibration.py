@@ -20,8 +20,8 @@ def test_baseline_is_the_median_of_the_first_frames():
     frames[2] = 250  # one glitched frame must not shift a median baseline
     calibrator = TactileCalibrator(CalibrationConfig(baseline_frames=5))
     assert [calibrator.update(frame) for frame in frames] == [None] * 5
-    assert calibrator.update(frames[0]) is not None
     np.testing.assert_allclose(calibrator.baseline, np.median(frames, axis=0))
+    assert calibrator.update(frames[0]) is not None
 
 
 def test_values_are_clipped_absolute_counts_above_baseline_and_noise_floor():
