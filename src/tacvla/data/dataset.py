@@ -183,7 +183,9 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     for key, first in samples[0].items():
         values = [sample[key] for sample in samples]
         if isinstance(first, torch.Tensor):
-            batch[key] = torch.stack(values)
+            # Stacked by numpy: torch.stack spreads large uint8 copies over its intra-op
+            # threads, which on a loaded CPU made batching ~10x slower than the copy itself.
+            batch[key] = torch.from_numpy(np.stack([value.numpy() for value in values]))
         elif isinstance(first, str):
             batch[key] = values
         else:
