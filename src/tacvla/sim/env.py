@@ -214,12 +214,11 @@ class TacVLAEnv(gym.Env):
 
     def object_in_hand(self) -> bool:
         """Privileged: both finger pads touch the object."""
-        obj = self.task.ids["object_geom"]
         pads = {self.pad.geom_id, self.model.geom(scene.OTHER_PAD_GEOM).id}
         touching = set()
         for c in self.data.contact[: self.data.ncon]:
             pair = {c.geom1, c.geom2}
-            if obj in pair:
+            if pair & self.task.object_geoms:
                 touching |= pair & pads
         return touching == pads
 

@@ -136,6 +136,8 @@ def build_scene() -> mujoco.MjSpec:
         y = sign * (PAD_FACE_Y + PAD_HALF_SIZE[1])
         rgba = [0.9, 0.35, 0.1, 1.0] if name == PAD_GEOM else [0.3, 0.3, 0.35, 1.0]
         _box(body, name, [0, y, PAD_CENTER_Z], PAD_HALF_SIZE, rgba, **pad_kwargs)
+    # closing on nothing must not read as touch: the pads never collide with each other
+    spec.add_exclude(bodyname1="panda0_leftfinger", bodyname2="panda0_rightfinger")
     hand = spec.body(HAND_BODY)
     hand.add_site(name=GRASP_SITE, pos=[0, 0, FINGER_Z_IN_HAND + PAD_CENTER_Z], quat=_FINGER_QUAT)
     # The wrist camera looks down the fingers (a MuJoCo camera looks along its -z).

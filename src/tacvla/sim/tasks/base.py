@@ -44,7 +44,7 @@ class Task:
 
     name: str = ""
     prompt: str = ""
-    max_steps: int = 150
+    max_steps: int = 100
     object_half: tuple[float, float, float] = (0.02, 0.02, 0.03)
     object_rgba: tuple[float, float, float, float] = (0.2, 0.5, 0.85, 1.0)
     supports_disturbance: bool = False  # whether the human-disturbance condition applies
@@ -52,13 +52,17 @@ class Task:
 
     # ----- building -------------------------------------------------------------------
     def mechanism(self) -> list[CarrierJoint]:
-        """The joints from the table to the object; the last must be the vertical lift."""
-        return [CarrierJoint(LIFT_JOINT, "slide", (0, 0, 1), (0.0, 0.06))]
+        """The joints from the table to the object; the last must be the vertical lift.
+        Empty for a task whose object lies free (in-box picking)."""
+        return []
 
     def build(self, spec: mujoco.MjSpec) -> None:
         """Add the mount, the chain and the object to the scene spec."""
         parent = spec.worldbody.add_body(name="mount", pos=[0.5, 0.0, 0.0])
         self.build_mount(parent)
+        if not self.mechanism():
+            self.build_object(spec)
+            return
         for joint in self.mechanism():
             parent = parent.add_body(name=f"carrier_{joint.name}")
             kind = (
@@ -131,8 +135,14 @@ class Task:
             "object_geom": model.geom(OBJECT_GEOM).id,
             "object_qpos": model.joint("object_free").qposadr[0],
             "object_dof": model.joint("object_free").dofadr[0],
-            "weld": model.equality(WELD).id,
         }
+        obj = self.ids["object"]
+        # the object and anything jointed to it (the clip's tabs)
+        self.object_geoms = frozenset(
+            int(g) for g in range(model.ngeom) if model.body_rootid[model.geom_bodyid[g]] == obj
+        )
+        if self.mechanism():
+            self.ids["weld"] = model.equality(WELD).id
         for joint in self.mechanism():
             self.ids[f"{joint.name}_qpos"] = model.joint(joint.name).qposadr[0]
             if joint.locked:
@@ -151,6 +161,9 @@ class Task:
         """Place the mount, seat the object on it, engage the weld and the locks."""
         model.body_pos[self.ids["mount"]] = self.sample_mount(rng)
         model.body_pos[self.ids["mount"]][2] = self.mount_height()
+        if not self.mechanism():
+            self.place_free_object(model, data, rng)
+            return
         data.eq_active[self.ids["weld"]] = True
         for joint in self.mechanism():
             data.qpos[self.ids[f"{joint.name}_qpos"]] = joint.range[0]
@@ -159,6 +172,10 @@ class Task:
         mujoco.mj_kinematics(model, data)
         tip = model.body("carrier_tip").id
         self.set_object_pose(data, data.xpos[tip], data.xquat[tip])
+
+    def place_free_object(self, model: mujoco.MjModel, data: mujoco.MjData, rng) -> None:
+        """Initial pose of an object without a mechanism (tasks that have one override)."""
+        raise NotImplementedError(f"task {self.name!r} must place its free object")
 
     def set_object_pose(self, data: mujoco.MjData, pos, quat) -> None:
         adr, dof = self.ids["object_qpos"], self.ids["object_dof"]
@@ -171,6 +188,8 @@ class Task:
 
     def physics_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Called before every physics step: update locks, drop the weld at the lift's top."""
+        if not self.mechanism():
+            return
         self.update_locks(data)
         lift_top = self.mechanism()[-1].range[1]
         if data.eq_active[self.ids["weld"]] and self.joint_pos(data, LIFT_JOINT) > lift_top - _EPS:
@@ -180,8 +199,8 @@ class Task:
         """Release or engage locks from physical conditions (none by default)."""
 
     def released(self, data: mujoco.MjData) -> bool:
-        """Whether the object has come off its mount."""
-        return not data.eq_active[self.ids["weld"]]
+        """Whether the object has come off its mount (always, without a mechanism)."""
+        return "weld" not in self.ids or not data.eq_active[self.ids["weld"]]
 
     # ----- outcome --------------------------------------------------------------------
     def object_pos(self, data: mujoco.MjData) -> np.ndarray:

@@ -27,7 +27,7 @@ SLIP_GAP = 0.012  # m of hand-over-object rise that counts as a slip
 class TightShaft(Task):
     name: str = "tight_shaft"
     prompt: str = "Disassemble the object from the shaft and place it in the bowl."
-    max_steps: int = 120
+    max_steps: int = 100
 
     def mechanism(self) -> list[CarrierJoint]:
         return [CarrierJoint(LIFT_JOINT, "slide", (0, 0, 1), (0.0, 0.06), SHAFT_FRICTION, 5.0)]
