@@ -104,7 +104,9 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     `sim` provides make_env / make_expert / TASKS / STATE_NAMES / ACTION_NAMES
     (default: `tacvla.sim`)."""
     if sim is None:
-        import tacvla.sim as sim
+        import tacvla.sim
+
+        sim = tacvla.sim
     if config.task not in sim.TASKS:
         raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
     prompt = sim.TASKS[config.task].prompt

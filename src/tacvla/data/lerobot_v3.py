@@ -71,7 +71,10 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    _write_atomic(path, lambda tmp: tmp.write_text(json.dumps(data, indent=4) + "\n"))
+    def write(tmp: Path) -> None:
+        tmp.write_text(json.dumps(data, indent=4) + "\n")
+
+    _write_atomic(path, write)
 
 
 def _write_tasks(path: Path, tasks: list[str]) -> None:

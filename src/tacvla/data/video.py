@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass
+from fractions import Fraction
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import av
 import numpy as np
@@ -47,7 +48,10 @@ def encode_video(
         )
     _, height, width, _ = frames.shape
     with av.open(str(path), "w", format="mp4") as container:
-        stream = container.add_stream(encoding.vcodec, fps, options=encoding.codec_options())
+        stream = cast(
+            av.VideoStream,
+            container.add_stream(encoding.vcodec, fps, options=encoding.codec_options()),
+        )
         stream.pix_fmt = encoding.pix_fmt
         stream.width, stream.height = width, height
         for frame in frames:
@@ -61,12 +65,21 @@ def decode_video(path: Path) -> tuple[np.ndarray, np.ndarray]:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
+        time_base = _time_base(stream)
         for frame in container.decode(stream):
+            if frame.pts is None:
+                raise ValueError(f"{path}: a frame without a presentation timestamp")
             frames.append(frame.to_ndarray(format="rgb24"))
-            timestamps.append(float(frame.pts * stream.time_base))
+            timestamps.append(float(frame.pts * time_base))
     if not frames:
         raise ValueError(f"{path} holds no video frames")
     return np.stack(frames), np.asarray(timestamps)
+
+
+def _time_base(stream: av.VideoStream) -> Fraction:
+    if stream.time_base is None:
+        raise ValueError("video stream without a time base")
+    return stream.time_base
 
 
 def video_duration(path: Path) -> float:
@@ -74,7 +87,9 @@ def video_duration(path: Path) -> float:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         if stream.duration is not None:
-            return float(stream.duration * stream.time_base)
+            return float(stream.duration * _time_base(stream))
+        if container.duration is None:
+            raise ValueError(f"{path}: neither the stream nor the container has a duration")
         return float(container.duration / av.time_base)
 
 
@@ -87,7 +102,7 @@ def video_info(path: Path, encoding: VideoEncoding) -> dict[str, Any]:
             "video.width": stream.width,
             "video.codec": stream.codec_context.codec.canonical_name,
             "video.pix_fmt": stream.pix_fmt,
-            "video.fps": int(stream.base_rate),
+            "video.fps": int(stream.base_rate or 0),
             "video.channels": 3,
             "has_audio": bool(container.streams.audio),
         }
