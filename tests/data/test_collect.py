@@ -113,4 +113,4 @@ def test_gives_up_when_the_expert_keeps_failing(tmp_path):
 def test_collects_one_real_episode(tmp_path):
     report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))
     assert report.total_episodes == 1
-    assert LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.FRONT_IMAGE].shape == (96, 96, 3)
+    assert LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.FRONT_IMAGE].shape[1:] == (96, 96, 3)
