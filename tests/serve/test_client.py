@@ -57,3 +57,42 @@ def test_tiny_policy_served_end_to_end():
     assert reply["actions"].shape == (horizon, action_dim) == (horizon, 7)
     assert np.isfinite(reply["actions"]).all()
     assert reply["contact"] is False  # an all-zero pad is no contact
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("tacvla.model.inference") is None,
+    reason="tacvla.model.inference (the model helper's loader) has not landed yet",
+)
+@pytest.mark.timeout(120)
+def test_tacvla_serve_command_with_api_key(tmp_path):
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    with socket.socket() as probe:  # a free loopback port for the child process
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    serve = ["serve", "--config", "tiny", "--random-init", "--port", str(port)]
+    command = [sys.executable, "-m", "tacvla.cli", *serve]
+    env = os.environ | {"TACVLA_API_KEY": "k3y"}
+    child = subprocess.Popen(command, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1) as r:
+                    assert r.status == 200
+                    break
+            except OSError:
+                assert child.poll() is None, child.stderr.read()
+                time.sleep(0.5)
+        with RemotePolicy(f"ws://127.0.0.1:{port}", api_key="k3y") as remote:
+            spec = remote.metadata["observation_spec"]
+            observation = {key: np.zeros(e["shape"], e["dtype"]) for key, e in spec.items()}
+            assert remote.infer(observation)["actions"].shape[1] == 7
+    finally:
+        child.terminate()
+        child.wait(10)

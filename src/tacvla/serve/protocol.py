@@ -19,6 +19,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import numpy.typing as npt
 
 from tacvla import keys
 
@@ -119,7 +120,7 @@ def pack(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode_default, use_bin_type=True)
 
 
-def unpack(payload: bytes) -> Any:
+def unpack(payload: str | bytes) -> Any:
     """Decode one message; raises `ProtocolError` on anything malformed or unsafe."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"expected a binary msgpack frame, got {type(payload).__name__}")
@@ -132,7 +133,7 @@ def unpack(payload: bytes) -> Any:
         raise ProtocolError(f"not a valid msgpack message: {type(exc).__name__}: {exc}") from exc
 
 
-def observation_spec_entry(shape: tuple[int, ...], dtype: str | np.dtype) -> dict[str, Any]:
+def observation_spec_entry(shape: tuple[int, ...], dtype: npt.DTypeLike) -> dict[str, Any]:
     """One `observation_spec` value: {"shape": [..], "dtype": "float32"}."""
     return {"shape": list(shape), "dtype": np.dtype(dtype).name}
 

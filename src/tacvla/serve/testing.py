@@ -40,7 +40,7 @@ class EchoPolicy:
         spec = {key: observation_spec_entry(image_shape, np.uint8) for key in keys.IMAGE_KEYS}
         spec[keys.STATE] = observation_spec_entry((state_dim,), np.float32)
         spec[keys.TACTILE] = observation_spec_entry(keys.TACTILE_SHAPE, np.float32)
-        self._metadata = {
+        self._metadata: dict[str, Any] = {
             "action_horizon": action_horizon,
             "action_dim": action_dim,
             "prompt": prompt,
