@@ -1,14 +1,20 @@
-import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import tacvla
 from tacvla import keys
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.serve.client import RemotePolicy, parse_url
 from tacvla.serve.server import serve_in_background
 
 pytestmark = pytest.mark.timeout(60)
+# A file check, not find_spec: that would import tacvla.model (transformers) at collection.
+_needs_model_loader = pytest.mark.skipif(
+    not (Path(tacvla.__file__).parent / "model" / "inference.py").exists(),
+    reason="tacvla.model.inference (the model helper's loader) has not landed yet",
+)
 
 
 def test_parse_url():
@@ -41,10 +47,7 @@ def test_remote_policy_raises_value_error_for_bad_observations(server, policy):
         assert remote.infer(policy.fake_observation(1.0))["actions"][0, 0] == 1.0
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("tacvla.model.inference") is None,
-    reason="tacvla.model.inference (the model helper's loader) has not landed yet",
-)
+@_needs_model_loader
 def test_tiny_policy_served_end_to_end():
     from tacvla.model.inference import random_policy
 
@@ -59,10 +62,7 @@ def test_tiny_policy_served_end_to_end():
     assert reply["contact"] is False  # an all-zero pad is no contact
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("tacvla.model.inference") is None,
-    reason="tacvla.model.inference (the model helper's loader) has not landed yet",
-)
+@_needs_model_loader
 @pytest.mark.timeout(120)
 def test_tacvla_serve_command_with_api_key(tmp_path):
     import os
