@@ -232,6 +232,9 @@ class LeRobotV3Dataset:
                 start, stop = self.episode_range(i)
                 frames[start:stop] = self._decode_episode(key, i)
             _write_atomic(cache, lambda tmp: _save_npy(tmp, frames))
+            for stale in cache.parent.glob(f"{key}-*ep-*frames.npy"):  # from before a resume
+                if stale != cache:
+                    stale.unlink()
         return np.load(cache, mmap_mode="r")
 
     def _decode_episode(self, key: str, episode_index: int) -> np.ndarray:
