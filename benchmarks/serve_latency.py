@@ -23,6 +23,7 @@ import tyro
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from tqdm import tqdm
 
+from tacvla import keys
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.protocol import pack
 from tacvla.serve.server import serve_in_background
@@ -48,15 +49,18 @@ def _make_policy(args: Args) -> ChunkPolicy:
     return random_policy("tiny", 8, 7, prompt="Disassemble the object from the shaft.")
 
 
-def _observation(policy: ChunkPolicy) -> dict[str, Any]:
+def _observation(policy: ChunkPolicy, image_size: int) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     observation = {}
     for key, entry in policy.metadata["observation_spec"].items():
+        if key == keys.PROMPT:
+            continue
         dtype = np.dtype(entry["dtype"])
+        shape = [size if size != -1 else image_size for size in entry["shape"]]  # -1: any size
         if dtype.kind == "u":
-            observation[key] = rng.integers(0, 255, entry["shape"], dtype=dtype)
+            observation[key] = rng.integers(0, 255, shape, dtype=dtype)
         else:
-            observation[key] = rng.uniform(0, 1, entry["shape"]).astype(dtype)
+            observation[key] = rng.uniform(0, 1, shape).astype(dtype)
     return observation
 
 
@@ -80,7 +84,7 @@ def _summary(samples: list[float]) -> dict[str, float]:
 
 def main(args: Args) -> dict[str, Any]:
     policy = _make_policy(args)
-    observation = _observation(policy)
+    observation = _observation(policy, args.image_size)
     for _ in range(args.warmup):
         policy.infer(observation)
     local = _time_ms(lambda: policy.infer(observation), args.requests, "in-process")

@@ -86,6 +86,15 @@ def test_validation_names_key_expected_and_got():
         validate_observation(_valid() | {keys.PROMPT: 3}, SPEC)
 
 
+def test_minus_one_in_the_spec_accepts_any_size_of_that_dimension():
+    spec = {keys.FRONT_IMAGE: {"shape": [-1, -1, 3], "dtype": "uint8"}}
+    for shape in [(8, 8, 3), (480, 640, 3)]:
+        validate_observation({keys.FRONT_IMAGE: np.zeros(shape, np.uint8)}, spec)
+    for shape in [(8, 8, 4), (8, 8)]:
+        with pytest.raises(ProtocolError, match=r"expected shape \[-1, -1, 3\]"):
+            validate_observation({keys.FRONT_IMAGE: np.zeros(shape, np.uint8)}, spec)
+
+
 def test_prompt_defaults_and_unknown_keys_are_dropped():
     clean = validate_observation(_valid() | {"extra": 1}, SPEC, default_prompt="p")
     assert set(clean) == set(SPEC) | {keys.PROMPT}

@@ -98,6 +98,19 @@ def test_policy_failures_are_reported_and_survived(policy):
         client._ws.close()
 
 
+def test_a_policy_breaking_its_metadata_is_an_internal_error():
+    class WrongDim(EchoPolicy):
+        def infer(self, observation):
+            return super().infer(observation) | {"actions": np.zeros((6, 2), np.float32)}
+
+    wrong = WrongDim(state_dim=4, action_dim=3, image_shape=(8, 8, 3))
+    with serve_in_background(wrong) as server:
+        client = WebsocketClientPolicy(server.url)
+        with pytest.raises(RuntimeError, match=r"InternalError: .*shape \[6, 2\].*\(H, 3\)"):
+            client.infer(wrong.fake_observation())
+        client._ws.close()
+
+
 def test_oversized_message_closes_only_that_connection(server, policy):
     with connect(server.url, max_size=None) as raw:
         unpack(raw.recv())  # metadata

@@ -8,7 +8,8 @@ sender: object/void/datetime dtypes, a `data` length that disagrees with `shape`
 ranks and anything msgpack itself rejects become a `ProtocolError` with a readable message.
 
 `validate_observation` then checks a decoded request against the policy's
-`observation_spec` (key -> {"shape", "dtype"}) before the policy sees it.
+`observation_spec` (key -> {"shape": [..], "dtype": "float32"}, where a -1 dimension
+accepts any size, e.g. images a policy resizes itself) before the policy sees it.
 """
 
 from __future__ import annotations
@@ -167,7 +168,9 @@ def validate_observation(
                 f"{type(value).__name__}"
             )
         expected_shape, expected_dtype = tuple(entry["shape"]), np.dtype(entry["dtype"])
-        if value.shape != expected_shape:
+        if len(value.shape) != len(expected_shape) or any(
+            want not in (-1, got) for want, got in zip(expected_shape, value.shape, strict=True)
+        ):
             raise ProtocolError(
                 f"{key!r}: expected shape {list(expected_shape)}, got {list(value.shape)}"
             )

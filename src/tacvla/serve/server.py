@@ -175,6 +175,12 @@ class PolicyServer:
                 "contact": bool(result["contact"]),
                 "tactile_activity": float(result["tactile_activity"]),
             }
+            actions_shape = reply["actions"].shape
+            if len(actions_shape) != 2 or actions_shape[1] != self._metadata["action_dim"]:
+                raise RuntimeError(
+                    f"policy returned actions of shape {list(actions_shape)}; its metadata "
+                    f"promises (H, {self._metadata['action_dim']})"
+                )
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return f"{OBSERVATION_ERROR}: {exc}"
         except Exception as exc:
