@@ -58,8 +58,10 @@ def append_record(path: Path, record: EpisodeRecord) -> None:
     """Add one episode to a JSONL file (one `write` per line, so a kill loses at most it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("ab+") as f:
-        f.seek(0, 2)
-        torn = f.tell() > 0 and (f.seek(-1, 2) or f.read(1)) != b"\n"
+        torn = False
+        if f.seek(0, 2) > 0:
+            f.seek(-1, 2)
+            torn = f.read(1) != b"\n"
         # A killed run can leave a torn last line; start on a fresh one so ours survives.
         f.write((("\n" if torn else "") + json.dumps(asdict(record)) + "\n").encode())
 

@@ -26,7 +26,7 @@ class EpisodeRecord:
     seed: int
     success: bool
     steps: int
-    first_contact_step: int | None  # first step whose tactile frame passes the contact rule
+    first_contact_step: int | None  # first step the pad touches (see `run_episode`)
     gate_open_steps: int  # steps the policy's gate reported contact (0 without a gate)
     wall_s: float
 
@@ -50,8 +50,12 @@ def run_episode(
     """Roll out one episode from `env.reset(seed=seed)`; returns the record's episode fields
     (seed, success, steps, first_contact_step, gate_open_steps, wall_s).
 
-    Executes `execute_steps` actions of every chunk, then re-plans. `on_step(obs, step)` sees
-    every observation with the action chosen for it (rollout videos)."""
+    Executes `execute_steps` actions of every chunk, then re-plans. Frames between re-plans go
+    to `policy.observe` when the policy keeps an observation history (the diffusion
+    baselines), so the history holds consecutive frames as in training. The first contact
+    is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
+    the paper's taxel-count rule on the tactile frame. `on_step(obs, step)` sees every
+    observation with the action chosen for it (rollout videos)."""
     start = time.perf_counter()
     broker = ActionChunkBroker(policy, execute_steps)
     broker.reset()
@@ -59,9 +63,16 @@ def run_episode(
     success, steps, first_contact, gate_open = bool(info.get("success", False)), 0, None, 0
     while not success and (max_steps is None or steps < max_steps):
         observation = {**obs, keys.PROMPT: prompt}
-        if first_contact is None and contact_flag(np.asarray(obs[keys.TACTILE])):
+        touching = (
+            info["contact_true"]
+            if "contact_true" in info
+            else contact_flag(np.asarray(obs[keys.TACTILE]))
+        )
+        if first_contact is None and touching:
             first_contact = steps
         step = broker.step(observation)
+        if step["chunk_step"] > 0 and hasattr(policy, "observe"):
+            policy.observe(observation)
         gate_open += step["contact"]
         if on_step is not None:
             on_step(observation, step)

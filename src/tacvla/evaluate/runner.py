@@ -159,6 +159,8 @@ def _video_recorder(plan: EvalPlan, task: str, condition: str, seed: int) -> Any
     first_seeds: Sequence[int] = sorted(plan.seeds)[: plan.video_episodes]
     if seed not in first_seeds:
         return None
-    from tacvla.sim.video import RolloutVideo
-
+    try:
+        from tacvla.sim.video import RolloutVideo
+    except ImportError:  # the simulator build has no video renderer
+        return None
     return RolloutVideo(title=f"{_WORKER['method']} | {task} | {condition} | seed {seed}")

@@ -22,30 +22,32 @@ from tacvla.train.loop import TrainResult, train
 __all__ = ["TrainConfig", "TrainResult", "load_training_data", "main", "train", "train_on_datasets"]
 
 
-def load_training_data(method: Method, roots: Sequence[str]) -> tuple[Any, Any, dict[str, Any]]:
+def load_training_data(
+    method: Method, roots: Sequence[str], action_horizon: int | None = None
+) -> tuple[Any, Any, Any]:
     """(dataset, collate_fn, stats) over `roots`, shaped by the method's data needs.
 
-    Statistics come from each dataset's `meta/stats.json` (computed where it is missing) and
-    are merged across datasets weighted by frame count."""
+    Statistics come from each dataset's `meta/stats.json` (computed where it is missing),
+    merged across datasets by frame count (`ChunkDataset.stats`)."""
     if not roots:
         raise ValueError("no --datasets given: pass one or more LeRobot v3 dataset roots")
     from tacvla.data.dataset import ChunkDataset, collate
-    from tacvla.data.stats import dataset_stats
 
     spec = method.data
     dataset = ChunkDataset(
         list(roots),
-        action_horizon=spec.action_horizon,
+        action_horizon=action_horizon or spec.action_horizon,
         n_obs_steps=spec.n_obs_steps,
         include_point_cloud=spec.point_cloud,
     )
-    return dataset, collate, dataset_stats(list(roots))
+    return dataset, collate, dataset.stats
 
 
 def train_on_datasets(config: TrainConfig) -> TrainResult:
     """Read `config.datasets` and run the training loop on them."""
     method = get_method(config.method)
-    dataset, collate_fn, stats = load_training_data(method, config.datasets)
+    horizon = config.parsed_overrides().get("action_horizon")  # a changed H changes the data
+    dataset, collate_fn, stats = load_training_data(method, config.datasets, horizon)
     return train(config, dataset, collate_fn, stats, method)
 
 

@@ -86,7 +86,7 @@ def _run(
     checkpoint = output / CHECKPOINT_DIR
     resuming = config.resume and checkpoint.is_dir()
     if resuming:
-        stats = json.loads((output / STATS_FILE).read_text())
+        stats = _arrays(json.loads((output / STATS_FILE).read_text()))
     elif context.is_main:
         output.mkdir(parents=True, exist_ok=True)
         (output / STATS_FILE).write_text(json.dumps(_jsonable(stats)))
@@ -201,6 +201,7 @@ def _run(
                 _save(checkpoint, model, run_config, optimizer, ema, state, context)
             if state.step >= last_step:
                 break
+            tick = time.perf_counter()  # samples/s counts data + compute, not logging or saving
         else:
             state.epoch += 1
             state.batch_in_epoch = 0
@@ -274,3 +275,10 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, Sequence) and not isinstance(value, str):
         return [_jsonable(v) for v in value]
     return value
+
+
+def _arrays(value: Any) -> Any:
+    # The inverse of `_jsonable` for a stats tree: leaves come back as numpy arrays.
+    if isinstance(value, Mapping):
+        return {k: _arrays(v) for k, v in value.items()}
+    return np.atleast_1d(np.asarray(value))

@@ -1,0 +1,425 @@
+"""`tacvla benchmark --profile quick|full|micro`: collect demonstrations, train every method,
+evaluate every cell and write the paper's tables to `results/<profile>/`.
+
+Stages (each cached under `cache/benchmark/<profile>/`, resumable after a kill):
+    collect   one LeRobot v3 dataset per task (scripted expert, demo seeds from DEMO_SEED_START);
+              `tacvla.data.collect` resumes mid-way by itself
+    train     one model per method over all tasks (protocol `multi_task`), or one per method
+              and task (`per_task`, the paper's protocol); the loop resumes from its checkpoint
+    eval      every (method, task, condition) cell on eval seeds from EVAL_SEED_START (disjoint
+              from the demos); resumes per episode from `episodes.jsonl`
+    report    Table I (all methods, nominal), Table II (the ablation), the block-camera table and
+              figure, the human-disturbance recovery rate, and `summary.json`
+A stage is skipped when its done-marker exists. Every method gets the same datasets, steps
+and batch size; only the ablated part differs. No setting is tuned on evaluation seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
+from tacvla.evaluate.report import (
+    DISASSEMBLY_TASKS,
+    Cell,
+    cells_from_records,
+    plot_condition_bars,
+    read_records,
+    success_table,
+)
+from tacvla.evaluate.runner import EPISODES_FILE
+from tacvla.methods import get_method
+
+ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
+ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
+TASK_ORDER = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
+COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
+# Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
+# trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
+# afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
+FAST_SAMPLING = {"diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10")}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One benchmark size. Cells: nominal for every task, block_camera for the disassembly
+    tasks (the paper's figure), human_disturbance for in_box, plus `extra_conditions`."""
+
+    name: str
+    note: str
+    tasks: tuple[str, ...] = TASK_ORDER
+    methods: tuple[str, ...] = ALL_METHODS
+    demos_per_task: int = 50
+    train_steps: int = 3000
+    batch_size: int = 32
+    warmup_steps: int = 100
+    tacvla_lr: float = 3e-4  # the TacVLA family trains from scratch here, not from pi05_base
+    ema_decay: float | None = None  # None: each method's default (EMA for the baselines)
+    episodes: int = 20
+    max_steps: int | None = None  # None: each task's own time limit
+    image_size: int = 96
+    protocol: Literal["multi_task", "per_task"] = "multi_task"
+    extra_conditions: tuple[str, ...] = ()
+    model_configs: dict[str, str] = field(default_factory=dict)  # method -> config name
+    model_overrides: dict[str, tuple[str, ...]] = field(
+        default_factory=lambda: dict(FAST_SAMPLING)
+    )  # method -> KEY=VALUE overrides
+    eval_workers: int = 2
+
+    def cells(self) -> list[tuple[str, str]]:
+        """(task, condition) pairs evaluated for every method."""
+        cells = [(task, "nominal") for task in self.tasks]
+        cells += [(task, "block_camera") for task in self.tasks if task in DISASSEMBLY_TASKS]
+        cells += [(task, "human_disturbance") for task in self.tasks if task == "in_box"]
+        cells += [(task, cond) for cond in self.extra_conditions for task in self.tasks]
+        return cells
+
+
+PROFILES: dict[str, Profile] = {
+    p.name: p
+    for p in (
+        Profile(
+            name="micro",
+            note="Smoke test of the whole pipeline (tests); its numbers mean nothing.",
+            tasks=("tight_shaft",),
+            demos_per_task=1,
+            train_steps=3,
+            batch_size=4,
+            warmup_steps=1,
+            ema_decay=0.0,
+            episodes=1,
+            max_steps=12,
+            image_size=64,
+            eval_workers=1,
+        ),
+        Profile(
+            name="quick",
+            note=(
+                "Proves the pipeline end to end in minutes on 2 CPU cores: 2 demos per task, "
+                "a few dozen training steps, 1 episode per cell. Its success rates mean "
+                "nothing about the methods; run `--profile full` for that."
+            ),
+            demos_per_task=2,
+            train_steps=30,
+            batch_size=8,
+            warmup_steps=5,
+            ema_decay=0.0,
+            episodes=1,
+            max_steps=60,
+            image_size=64,
+        ),
+        Profile(
+            name="full",
+            note=(
+                "50 demonstrations per task, one multi-task model per method, 20 episodes "
+                "per cell on evaluation seeds disjoint from the demonstrations."
+            ),
+        ),
+    )
+}
+
+
+@dataclass(frozen=True)
+class BenchmarkArgs:
+    """Run (or resume) a benchmark profile."""
+
+    profile: str = "quick"
+    """micro (tests), quick (the README's first command) or full."""
+    protocol: Literal["multi_task", "per_task"] | None = None
+    """Override the profile's training protocol."""
+    methods: tuple[str, ...] | None = None
+    """Override the profile's methods (a subset for a partial run)."""
+    cache_dir: str = "cache/benchmark"
+    results_dir: str = "results"
+    plan_only: bool = False
+    """Print the plan and the time estimate, run nothing."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    args = tyro.cli(BenchmarkArgs, args=argv)
+    if args.profile not in PROFILES:
+        raise SystemExit(f"unknown profile {args.profile!r}; expected one of {sorted(PROFILES)}")
+    profile = PROFILES[args.profile]
+    if args.protocol:
+        profile = dataclasses.replace(profile, protocol=args.protocol)
+    if args.methods:
+        profile = dataclasses.replace(profile, methods=args.methods)
+    command = "tacvla benchmark " + shlex.join(argv)
+    run_benchmark(profile, Path(args.cache_dir), Path(args.results_dir), command, args.plan_only)
+
+
+def run_benchmark(
+    profile: Profile, cache_root: Path, results_root: Path, command: str, plan_only: bool = False
+) -> Path | None:
+    """Every stage of `profile`, skipping finished ones; returns `results/<profile>/`."""
+    started = time.perf_counter()
+    cache = cache_root / profile.name
+    available, skipped = _available_tasks(profile.tasks)
+    profile = dataclasses.replace(profile, tasks=available)
+    costs = _read_costs(cache_root)
+    print(format_plan(profile, costs, skipped))
+    if plan_only:
+        return None
+    point_cloud = any(get_method(m).data.point_cloud for m in profile.methods)
+    datasets = {task: _collect(profile, cache, task, point_cloud, cache_root) for task in available}
+    for method in profile.methods:
+        for unit, roots in _training_units(profile, datasets):
+            policy = _train(profile, cache, method, unit, roots, cache_root)
+            _evaluate(profile, cache, method, unit, policy, cache_root)
+    wall_s = time.perf_counter() - started
+    return write_results(profile, cache, results_root / profile.name, command, wall_s, skipped)
+
+
+# --- stages --------------------------------------------------------------------------------
+
+
+def _collect(profile: Profile, cache: Path, task: str, point_cloud: bool, root: Path) -> Path:
+    from tacvla.data.collect import CollectConfig, collect
+
+    out = cache / "data" / task
+    if not _done(out):
+        report = collect(
+            CollectConfig(
+                task=task,
+                episodes=profile.demos_per_task,
+                out=out,
+                image_size=profile.image_size,
+                point_cloud=point_cloud,
+            )
+        )
+        if report.saved:
+            _record_cost(root, f"collect/{task}", report.seconds_per_episode)
+        _mark_done(out)
+    return out
+
+
+def _training_units(profile: Profile, datasets: dict[str, Path]) -> list[tuple[str, list[str]]]:
+    # (unit name, dataset roots): "all" for one multi-task model, else one unit per task.
+    if profile.protocol == "multi_task":
+        return [("all", [str(p) for p in datasets.values()])]
+    return [(task, [str(path)]) for task, path in datasets.items()]
+
+
+def _train(
+    profile: Profile, cache: Path, method: str, unit: str, roots: list[str], root: Path
+) -> Path:
+    from tacvla.train import TrainConfig, train_on_datasets
+    from tacvla.train.loop import POLICY_DIR
+    from tacvla.train.metrics import read_metrics
+
+    output = cache / "train" / method / unit
+    if not _done(output):
+        family_lr = profile.tacvla_lr if get_method(method).supports_lora else None
+        config = TrainConfig(
+            method=method,
+            model_config=profile.model_configs.get(method),
+            model_override=profile.model_overrides.get(method, ()),
+            datasets=tuple(roots),
+            output_dir=str(output),
+            steps=profile.train_steps,
+            batch_size=profile.batch_size,
+            lr=family_lr,
+            warmup_steps=profile.warmup_steps,
+            ema_decay=profile.ema_decay,
+            save_every=max(1, min(500, profile.train_steps // 4)),
+            log_every=max(1, min(10, profile.train_steps // 10)),
+            resume=True,
+        )
+        train_on_datasets(config)
+        rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
+        if rates:
+            per_step = profile.batch_size / (sum(rates) / len(rates))
+            _record_cost(root, f"train/{method}/batch{profile.batch_size}", per_step)
+        _mark_done(output)
+    return output / POLICY_DIR
+
+
+def _evaluate(
+    profile: Profile, cache: Path, method: str, unit: str, policy: Path, root: Path
+) -> None:
+    output = cache / "eval" / method
+    seeds = eval_seeds(profile.episodes)
+    cells = [(t, c) for t, c in profile.cells() if unit in ("all", t)]
+    for condition in dict.fromkeys(c for _, c in cells):
+        tasks = tuple(t for t, c in cells if c == condition)
+        marker = output / f"{unit}.{condition}"
+        if _done(marker):
+            continue
+        plan = EvalPlan(
+            tasks=tasks,
+            conditions=(condition,),
+            seeds=seeds,
+            max_steps=profile.max_steps,
+            image_size=profile.image_size,
+            workers=profile.eval_workers,
+            method_label=method,
+            video_episodes=1 if condition == "nominal" else 0,
+        )
+        tick = time.perf_counter()
+        records = evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+        _record_cost(root, f"eval/{method}", (time.perf_counter() - tick) / len(records))
+        _mark_done(marker)
+
+
+# --- report --------------------------------------------------------------------------------
+
+
+def write_results(
+    profile: Profile, cache: Path, out: Path, command: str, wall_s: float, skipped: list[str]
+) -> Path:
+    """Tables, the block-camera figure and `summary.json` from the cached episode records."""
+    records = [
+        r
+        for method in profile.methods
+        for r in read_records(cache / "eval" / method / EPISODES_FILE)
+        if (r.task, r.condition) in profile.cells() and r.method == method
+    ]
+    cells = cells_from_records(records)
+    out.mkdir(parents=True, exist_ok=True)
+    methods = list(profile.methods)
+    ablation = [m for m in ABLATION_METHODS if m in methods]
+    lines = [
+        f"# TacVLA benchmark: profile `{profile.name}`",
+        "",
+        f"> {profile.note}",
+        "",
+        f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{_commit()}`. "
+        f"Wall time {wall_s / 60:.1f} min. Cells: k/N, rate, [95% Wilson interval] in percent.",
+        "",
+    ]
+    if skipped:
+        lines += [f"Tasks not yet in the simulator, skipped: {', '.join(skipped)}.", ""]
+    lines += ["## Table I: success rate, nominal", "", success_table(cells, "nominal", methods)]
+    lines += ["", "## Table II: ablation, nominal", "", success_table(cells, "nominal", ablation)]
+    lines += ["", "## Front camera blocked", "", success_table(cells, "block_camera", methods)]
+    lines += ["", "![block camera](block_camera.png)", ""]
+    recovery = [c for c in cells if c.condition == "human_disturbance"]
+    lines += ["## Human disturbance (in-box): recovery rate", ""]
+    lines += [f"- {get_method(c.method).label}: {c.text()}" for c in recovery] or ["- not run"]
+    for condition in profile.extra_conditions:
+        lines += ["", f"## {condition}", "", success_table(cells, condition, methods)]
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    plot_condition_bars(cells, out / "block_camera.png", methods)
+    summary = {
+        "profile": profile.name,
+        "commit": _commit(),
+        "command": command,
+        "wall_s": round(wall_s, 1),
+        "cells": [_cell_json(c) for c in cells],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print((out / "results.md").read_text())
+    return out
+
+
+def _cell_json(cell: Cell) -> dict[str, object]:
+    return {
+        "method": cell.method,
+        "task": cell.task,
+        "condition": cell.condition,
+        "successes": cell.successes,
+        "episodes": cell.episodes,
+    }
+
+
+def _protocol_text(profile: Profile) -> str:
+    models = (
+        "one model per method over all tasks"
+        if profile.protocol == "multi_task"
+        else ("one model per method and task (the paper's protocol)")
+    )
+    return (
+        f"{models}; {profile.demos_per_task} demos per task, {profile.train_steps} steps at "
+        f"batch {profile.batch_size} for every method, {profile.episodes} episodes per cell"
+    )
+
+
+# --- plan and cost estimate ----------------------------------------------------------------
+
+# Used until a run on this machine has measured its own (REFERENCE section 7 and the first
+# runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per episode.
+DEFAULT_COSTS = {"collect": 15.0, "train": 0.5, "eval": 15.0}
+
+
+def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -> str:
+    """The stages with their unit counts and an estimate from measured per-unit costs."""
+    units = len(profile.tasks) if profile.protocol == "per_task" else 1
+    cells = profile.cells()
+
+    def cost(prefix: str, default: str, scale: float = 1.0) -> float:
+        found = [v for k, v in costs.items() if k.startswith(prefix)]
+        return sum(found) / len(found) if found else DEFAULT_COSTS[default] * scale
+
+    collect_s = sum(cost(f"collect/{t}", "collect") * profile.demos_per_task for t in profile.tasks)
+    train_s = {
+        m: units
+        * profile.train_steps
+        * cost(f"train/{m}/batch{profile.batch_size}", "train", profile.batch_size / 32)
+        for m in profile.methods
+    }
+    eval_s = {m: len(cells) * profile.episodes * cost(f"eval/{m}", "eval") for m in profile.methods}
+    eval_s = {m: s / max(1, profile.eval_workers) for m, s in eval_s.items()}
+    total = collect_s + sum(train_s.values()) + sum(eval_s.values())
+    lines = [
+        f"benchmark `{profile.name}`: {_protocol_text(profile)}",
+        f"  tasks {', '.join(profile.tasks)}"
+        + (f" (skipped: {', '.join(skipped)})" if skipped else ""),
+        f"  collect  {len(profile.tasks)} x {profile.demos_per_task} demos ~{collect_s / 60:.1f} min",
+    ]
+    for m in profile.methods:
+        lines.append(
+            f"  {m:<17} train {units} x {profile.train_steps} steps ~{train_s[m] / 60:.1f} min, "
+            f"eval {len(cells)} cells x {profile.episodes} ~{eval_s[m] / 60:.1f} min"
+        )
+    lines.append(f"  estimated total ~{total / 60:.0f} min (finished stages are skipped)")
+    return "\n".join(lines)
+
+
+def _read_costs(root: Path) -> dict[str, float]:
+    path = root / COSTS_FILE
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _record_cost(root: Path, key: str, seconds: float) -> None:
+    costs = _read_costs(root)
+    costs[key] = round(seconds, 4)
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = root / f".{COSTS_FILE}.tmp"
+    tmp.write_text(json.dumps(costs, indent=2, sort_keys=True))
+    tmp.replace(root / COSTS_FILE)
+
+
+# --- helpers -------------------------------------------------------------------------------
+
+
+def _available_tasks(tasks: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]]:
+    from tacvla.sim import TASKS
+
+    return tuple(t for t in tasks if t in TASKS), [t for t in tasks if t not in TASKS]
+
+
+def _done(path: Path) -> bool:
+    return path.with_name(path.name + ".done").is_file()
+
+
+def _mark_done(path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_name(path.name + ".done").write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+
+
+def _commit() -> str:
+    result = subprocess.run(
+        ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+    )
+    return result.stdout.strip() or "unknown"
