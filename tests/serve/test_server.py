@@ -202,6 +202,14 @@ def test_metadata_must_describe_the_observation():
         PolicyServer(NoSpec())
 
 
+def test_a_port_in_use_is_reported(server, policy):
+    with (
+        pytest.raises(RuntimeError, match="failed to start"),
+        serve_in_background(policy, port=server.server.port),
+    ):
+        pass
+
+
 def test_cli_without_a_policy_source_explains_itself():
     with pytest.raises(SystemExit, match="--checkpoint"):
         main([])

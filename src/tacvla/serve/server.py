@@ -215,9 +215,12 @@ class BackgroundServer:
         return f"ws://{self.server.host}:{self.server.port}"
 
     def start(self, timeout_s: float = 10.0) -> None:
+        """Start serving; raises if the server failed to bind or did not come up in time."""
         self._thread.start()
         if not self._started.wait(timeout_s):
-            raise RuntimeError(f"server did not start within {timeout_s} s: {self._error!r}")
+            raise RuntimeError(f"policy server did not start within {timeout_s} s")
+        if self._error is not None:
+            raise RuntimeError(f"policy server failed to start: {self._error}") from self._error
 
     def stop(self, timeout_s: float = 10.0) -> None:
         if self._loop is not None and self._task is not None:
@@ -245,8 +248,6 @@ def serve_in_background(policy: ChunkPolicy, **server_kwargs: Any) -> Iterator[B
     server_kwargs.setdefault("port", 0)
     background = BackgroundServer(PolicyServer(policy, **server_kwargs))
     background.start()
-    if background._error is not None:
-        raise RuntimeError(f"server failed to start: {background._error}") from background._error
     try:
         yield background
     finally:
