@@ -30,7 +30,13 @@ class ReachEnv:
         tactile = np.zeros(keys.TACTILE_SHAPE, np.float32)
         if self.x > 0.55:
             tactile[:2, :2] = 50.0  # four taxels well above the contact threshold
-        return {keys.STATE: np.array([self.x], np.float32), keys.TACTILE: tactile}
+        image = np.full((16, 16, 3), int(min(self.x, 1.0) * 255), np.uint8)
+        return {
+            keys.STATE: np.array([self.x], np.float32),
+            keys.TACTILE: tactile,
+            keys.FRONT_IMAGE: image,
+            keys.WRIST_IMAGE: image,
+        }
 
 
 def reach_env(task: str, condition: str, image_size: int, point_cloud: bool):
@@ -56,6 +62,20 @@ class ScriptedPolicy:
 
     def reset(self):
         pass
+
+
+class HistoryPolicy(ScriptedPolicy):
+    """Keeps every frame it is shown, like the diffusion baselines' observation history."""
+
+    def __init__(self):
+        self.seen: list[float] = []
+
+    def infer(self, observation):
+        self.seen.append(float(observation[keys.STATE][0]))
+        return super().infer(observation)
+
+    def observe(self, observation):
+        self.seen.append(float(observation[keys.STATE][0]))
 
 
 SCRIPTED = register(

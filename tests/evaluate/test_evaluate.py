@@ -2,7 +2,7 @@ import json
 from dataclasses import replace
 
 import pytest
-from eval_fakes import SCRIPTED, ReachEnv, ScriptedPolicy, reach_env
+from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_env
 
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
@@ -15,6 +15,13 @@ def test_episode_counts_steps_contact_and_replans():
     assert fields["first_contact_step"] == 6  # x = 0.6 is observed before the 7th action
     assert fields["gate_open_steps"] == 4  # chunks inferred at x = 0.6 and 0.9 (3 + 1 steps)
     assert ScriptedPolicy.infer_calls == 4  # ceil(10 / 3) chunks
+
+
+def test_a_history_policy_sees_every_frame_in_order():
+    policy = HistoryPolicy()
+    fields = run_episode(policy, ReachEnv(), seed=0, execute_steps=3, prompt="reach")
+    assert len(policy.seen) == fields["steps"]
+    assert policy.seen == sorted(policy.seen) and len(set(policy.seen)) == len(policy.seen)
 
 
 def test_failed_episode_stops_at_the_time_limit_or_max_steps():
@@ -72,7 +79,9 @@ def test_parallel_workers_give_the_same_records(tmp_path, exported):
 
 
 def test_report_writes_tables_with_intervals_and_the_figure(tmp_path, exported):
-    records = evaluate(PolicySource(checkpoint=exported), _plan(), tmp_path)
+    records = evaluate(PolicySource(checkpoint=exported), _plan(video_episodes=1), tmp_path)
+    videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
+    assert len(videos) == 4 and "tight_shaft_nominal_seed100.mp4" in videos  # first seed only
     report = write_report(cells_from_records(records), tmp_path, ["scripted"])
     text = report.read_text()
     assert "| Scripted | 2/3 67% [21, 94] | 66.7% | 2/3 67% [21, 94] |" in text

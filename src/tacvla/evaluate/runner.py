@@ -9,7 +9,7 @@ loading the policy once.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,9 +17,11 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
+from tacvla import keys
 from tacvla.evaluate.report import append_record, read_records
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
+from tacvla.serve.broker import BrokerStep
 
 EPISODES_FILE = "episodes.jsonl"
 ALL_TASKS: tuple[str, ...] = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
@@ -140,7 +142,7 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
             task, condition, plan.image_size, _WORKER["point_cloud"]
         )
     env, prompt = envs[(task, condition)]
-    video = _video_recorder(plan, task, condition, seed)
+    video = _video_recorder(plan, seed)
     fields = run_episode(
         _WORKER["policy"],
         env,
@@ -155,12 +157,26 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
     return EpisodeRecord(method=_WORKER["method"], task=task, condition=condition, **fields)
 
 
-def _video_recorder(plan: EvalPlan, task: str, condition: str, seed: int) -> Any:
+class _EpisodeFrames:
+    """Collects what a rollout video shows: both cameras, the pad, the gate's flag."""
+
+    def __init__(self) -> None:
+        self.cameras: list[list[Any]] = []
+        self.tactile: list[Any] = []
+        self.contact: list[bool] = []
+
+    def add(self, observation: Mapping[str, Any], step: BrokerStep) -> None:
+        self.cameras.append([observation[key] for key in keys.IMAGE_KEYS if key in observation])
+        self.tactile.append(observation[keys.TACTILE])
+        self.contact.append(step["contact"])
+
+    def write(self, path: Path) -> None:
+        from tacvla.sim.video import render_episode_video
+
+        if self.cameras:
+            render_episode_video(self.cameras, self.tactile, self.contact, path)
+
+
+def _video_recorder(plan: EvalPlan, seed: int) -> _EpisodeFrames | None:
     first_seeds: Sequence[int] = sorted(plan.seeds)[: plan.video_episodes]
-    if seed not in first_seeds:
-        return None
-    try:
-        from tacvla.sim.video import RolloutVideo
-    except ImportError:  # the simulator build has no video renderer
-        return None
-    return RolloutVideo(title=f"{_WORKER['method']} | {task} | {condition} | seed {seed}")
+    return _EpisodeFrames() if seed in first_seeds else None
