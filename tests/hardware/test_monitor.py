@@ -60,6 +60,25 @@ def test_cli_simulate_then_monitor(tmp_path, capsys):
     assert "fake tactile device on /dev/" in capsys.readouterr().out
 
 
+def test_cli_monitor_applies_a_taxel_map_file(tmp_path):
+    flipped = np.arange(120).reshape(15, 8)[::-1]  # the pad mounted upside down
+    np.save(tmp_path / "map.npy", flipped)
+    device = FakeTactileDevice(fps=200)
+    device.baseline[:] = 20.0
+    device.noise = 0.0
+    device.baseline[0, :] = 90.0  # device row 0 is hot from the start...
+    try:
+        device.start()
+        record = tmp_path / "mapped.npz"
+        args = ["--port", device.path, "--frames", "2", "--no-render", "--record", str(record)]
+        args += ["--taxel-map", str(tmp_path / "map.npy"), "--calibration.baseline-frames", "2"]
+        cli.main(["monitor", *args])
+    finally:
+        device.disappear()
+    raw = np.load(record)["raw"]
+    assert (raw[:, 14, :] == 90).all() and (raw[:, :14, :] == 20).all()  # ...pad row 14
+
+
 def test_cli_reports_a_missing_device():
     with pytest.raises(SystemExit, match="cannot open tactile device"):
         cli.main(["monitor", "--port", "/dev/nonexistent", "--frames", "1"])

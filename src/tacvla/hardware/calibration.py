@@ -19,7 +19,7 @@ in transformers (seconds of start-up for a serial monitor); a test pins the two 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -60,7 +60,7 @@ class CalibratedFrame:
     values: np.ndarray  # (rows, cols) float32, calibrated counts: what `keys.TACTILE` holds
     contact: bool
     activity: int  # taxels above the contact threshold
-    timestamp: float = field(default=0.0)
+    timestamp: float = 0.0
 
 
 class TactileCalibrator:
