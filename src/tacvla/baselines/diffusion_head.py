@@ -54,7 +54,14 @@ class DiffusionHead(nn.Module):
         actions (B, H, A) normalized, cond (B, G). Padded steps (past an episode's end)
         contribute nothing, so repeated last actions do not teach the policy to stall.
         """
-        batch = actions.shape[0]
+        batch, horizon, _ = actions.shape
+        # The U-Net convolves over time, so whatever sits in padded slots would leak into the
+        # valid steps' predictions: overwrite them with the last valid action (the dataset
+        # pads that way too), which makes the loss independent of the padded values.
+        step_index = torch.arange(horizon, device=actions.device)
+        last_valid = torch.where(valid, step_index, 0).amax(dim=1)  # (B,)
+        last_action = actions[torch.arange(batch, device=actions.device), last_valid]  # (B, A)
+        actions = torch.where(valid[..., None], actions, last_action[:, None])
         noise = torch.randn_like(actions)
         steps = torch.randint(
             0, self.noise_config.train_steps, (batch,), device=actions.device, dtype=torch.long

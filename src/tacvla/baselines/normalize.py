@@ -21,7 +21,9 @@ class MinMaxNormalizer(nn.Module):
     """Maps a feature with per-dimension bounds [min, max] to [-1, 1] and back.
 
     A constant dimension (max - min < RANGE_EPS) is shifted so its value maps to 0 and is
-    not scaled, like diffusion_policy's `SingleFieldLinearNormalizer` in "limits" mode.
+    not scaled, like diffusion_policy's `SingleFieldLinearNormalizer` in "limits" mode; on
+    the way back it is the constant itself, so a dimension the demonstrations never moved
+    (say, an unused gripper) is never driven by the model's output there.
     `minimum` / `maximum` broadcast against the trailing axes of the inputs.
     """
 
@@ -34,12 +36,14 @@ class MinMaxNormalizer(nn.Module):
         offset = torch.where(constant, -minimum, -1.0 - scale * minimum)
         self.register_buffer("scale", scale)
         self.register_buffer("offset", offset)
+        self.register_buffer("constant", constant)
+        self.register_buffer("minimum", minimum)
 
     def forward(self, x: Tensor) -> Tensor:
         return x * self.scale + self.offset
 
     def unnormalize(self, x: Tensor) -> Tensor:
-        return (x - self.offset) / self.scale
+        return torch.where(self.constant, self.minimum, (x - self.offset) / self.scale)
 
     @classmethod
     def from_stats(

@@ -1,0 +1,34 @@
+import json
+
+import pytest
+import torch
+from baseline_fakes import METHODS, build_tiny, fake_batch
+
+from tacvla.baselines import load_baseline, save_baseline
+from tacvla.checkpoint import CONFIG_FILE
+
+
+def _sample(model, batch):
+    return model.eval().sample_actions(batch, generator=torch.Generator().manual_seed(3))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_round_trip_reproduces_the_outputs(method, tmp_path):
+    torch.manual_seed(0)
+    model = build_tiny(method)
+    batch = fake_batch(batch_size=2)
+    save_baseline(model, tmp_path / "ckpt")
+    loaded = load_baseline(tmp_path / "ckpt")
+    assert type(loaded.config) is type(model.config) and loaded.config == model.config
+    torch.testing.assert_close(_sample(loaded, batch), _sample(model, batch), rtol=0, atol=0)
+    torch.manual_seed(1)  # a fresh model with other weights gives other actions
+    assert not torch.allclose(_sample(build_tiny(method), batch), _sample(model, batch))
+
+
+def test_unknown_method_is_refused(tmp_path):
+    directory = save_baseline(build_tiny("dp3"), tmp_path / "ckpt")
+    payload = json.loads((directory / CONFIG_FILE).read_text())
+    payload["method"] = "act"
+    (directory / CONFIG_FILE).write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match="'act'"):
+        load_baseline(directory)
