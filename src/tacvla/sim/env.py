@@ -21,6 +21,8 @@ point cloud (512, 3) float32 when `point_cloud=True`. No privileged state is obs
 from __future__ import annotations
 
 import os
+import string
+from typing import ClassVar
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -54,7 +56,7 @@ RENDER_SIZE = (240, 320)
 class TacVLAEnv(gym.Env):
     """One of the five tasks (see `tacvla.sim.tasks`). Build it with `make_env`."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": keys.FPS}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": keys.FPS}
 
     def __init__(
         self,
@@ -109,7 +111,7 @@ class TacVLAEnv(gym.Env):
             keys.WRIST_IMAGE: image_space,
             keys.TACTILE: gym.spaces.Box(0.0, 255.0, keys.TACTILE_SHAPE, dtype=np.float32),
             keys.STATE: gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), dtype=np.float32),
-            keys.PROMPT: gym.spaces.Text(max_length=200),
+            keys.PROMPT: gym.spaces.Text(max_length=300, charset=string.printable),
         }
         if point_cloud:
             spaces[keys.POINT_CLOUD] = gym.spaces.Box(
@@ -151,6 +153,15 @@ class TacVLAEnv(gym.Env):
         return self._observation(), self._info()
 
     def step(self, action):
+        self.advance(action)
+        info = self._info()
+        terminated = info["success"]
+        truncated = self.step_count >= self.max_steps
+        return self._observation(), float(terminated), terminated, truncated, info
+
+    def advance(self, action) -> None:
+        """One control step of physics (validate, clip, track, perturb) without rendering
+        an observation: what `step` does first; benchmarks time it alone."""
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action: expected shape ({ACTION_DIM},), got {action.shape}")
@@ -166,16 +177,17 @@ class TacVLAEnv(gym.Env):
             mujoco.mj_step(self.model, self.data)
         self.step_count += 1
         self._maybe_disturb()
-        info = self._info()
-        terminated = info["success"]
-        truncated = self.step_count >= self.max_steps
-        return self._observation(), float(terminated), terminated, truncated, info
 
     def render(self):
         if self._video_renderer is None:
             self._video_renderer = mujoco.Renderer(self.model, *RENDER_SIZE)
             self._fast_rendering(self._video_renderer)
-        self._video_renderer.update_scene(self.data, camera=scene.FRONT_CAMERA_NAME)
+            self._video_option = mujoco.MjvOption()
+            self._video_option.geomgroup[scene.HULL_GROUP] = 0
+            self._video_option.geomgroup[scene.DETAILED_GROUP] = 1
+        self._video_renderer.update_scene(
+            self.data, camera=scene.FRONT_CAMERA_NAME, scene_option=self._video_option
+        )
         return self._video_renderer.render()
 
     def close(self):

@@ -70,10 +70,12 @@ class Expert:
         return self.task.object_pos(self.env.data)
 
     def extract(self, obs: dict) -> Goal | None:
-        """The mechanism phase, run while holding the object; None once it is free."""
+        """The mechanism phase, run while holding the object; None once it is free. The
+        base pulls straight up, which is what every mechanism needs once unlocked."""
         if self.task.released(self.env.data):
             return None
-        return Goal(self.locate() + [0, 0, 0.08], self.grip, self.yaw, noisy=False)
+        ee, obj = self.env.ee_pos(), self.task.object_pos(self.env.data)
+        return Goal(np.array([ee[0], ee[1], obj[2] + 0.03]), self.grip, self.yaw, noisy=False)
 
     # ----- phase machine ----------------------------------------------------------------
     def _reached(self, pos: np.ndarray, tolerance: float = POS_TOLERANCE) -> bool:
@@ -89,7 +91,7 @@ class Expert:
         if self.phase in ("lift", "transport", "lower") and not held:
             self.on_drop()
         if self.phase == "approach":
-            goal = Goal(self.locate() + [0, 0, APPROACH_HEIGHT], 0.0, self.yaw)
+            goal = Goal(self.locate() + np.array([0, 0, APPROACH_HEIGHT]), 0.0, self.yaw)
             if self._reached(goal.pos, 0.015):
                 self._go("descend")
             return goal

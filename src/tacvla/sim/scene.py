@@ -4,11 +4,12 @@ The Panda comes from the Franka kitchen assets that `gymnasium-robotics` install
 fragments are read from the installed package at run time (nothing is copied into this
 repository) and composed with `mujoco.MjSpec`, to which each task then adds its mechanism.
 
-Simplifications, measured for speed on 2 CPU cores: the arm links keep their visual meshes
-but do not collide (only the hand and the fingers touch the world), every arm body gets
-gravity compensation so the joint position servos track without a steady-state sag, and
-the fingers' capsule stacks are replaced by one flat box pad each, so that a grasped box
-gives an area contact (several contact points) rather than a single capsule point.
+Simplifications, measured for speed on 2 CPU cores: the arm links do not collide (only the
+hand and the fingers touch the world); every arm body gets gravity compensation so the
+joint position servos track without a steady-state sag; the policy cameras draw the arm's
+convex hulls while videos keep the detailed visual meshes (see HULL_GROUP); and the
+fingers' capsule stacks are replaced by one flat box pad each, so that a grasped box gives
+an area contact (several contact points) rather than a single capsule point.
 """
 
 from __future__ import annotations
@@ -30,6 +31,11 @@ PAD_GEOM = "tactile_pad"  # the sensing face on the left finger
 OTHER_PAD_GEOM = "finger_pad_right"
 GRASP_SITE = "grasp"  # between the finger pads; its y axis is the closing axis
 FRONT_CAMERA_NAME = "front_camera"
+# The policy's cameras draw the arm with its coarse hull meshes (100-150 vertices a link):
+# on these CPU renderers the 70k-vertex visual meshes cost 5x the render time (70 ms vs
+# 12 ms for both 96 px cameras). Videos for people show the detailed meshes instead.
+HULL_GROUP = 1
+DETAILED_GROUP = 5
 WRIST_CAMERA_NAME = "wrist_camera"
 
 BOWL_CENTER = np.array([0.45, 0.28, 0.0])
@@ -117,8 +123,10 @@ def build_scene() -> mujoco.MjSpec:
         is_hand = parent == HAND_BODY and geom.type == mujoco.mjtGeom.mjGEOM_MESH
         if geom.contype and not (is_hand and geom.meshname == "hand_col"):
             geom.contype, geom.conaffinity = 0, 0
-        if geom.classname.name == "panda_col":
-            geom.group = 3  # collision meshes stay hidden from the cameras
+        if geom.type == mujoco.mjtGeom.mjGEOM_MESH and geom.classname.name == "panda_col":
+            geom.group, geom.rgba = HULL_GROUP, [0.92, 0.92, 0.9, 1.0]
+        elif geom.type == mujoco.mjtGeom.mjGEOM_MESH and geom.classname.name == "panda_viz":
+            geom.group = DETAILED_GROUP
     # Stronger finger servos than the kitchen's, so a full close squeezes ~25 N per finger
     # on a 4 cm object while a half close barely holds it (the tight-shaft contrast).
     for act in spec.actuators:
@@ -144,9 +152,9 @@ def build_scene() -> mujoco.MjSpec:
     hand.add_camera(name=WRIST_CAMERA_NAME, pos=[0.07, -0.07, 0.09], quat=[0, 1, 0, 0], fovy=75)
     world.add_camera(
         name=FRONT_CAMERA_NAME,
-        pos=[1.25, 0.0, 0.65],
-        xyaxes=[0, 1, 0, -0.45, 0, 0.9],
-        fovy=50,
+        pos=[1.05, 0.06, 0.5],
+        xyaxes=[0, 1, 0, -0.6, 0, 0.8],
+        fovy=48,
     )
     world.add_light(name="key_light", pos=[0.6, 0.0, 1.5], dir=[0, 0, -1], diffuse=[0.6] * 3)
     table = world.add_body(name="table", pos=[0.45, 0.0, TABLE_TOP - 0.02])

@@ -18,10 +18,12 @@ ACTION_LOW = np.array([-MAX_DELTA_POS] * 3 + [-MAX_DELTA_ROT] * 3 + [0.0], dtype
 ACTION_HIGH = np.array([MAX_DELTA_POS] * 3 + [MAX_DELTA_ROT] * 3 + [1.0], dtype=np.float32)
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 STATE_NAMES = (
-    ("ee_x", "ee_y", "ee_z")
-    + tuple(f"ee_rot6d_{i}" for i in range(6))  # first two columns of the rotation matrix
-    + ("gripper_width",)
-    + tuple(f"joint{i}" for i in range(1, 8))
+    "ee_x",
+    "ee_y",
+    "ee_z",
+    *(f"ee_rot6d_{i}" for i in range(6)),  # first two columns of the rotation matrix
+    "gripper_width",
+    *(f"joint{i}" for i in range(1, 8)),
 )
 STATE_DIM = len(STATE_NAMES)
 

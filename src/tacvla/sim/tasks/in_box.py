@@ -105,7 +105,7 @@ class InBoxExpert(Expert):
 
     def locate(self) -> np.ndarray:
         offset = SEARCH_OFFSETS[self.attempt % len(SEARCH_OFFSETS)]
-        belief = self.guess + [offset, 0, 0]
+        belief = self.guess + np.array([offset, 0.0, 0.0])
         # the box is in plain sight: keep the open fingers off its walls
         centre = self.env.model.body_pos[self.task.ids["mount"]]
         reach = np.array([BOX_INNER[0] - 0.02, BOX_INNER[1] - 0.055])
@@ -120,7 +120,7 @@ class InBoxExpert(Expert):
         if self.attempt >= len(SEARCH_OFFSETS):
             self._new_belief()
         self._go("approach")
-        return Goal(self.env.ee_pos() + [0, 0, 0.03], 0.0, self.yaw, noisy=False)
+        return Goal(self.env.ee_pos() + np.array([0, 0, 0.03]), 0.0, self.yaw, noisy=False)
 
     def on_drop(self) -> None:
         self._new_belief()

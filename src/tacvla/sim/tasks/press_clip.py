@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 
 from tacvla.sim.expert import Expert, Goal
 from tacvla.sim.tasks.base import LIFT_JOINT, CarrierJoint, Task
@@ -92,11 +91,11 @@ class PressClipExpert(Expert):
     def extract(self, obs: dict) -> Goal | None:
         if self.task.released(self.env.data):
             return None
-        ee, obj = self.env.ee_pos(), self.task.object_pos(self.env.data)
+        obj = self.task.object_pos(self.env.data)
         if (
             not self.task.pressed(self.env.data)
             and self.task.joint_pos(self.env.data, LIFT_JOINT) < 0.002
         ):
             self.grip = min(1.0, self.grip + 0.1)  # squeeze harder until the clip gives
             return Goal(obj, self.grip, self.yaw, noisy=False)
-        return Goal(np.array([ee[0], ee[1], obj[2] + 0.03]), self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off

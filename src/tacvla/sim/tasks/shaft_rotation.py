@@ -71,8 +71,8 @@ class ShaftRotationExpert(Expert):
         if self.task.released(self.env.data):
             self.yaw = 0.0
             return None
-        ee, obj = self.env.ee_pos(), self.task.object_pos(self.env.data)
+        obj = self.task.object_pos(self.env.data)
         if self.task.joint_pos(self.env.data, TWIST_JOINT) < UNLOCK_ANGLE + 0.02:
             self.yaw = QUARTER_TURN + 0.1  # turn a little past: the hinge's stop holds it
             return Goal(obj, self.grip, self.yaw, noisy=False)
-        return Goal(np.array([ee[0], ee[1], obj[2] + 0.03]), self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off

@@ -65,7 +65,7 @@ class SlidePullExpert(Expert):
     def extract(self, obs: dict) -> Goal | None:
         if self.task.released(self.env.data):
             return None
-        ee, obj = self.env.ee_pos(), self.task.object_pos(self.env.data)
+        obj = self.task.object_pos(self.env.data)
         if self.task.joint_pos(self.env.data, SLIDE_JOINT) < UNLOCK_TRAVEL + 0.002:
             return Goal(obj + 0.02 * INWARD, self.grip, self.yaw, noisy=False)
-        return Goal(np.array([ee[0], ee[1], obj[2] + 0.03]), self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off

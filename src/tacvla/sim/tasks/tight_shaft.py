@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import mujoco
-import numpy as np
 
 from tacvla.sim.expert import Expert, Goal
 from tacvla.sim.tasks.base import LIFT_JOINT, CarrierJoint, Task
@@ -53,8 +52,8 @@ class TightShaft(Task):
 
 class TightShaftExpert(Expert):
     def reset_task(self) -> None:
+        # how hard a person first grips varies; below ~0.8 the fit wins and the object slips
         self.grip = float(self.rng.uniform(0.55, 1.0))
-        self.pull_start: float | None = None
 
     def extract(self, obs: dict) -> Goal | None:
         if self.task.released(self.env.data):
@@ -64,4 +63,4 @@ class TightShaftExpert(Expert):
             self.grip = 1.0
             self._go("descend")
             return Goal(ee, 0.0, self.yaw, noisy=False)
-        return Goal(np.array([ee[0], ee[1], obj[2] + 0.03]), self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # holding: keep pulling up the shaft

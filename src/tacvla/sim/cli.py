@@ -1,0 +1,123 @@
+"""`tacvla sim render` (an expert episode to mp4) and `tacvla sim bench` (control steps per
+second per task, and the wall time of expert episodes)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from tacvla import keys
+from tacvla.sim.env import make_env
+from tacvla.sim.experts import make_expert
+from tacvla.sim.tactile_pad import contact_flag
+from tacvla.sim.tasks import TASKS
+from tacvla.sim.video import render_episode_video
+
+
+@dataclass(frozen=True)
+class Render:
+    """Roll out the scripted expert and write a video of what it saw and felt."""
+
+    task: str = "tight_shaft"
+    seed: int = 0
+    out: Path = Path("cache/sim/episode.mp4")
+    condition: str = "nominal"
+    image_size: int = 96
+
+
+@dataclass(frozen=True)
+class Bench:
+    """Control steps per second per task, with cameras + tactile and physics only."""
+
+    tasks: tuple[str, ...] = tuple(TASKS)
+    steps: int = 60  # control steps timed per task and mode
+    episodes: int = 0  # also time this many expert episodes per task (no recording)
+    image_size: int = 96
+    json: Path | None = None
+
+
+def run_expert_episode(env, expert, seed: int) -> tuple[list[dict], dict]:
+    """One expert episode; returns the observations (first to last) and the final info."""
+    obs, info = env.reset(seed=seed)
+    expert.reset(seed=seed)
+    observations = [obs]
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        observations.append(obs)
+        done = terminated or truncated
+    return observations, info
+
+
+def render(args: Render) -> None:
+    env = make_env(args.task, condition=args.condition, image_size=args.image_size)
+    observations, info = run_expert_episode(env, make_expert(env), args.seed)
+    frames = [(o[keys.FRONT_IMAGE], o[keys.WRIST_IMAGE]) for o in observations]
+    tactile = [o[keys.TACTILE] for o in observations]
+    contact = [contact_flag(t) for t in tactile]
+    path = render_episode_video(frames, tactile, contact, args.out)
+    print(f"{path}: {len(frames)} frames, success={info['success']}")
+
+
+def _steps_per_s(env, steps: int, observe: bool) -> float:
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    start = time.perf_counter()
+    for _ in range(steps):
+        action = np.concatenate([rng.uniform(-0.01, 0.01, 6), [0.0]])
+        if observe:
+            env.step(action)
+        else:
+            env.advance(action)
+    return steps / (time.perf_counter() - start)
+
+
+def bench(args: Bench) -> None:
+    result: dict[str, dict] = {"steps_per_s": {}, "physics_steps_per_s": {}}
+    if args.episodes:
+        result["expert_episodes"] = {}
+    for task in tqdm(args.tasks, desc="tasks"):
+        env = make_env(task, image_size=args.image_size)
+        result["steps_per_s"][task] = _steps_per_s(env, args.steps, observe=True)
+        result["physics_steps_per_s"][task] = _steps_per_s(env, args.steps, observe=False)
+        if args.episodes:
+            expert = make_expert(env)
+            start, successes, steps = time.perf_counter(), 0, 0
+            for seed in range(args.episodes):
+                observations, info = run_expert_episode(env, expert, seed)
+                successes += info["success"]
+                steps += len(observations) - 1
+            result["expert_episodes"][task] = {
+                "episodes": args.episodes,
+                "wall_s": time.perf_counter() - start,
+                "success_rate": successes / args.episodes,
+                "mean_steps": steps / args.episodes,
+            }
+        env.close()
+    print(f"{'task':<16}{'steps/s (cams+tactile)':>24}{'steps/s (physics)':>20}")
+    for task in args.tasks:
+        full, physics = result["steps_per_s"][task], result["physics_steps_per_s"][task]
+        print(f"{task:<16}{full:>24.1f}{physics:>20.1f}")
+    for task, row in result.get("expert_episodes", {}).items():
+        print(
+            f"{task:<16} {row['episodes']} expert episodes: {row['wall_s']:.1f} s, "
+            f"success {row['success_rate']:.0%}, {row['mean_steps']:.0f} steps each"
+        )
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+def main(argv: list[str]) -> None:
+    """`tacvla sim render ...` or `tacvla sim bench ...`."""
+    command = tyro.cli(Render | Bench, args=argv)  # type: ignore[arg-type]
+    if isinstance(command, Render):
+        render(command)
+    else:
+        bench(command)

@@ -1,0 +1,132 @@
+"""One suite over every task: spec, determinism, rest stability, touch, expert success."""
+
+import numpy as np
+import pytest
+from conftest import run_until
+
+from tacvla import keys
+from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env
+from tacvla.sim.tactile_pad import contact_flag
+
+ALL_TASKS = sorted(TASKS)
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_observation_spec(env_cache, task):
+    env, _ = env_cache(task)
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {keys.FRONT_IMAGE, keys.WRIST_IMAGE, keys.TACTILE, keys.STATE, keys.PROMPT}
+    for key in keys.IMAGE_KEYS:
+        assert obs[key].shape == (96, 96, 3) and obs[key].dtype == np.uint8
+    assert obs[keys.TACTILE].shape == keys.TACTILE_SHAPE and obs[keys.TACTILE].dtype == np.float32
+    assert obs[keys.STATE].shape == (STATE_DIM,) and obs[keys.STATE].dtype == np.float32
+    assert obs[keys.PROMPT] == env.task.prompt and obs[keys.PROMPT].endswith("bowl.")
+    assert env.observation_space.contains(obs)
+    assert env.action_space.shape == (ACTION_DIM,)
+    assert set(info) == {"success", "contact_true", "object_in_hand"}
+    assert not info["success"]
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_same_seed_same_episode(task):
+    def rollout():
+        env = make_env(task, seed=3)
+        obs, _ = env.reset()
+        actions = np.random.default_rng(0).uniform(-0.02, 0.02, (4, 7))
+        for action in actions:
+            obs, *_ = env.step(action)
+        env.close()
+        return obs
+
+    first, second = rollout(), rollout()
+    for key in (keys.FRONT_IMAGE, keys.WRIST_IMAGE, keys.TACTILE, keys.STATE):
+        np.testing.assert_array_equal(first[key], second[key])
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_seeds_randomize_the_scene(env_cache, task):
+    env, _ = env_cache(task)
+    env.reset(seed=0)
+    a = env.task.object_pos(env.data)
+    env.reset(seed=1)
+    assert np.linalg.norm(env.task.object_pos(env.data) - a) > 1e-3
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_stable_at_rest(env_cache, task):
+    env, _ = env_cache(task)
+    obs, _ = env.reset(seed=2)
+    ee, obj = env.ee_pos(), env.task.object_pos(env.data)
+    for _ in range(8):
+        obs, *_ = env.step(np.zeros(7))
+    assert np.linalg.norm(env.ee_pos() - ee) < 0.005
+    assert np.linalg.norm(env.task.object_pos(env.data) - obj) < 0.002
+    assert not contact_flag(obs[keys.TACTILE])
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_touch_reads_on_grasp_only(env_cache, task):
+    env, expert = env_cache(task)
+    obs = run_until(env, expert, "descend")
+    assert not contact_flag(obs[keys.TACTILE])
+    assert not env.pad_touches()
+    obs = run_until(env, expert, "lift")
+    assert contact_flag(obs[keys.TACTILE]) and env.pad_touches() and env.object_in_hand()
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_expert_succeeds(env_cache, task):
+    env, expert = env_cache(task)
+    obs, info = env.reset(seed=7)
+    expert.reset(seed=7)
+    for _ in range(env.max_steps):
+        obs, reward, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"] and reward == 1.0
+    assert env.task.in_bowl(env.data) and not info["object_in_hand"]
+
+
+def test_invalid_actions(env_cache):
+    env, _ = env_cache("tight_shaft")
+    env.reset(seed=0)
+    state = env.data.qpos.copy()
+    for bad in ([np.nan] * 7, [0, 0, np.inf, 0, 0, 0, 0]):
+        with pytest.raises(ValueError, match="finite"):
+            env.step(np.array(bad))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(6))
+    np.testing.assert_array_equal(env.data.qpos, state)  # nothing was simulated
+
+
+def test_out_of_range_actions_are_clipped():
+    def final_state(action):
+        env = make_env("tight_shaft", seed=0)
+        env.reset()
+        obs, *_ = env.step(action)
+        env.close()
+        return obs[keys.STATE]
+
+    huge = np.array([5.0, -5.0, 5.0, 9.0, -9.0, 9.0, 7.0])
+    clipped = np.array([0.03, -0.03, 0.03, 0.2, -0.2, 0.2, 1.0], dtype=np.float32)
+    np.testing.assert_array_equal(final_state(huge), final_state(clipped))
+
+
+def test_unknown_names_are_rejected():
+    with pytest.raises(ValueError, match="task"):
+        make_env("no_such_task")
+    with pytest.raises(ValueError, match="condition"):
+        make_env("tight_shaft", condition="fog")
+    with pytest.raises(ValueError, match="in-box"):
+        make_env("tight_shaft", condition="human_disturbance")
+
+
+def test_point_cloud_observation():
+    env = make_env("in_box", seed=0, point_cloud=True)
+    obs, _ = env.reset()
+    cloud = obs[keys.POINT_CLOUD]
+    assert cloud.shape == (512, 3) and cloud.dtype == np.float32
+    assert np.all(cloud[:, 2] > 0.0) and np.all(cloud[:, 0] > 0.2)
+    assert len(np.unique(cloud, axis=0)) > 400  # spread, not repeated points
+    assert env.observation_space.contains(obs)
+    env.close()

@@ -1,0 +1,44 @@
+import numpy as np
+from conftest import run_until
+
+from tacvla import keys
+from tacvla.sim import CONDITIONS
+
+
+def test_conditions_exported():
+    assert {"nominal", "block_camera", "human_disturbance", "dim_light"} <= set(CONDITIONS)
+
+
+def test_block_camera_blanks_the_front_view(env_cache):
+    env, _ = env_cache("slide_pull", "block_camera")
+    obs, _ = env.reset(seed=0)
+    assert obs[keys.FRONT_IMAGE].max() > 0
+    start = CONDITIONS["block_camera"].block_front_from_step
+    for step in range(1, start + 3):
+        obs, *_ = env.step(np.zeros(7))
+        blanked = not obs[keys.FRONT_IMAGE].any()
+        assert blanked == (step >= start)
+        assert obs[keys.WRIST_IMAGE].max() > 0
+
+
+def test_dim_light_darkens_images(env_cache):
+    bright, _ = env_cache("tight_shaft")
+    dim, _ = env_cache("tight_shaft", "dim_light")
+    a, _ = bright.reset(seed=0)
+    b, _ = dim.reset(seed=0)
+    assert b[keys.FRONT_IMAGE].mean() < 0.7 * a[keys.FRONT_IMAGE].mean()
+
+
+def test_human_disturbance_moves_the_object_once(env_cache):
+    env, expert = env_cache("in_box", "human_disturbance")
+    run_until(env, expert, "lift", seed=1)
+    before = env.task.object_pos(env.data)
+    obs = None
+    for _ in range(4):
+        obs, *_ = env.step(expert.act(obs if obs is not None else {}))
+        if env.disturbed:
+            break
+    assert env.disturbed
+    after = env.task.object_pos(env.data)
+    assert np.linalg.norm(after[:2] - before[:2]) > 0.03
+    assert not env.object_in_hand()
