@@ -375,7 +375,8 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
         f"benchmark `{profile.name}`: {_protocol_text(profile)}",
         f"  tasks {', '.join(profile.tasks)}"
         + (f" (skipped: {', '.join(skipped)})" if skipped else ""),
-        f"  collect  {len(profile.tasks)} x {profile.demos_per_task} demos ~{collect_s / 60:.1f} min",
+        f"  collect  {len(profile.tasks)} x {profile.demos_per_task} demos"
+        f" ~{collect_s / 60:.1f} min",
     ]
     for m in profile.methods:
         lines.append(

@@ -164,8 +164,9 @@ def plot_condition_bars(
             low, high = wilson_interval(cell.successes, cell.episodes)
             xs.append(j - 0.4 + (i + 0.5) * width)
             heights.append(100 * cell.rate)
-            errors[0].append(100 * (cell.rate - low))
-            errors[1].append(100 * (high - cell.rate))
+            # max(0, .): at 0/N and N/N the bound equals the rate up to float rounding.
+            errors[0].append(100 * max(0.0, cell.rate - low))
+            errors[1].append(100 * max(0.0, high - cell.rate))
         ax.bar(
             xs,
             heights,

@@ -213,6 +213,10 @@ def _run(
         if context.is_main:
             if ema is not None:
                 ema.copy_to(model)  # the checkpoint keeps the raw weights; export the average
+            if config.lora:
+                from tacvla.model.lora import merge_lora
+
+                merge_lora(model)  # the export loads into a plain model, adapters folded in
             method.export(model, policy_dir)
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)

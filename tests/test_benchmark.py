@@ -1,0 +1,89 @@
+import dataclasses
+import importlib.util
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tacvla.benchmark import PROFILES, format_plan, run_benchmark, write_results
+from tacvla.evaluate.report import append_record
+from tacvla.evaluate.rollout import EpisodeRecord
+
+TASKS = {"tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box"}
+CONDITIONS = {"nominal", "block_camera", "human_disturbance", "dim_light"}
+METHODS = {"tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3"}
+
+
+def _check_summary(summary: dict, profile: str):
+    assert set(summary) == {"profile", "commit", "command", "wall_s", "cells"}
+    assert summary["profile"] == profile
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
+    assert summary["commit"] == head.stdout.strip()
+    for cell in summary["cells"]:
+        assert set(cell) == {"method", "task", "condition", "successes", "episodes"}
+        assert cell["method"] in METHODS and cell["task"] in TASKS
+        assert cell["condition"] in CONDITIONS
+        assert 0 <= cell["successes"] <= cell["episodes"]
+
+
+def test_profiles_plan_the_papers_cells():
+    full = PROFILES["full"]
+    cells = full.cells()
+    assert len(cells) == 5 + 4 + 1
+    assert ("in_box", "block_camera") not in cells and ("in_box", "human_disturbance") in cells
+    assert (full.demos_per_task, full.episodes) == (50, 20)
+    plan = format_plan(full, {"train/tacvla/batch32": 0.5}, [])
+    assert "dp3" in plan and "estimated total" in plan
+
+
+def test_summary_and_tables_from_episode_records(tmp_path):
+    profile = dataclasses.replace(PROFILES["micro"], tasks=("tight_shaft", "in_box"))
+    cache = tmp_path / "cache"
+    for method, wins in (("tacvla", 2), ("no_tactile", 0)):
+        for task, condition in profile.cells():
+            for seed in range(3):
+                record = EpisodeRecord(
+                    method, task, condition, 1_000_000 + seed, seed < wins, 10, None, 0, 0.1
+                )
+                append_record(cache / "eval" / method / "episodes.jsonl", record)
+    profile = dataclasses.replace(profile, methods=("tacvla", "no_tactile"))
+    out = write_results(profile, cache, tmp_path / "results", "tacvla benchmark --x", 12.0, [])
+    summary = json.loads((out / "summary.json").read_text())
+    _check_summary(summary, "micro")
+    by_cell = {(c["method"], c["task"], c["condition"]): c for c in summary["cells"]}
+    assert by_cell[("tacvla", "in_box", "human_disturbance")]["successes"] == 2
+    assert by_cell[("no_tactile", "tight_shaft", "block_camera")] == {
+        "method": "no_tactile",
+        "task": "tight_shaft",
+        "condition": "block_camera",
+        "successes": 0,
+        "episodes": 3,
+    }
+    text = (out / "results.md").read_text()
+    assert "| TacVLA | 2/3 67% [21, 94] | 66.7% | 2/3 67% [21, 94] |" in text
+    assert "- TacVLA: 2/3 67% [21, 94]" in text  # the recovery rate under disturbance
+    assert (out / "block_camera.png").is_file()
+
+
+PIECES = ("tacvla.sim", "tacvla.data.collect", "tacvla.baselines", "tacvla.model.inference")
+
+
+@pytest.mark.skipif(
+    any(importlib.util.find_spec(p) is None for p in PIECES),
+    reason="needs the simulator, data collection, baselines and the TacVLA inference policy",
+)
+def test_micro_profile_end_to_end_and_resumes(tmp_path):
+    cache, results = tmp_path / "cache", tmp_path / "results"
+    out = run_benchmark(PROFILES["micro"], cache, results, "tacvla benchmark --profile micro")
+    summary = json.loads((Path(out) / "summary.json").read_text())
+    _check_summary(summary, "micro")
+    cells = {(c["method"], c["task"], c["condition"]) for c in summary["cells"]}
+    assert cells == {(m, "tight_shaft", c) for m in METHODS for c in ("nominal", "block_camera")}
+    assert all(c["episodes"] == 1 for c in summary["cells"])
+    assert (Path(out) / "results.md").is_file()
+
+    # A rerun finds every stage done and only rewrites the report.
+    again = run_benchmark(PROFILES["micro"], cache, results, "tacvla benchmark --profile micro")
+    assert json.loads((Path(again) / "summary.json").read_text())["cells"] == summary["cells"]
+    assert json.loads((Path(again) / "summary.json").read_text())["wall_s"] < 30
