@@ -1,11 +1,12 @@
 """One suite over every task: spec, determinism, rest stability, touch, expert success."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import run_until
 
 from tacvla import keys
-from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env
+from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env, make_expert
 from tacvla.sim.tactile_pad import contact_flag
 
 ALL_TASKS = sorted(TASKS)
@@ -129,4 +130,14 @@ def test_point_cloud_observation():
     assert np.all(cloud[:, 2] > 0.0) and np.all(cloud[:, 0] > 0.2)
     assert len(np.unique(cloud, axis=0)) > 400  # spread, not repeated points
     assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_registered_gymnasium_ids():
+    env = gym.make("TacVLA/TightShaft-v0", seed=0)
+    assert env.unwrapped.task.name == "tight_shaft"
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(make_expert(env).act(obs))
+    assert keys.TACTILE in obs
+    assert {"TacVLA/InBox-v0", "TacVLA/PressClip-v0"} <= set(gym.registry)
     env.close()

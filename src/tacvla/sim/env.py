@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import os
 import string
-from typing import ClassVar
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -56,7 +55,8 @@ RENDER_SIZE = (240, 320)
 class TacVLAEnv(gym.Env):
     """One of the five tasks (see `tacvla.sim.tasks`). Build it with `make_env`."""
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": keys.FPS}
+    # gymnasium declares `metadata` as a plain attribute of Env; a ClassVar would clash
+    metadata = {"render_modes": ["rgb_array"], "render_fps": keys.FPS}  # noqa: RUF012
 
     def __init__(
         self,
@@ -106,7 +106,7 @@ class TacVLAEnv(gym.Env):
         self._fast_rendering(self.renderer)
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
         image_space = gym.spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
-        spaces = {
+        spaces: dict[str, gym.Space] = {
             keys.FRONT_IMAGE: image_space,
             keys.WRIST_IMAGE: image_space,
             keys.TACTILE: gym.spaces.Box(0.0, 255.0, keys.TACTILE_SHAPE, dtype=np.float32),
@@ -322,3 +322,23 @@ def make_env(
         render_mode=render_mode,
         max_steps=max_steps,
     )
+
+
+def gym_id(task: str) -> str:
+    """The registered gymnasium id of a task: `tight_shaft` -> `TacVLA/TightShaft-v0`."""
+    return "TacVLA/" + "".join(part.capitalize() for part in task.split("_")) + "-v0"
+
+
+def register_envs() -> None:
+    """Register every task with gymnasium (`gymnasium.make("TacVLA/InBox-v0")`)."""
+    for task_name in TASKS:
+        if gym_id(task_name) not in gym.registry:
+            gym.register(
+                id=gym_id(task_name),
+                entry_point="tacvla.sim.env:make_env",
+                kwargs={"task": task_name},
+                max_episode_steps=make_task(task_name).max_steps,
+            )
+
+
+register_envs()

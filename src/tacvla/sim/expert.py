@@ -105,9 +105,9 @@ class Expert:
                 self._go("extract")
             return Goal(self.locate(), self.grip, self.yaw, noisy=False)
         if self.phase == "extract":
-            goal = self.extract(obs)
-            if goal is not None:
-                return goal
+            extracting = self.extract(obs)
+            if extracting is not None:
+                return extracting
             self._go("lift")
         ee = self.env.ee_pos()
         if self.phase == "lift":

@@ -31,7 +31,7 @@ def tactile_heatmap(tactile: np.ndarray, height: int = PANEL_HEIGHT) -> np.ndarr
     return _nearest_resize(rgb, height)
 
 
-def contact_timeline(contact: Sequence[bool], step: int, width: int) -> np.ndarray:
+def contact_timeline(contact: Sequence[bool] | np.ndarray, step: int, width: int) -> np.ndarray:
     """(TIMELINE_HEIGHT, width, 3): green where the contact flag is on, a white cursor at
     `step`."""
     flags = np.asarray(contact, dtype=bool)
@@ -43,7 +43,10 @@ def contact_timeline(contact: Sequence[bool], step: int, width: int) -> np.ndarr
 
 
 def compose_frame(
-    cameras: Sequence[np.ndarray], tactile: np.ndarray, contact: Sequence[bool], step: int
+    cameras: Sequence[np.ndarray],
+    tactile: np.ndarray,
+    contact: Sequence[bool] | np.ndarray,
+    step: int,
 ) -> np.ndarray:
     """One video frame: cameras and heatmap side by side over the contact timeline."""
     panels = [_nearest_resize(image, PANEL_HEIGHT) for image in cameras]
@@ -86,6 +89,7 @@ def render_episode_video(
                 stream.pix_fmt = "yuv420p"
             for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
                 container.mux(packet)
+        assert stream is not None  # frames is non-empty
         for packet in stream.encode():
             container.mux(packet)
     return path

@@ -40,7 +40,7 @@ class InBox(Task):
         "Explore inside the box until contact is established, then grasp the object and "
         "place it in the bowl."
     )
-    max_steps: int = 150
+    max_steps: int = 180  # the search and a disturbance re-grasp need room
     object_half: tuple[float, float, float] = (OBJECT_HALF, OBJECT_HALF, OBJECT_HALF)
     object_rgba: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 1.0)
     supports_disturbance: bool = True
