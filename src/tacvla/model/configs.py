@@ -179,8 +179,9 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
     def reduced(self) -> ModelConfig:
-        """The same architecture (family, token topology, head structure ratios) at a width
-        that builds in a unit test: 2 layers, small widths, 32 px images with 4 tokens each."""
+        """The same architecture (family, token topology, grouped-query attention) at a width
+        that builds in a unit test: 2 layers, small widths, 32 px images with 4 tokens each,
+        the ascii tokenizer."""
         vision = dataclasses.replace(
             self.vision, width=32, depth=1, mlp_dim=64, num_heads=2, image_size=32, patch_size=16
         )
@@ -205,6 +206,7 @@ class ModelConfig:
             language=shrink(self.language, 64),
             expert=shrink(self.expert, 32),
             vocab_size=min(self.vocab_size, 512),
+            tokenizer="ascii",  # needs no files; the real tokenizers have their own tests
             tactile=dataclasses.replace(self.tactile, hidden_dim=32, token_dim=16),
             max_prompt_len=min(self.max_prompt_len, 160),
             action_horizon=4,

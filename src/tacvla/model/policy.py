@@ -229,9 +229,15 @@ class TacVLAPolicyModel(nn.Module):
 
     # --- training --------------------------------------------------------------------------
 
-    def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
+    def compute_loss(
+        self,
+        batch: Mapping[str, Any],
+        noise: torch.Tensor | None = None,
+        time: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Flow-matching MSE on a raw batch (normalized actions; padded dims and
-        `keys.ACTION_IS_PAD` steps excluded)."""
+        `keys.ACTION_IS_PAD` steps excluded). `noise` (B, H, A_max) and `time` (B,) are drawn
+        when None; fixing them gives a deterministic loss (validation, tests)."""
         observation = self.make_observation(batch)
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
@@ -245,10 +251,12 @@ class TacVLAPolicyModel(nn.Module):
             valid_steps = ~as_tensor(batch, keys.ACTION_IS_PAD, self.device).bool()
         actions = pad_last(self.action_normalizer.normalize(actions), self.config.max_action_dim)
 
-        batch_size = actions.shape[0]
-        noise = torch.randn_like(actions)
-        beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
-        time = (beta.sample((batch_size,)) * 0.999 + 0.001).to(self.device)  # (B,)
+        if noise is None:
+            noise = torch.randn_like(actions)
+        if time is None:
+            beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
+            time = beta.sample((actions.shape[0],)) * 0.999 + 0.001  # (B,)
+        noise, time = noise.to(self.device), time.to(self.device)
         t = time[:, None, None]
         noisy = t * noise + (1 - t) * actions
         target = noise - actions
