@@ -31,14 +31,20 @@ def test_dim_light_darkens_images(env_cache):
 
 def test_human_disturbance_moves_the_object_once(env_cache):
     env, expert = env_cache("in_box", "human_disturbance")
-    run_until(env, expert, "lift", seed=1)
+    obs = run_until(env, expert, "lift", seed=1)
     before = env.task.object_pos(env.data)
-    obs = None
     for _ in range(4):
-        obs, *_ = env.step(expert.act(obs if obs is not None else {}))
+        obs, *_ = env.step(expert.act(obs))
         if env.disturbed:
             break
     assert env.disturbed
     after = env.task.object_pos(env.data)
     assert np.linalg.norm(after[:2] - before[:2]) > 0.03
     assert not env.object_in_hand()
+    # the expert re-explores and re-grasps, so re-grasp demonstrations exist
+    info = {}
+    for _ in range(env.max_steps - env.step_count):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert info["success"]

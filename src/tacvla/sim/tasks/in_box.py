@@ -99,11 +99,13 @@ class InBoxExpert(Expert):
     def _new_belief(self) -> None:
         """A rough guess of where the object lies, taken once and then searched around:
         it must not follow the true object, which the fingers may push while closing."""
-        error = np.array([self.rng.normal(0, 0.02), self.rng.normal(0, 0.01), 0.0])
-        self.guess = self.task.object_pos(self.env.data) + error
+        self.guess: np.ndarray | None = None  # drawn at first use, after the env's reset
         self.attempt = 0
 
     def locate(self) -> np.ndarray:
+        if self.guess is None:
+            error = np.array([self.rng.normal(0, 0.02), self.rng.normal(0, 0.01), 0.0])
+            self.guess = self.task.object_pos(self.env.data) + error
         offset = SEARCH_OFFSETS[self.attempt % len(SEARCH_OFFSETS)]
         belief = self.guess + np.array([offset, 0.0, 0.0])
         # the box is in plain sight: keep the open fingers off its walls
