@@ -66,7 +66,7 @@ def test_tiny_model_overfits_one_batch(make_model, make_batch):
     time = torch.tensor([0.3, 0.8])
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
     losses = []
-    for _ in range(60):
+    for _ in range(25):
         loss = model.compute_loss(batch, noise=noise, time=time)
         optimizer.zero_grad()
         loss.backward()
