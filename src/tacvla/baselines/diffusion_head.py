@@ -4,6 +4,8 @@ condition and in the scheduler settings)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import Tensor, nn
@@ -12,8 +14,9 @@ from tacvla.baselines.config import NoiseConfig, UnetConfig
 from tacvla.baselines.unet1d import ConditionalUnet1D
 
 
-def make_scheduler(config: NoiseConfig) -> DDPMScheduler | DDIMScheduler:
-    """The diffusers scheduler the public configs use (diffusion_policy / DP3 yaml files)."""
+def make_scheduler(config: NoiseConfig) -> Any:
+    """The diffusers scheduler the public configs use (diffusion_policy / DP3 yaml files):
+    a `DDPMScheduler` or a `DDIMScheduler` (typed Any: diffusers' mixins are untyped)."""
     common = dict(
         num_train_timesteps=config.train_steps,
         beta_start=1e-4,  # ignored by squaredcos_cap_v2, kept for the linear schedules

@@ -27,6 +27,11 @@ class MinMaxNormalizer(nn.Module):
     `minimum` / `maximum` broadcast against the trailing axes of the inputs.
     """
 
+    scale: Tensor
+    offset: Tensor
+    constant: Tensor
+    minimum: Tensor
+
     def __init__(self, minimum: Tensor, maximum: Tensor) -> None:
         super().__init__()
         minimum, maximum = minimum.float(), maximum.float()

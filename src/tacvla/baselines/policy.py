@@ -35,7 +35,8 @@ FrameSpec = dict[str, tuple[FrameShape, torch.dtype]]
 
 
 class ObservationEncoder(Protocol):
-    """Turns validated raw observations into one condition vector per sample."""
+    """Turns validated raw observations into one condition vector per sample (an
+    `nn.Module`: `ImageTactileEncoder`, `PointTactileEncoder`)."""
 
     cond_dim: int
 
@@ -49,15 +50,23 @@ class ObservationEncoder(Protocol):
 
 
 class BaselineConfig(Protocol):
-    """The fields every method config (`DiffusionPolicyConfig`, `DP3Config`) has."""
+    """The fields every method config (`DiffusionPolicyConfig`, `DP3Config`, frozen
+    dataclasses) has."""
 
     method: ClassVar[str]
-    horizon: int
-    n_obs_steps: int
-    execute_steps: int
-    unet: UnetConfig
-    noise: NoiseConfig
-    training: TrainingDefaults
+
+    @property
+    def horizon(self) -> int: ...
+    @property
+    def n_obs_steps(self) -> int: ...
+    @property
+    def execute_steps(self) -> int: ...
+    @property
+    def unet(self) -> UnetConfig: ...
+    @property
+    def noise(self) -> NoiseConfig: ...
+    @property
+    def training(self) -> TrainingDefaults: ...
 
 
 class DiffusionBaseline(nn.Module):
@@ -71,7 +80,7 @@ class DiffusionBaseline(nn.Module):
         self,
         config: BaselineConfig,
         stats: Mapping[str, Mapping[str, Any]],
-        encoder: nn.Module,
+        encoder: ObservationEncoder,
         action_normalizer: MinMaxNormalizer,
         action_dim: int,
     ) -> None:

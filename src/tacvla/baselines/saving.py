@@ -27,7 +27,8 @@ _METHODS: dict[str, tuple[type, Callable[..., DiffusionBaseline]]] = {
 def save_baseline(model: DiffusionBaseline, directory: str | Path) -> Path:
     """Write `model` to `directory` atomically; returns the directory."""
     config = model.config
-    payload = {"method": config.method, "config": dataclasses.asdict(config), "stats": model.stats}
+    fields = dataclasses.asdict(config)  # type: ignore[call-overload]
+    payload = {"method": config.method, "config": fields, "stats": model.stats}
     return save_checkpoint(directory, model.state_dict(), payload)
 
 

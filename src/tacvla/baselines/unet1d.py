@@ -72,6 +72,30 @@ class FiLMResidualBlock(nn.Module):
         return self.second(h) + self.skip(x)
 
 
+class UnetLevel(nn.Module):
+    """Two FiLM residual blocks, then a resampling (stride-2 conv, transposed conv or none).
+
+    forward(x (B, C_in, L), cond) -> (features (B, C_out, L), resampled features)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        cond_dim: int,
+        kernel_size: int,
+        groups: int,
+        resample: nn.Module,
+    ) -> None:
+        super().__init__()
+        self.first = FiLMResidualBlock(in_channels, out_channels, cond_dim, kernel_size, groups)
+        self.second = FiLMResidualBlock(out_channels, out_channels, cond_dim, kernel_size, groups)
+        self.resample = resample
+
+    def forward(self, x: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        h = self.second(self.first(x, cond), cond)
+        return h, self.resample(h)
+
+
 class ConditionalUnet1D(nn.Module):
     """Noise (or sample) prediction for an action chunk.
 
@@ -98,21 +122,21 @@ class ConditionalUnet1D(nn.Module):
         cond_dim = step_embed_dim + global_cond_dim
         self.downsamplings = len(down_dims) - 1
 
-        def block(c_in: int, c_out: int) -> FiLMResidualBlock:
-            return FiLMResidualBlock(c_in, c_out, cond_dim, kernel_size, groups)
+        def level(c_in: int, c_out: int, resample: nn.Module) -> UnetLevel:
+            return UnetLevel(c_in, c_out, cond_dim, kernel_size, groups, resample)
 
-        widths = (action_dim, *down_dims)
         self.down = nn.ModuleList()
-        for level, (c_in, c_out) in enumerate(itertools.pairwise(widths)):
-            last = level == len(down_dims) - 1
-            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
-            self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), resample]))
-        self.mid = nn.ModuleList([block(down_dims[-1], down_dims[-1]) for _ in range(2)])
+        for index, (c_in, c_out) in enumerate(itertools.pairwise((action_dim, *down_dims))):
+            deepest = index == len(down_dims) - 1
+            downsample = nn.Identity() if deepest else nn.Conv1d(c_out, c_out, 3, 2, 1)
+            self.down.append(level(c_in, c_out, downsample))
+        deepest_dim = down_dims[-1]
+        self.mid = level(deepest_dim, deepest_dim, nn.Identity())
         self.up = nn.ModuleList()
         for c_out, c_in in reversed(list(itertools.pairwise(down_dims))):
             # input = this level's features concatenated with the matching skip connection
             upsample = nn.ConvTranspose1d(c_out, c_out, 4, stride=2, padding=1)
-            self.up.append(nn.ModuleList([block(2 * c_in, c_out), block(c_out, c_out), upsample]))
+            self.up.append(level(2 * c_in, c_out, upsample))
         self.head = nn.Sequential(
             ConvBlock(down_dims[0], down_dims[0], kernel_size, groups),
             nn.Conv1d(down_dims[0], action_dim, 1),
@@ -128,15 +152,12 @@ class ConditionalUnet1D(nn.Module):
         cond = torch.cat([self.step_encoder(steps), global_cond], dim=-1)  # (B, cond_dim)
         h = rearrange(x, "b h a -> b a h")
         skips = []
-        for first, second, downsample in self.down:
-            h = second(first(h, cond), cond)
-            skips.append(h)
-            h = downsample(h)
-        for mid_block in self.mid:
-            h = mid_block(h, cond)
+        for down in self.down:
+            skip, h = down(h, cond)
+            skips.append(skip)
+        _, h = self.mid(h, cond)
         # The deepest skip pairs with the mid output. The shallowest skip stays unused, as in
         # the public ConditionalUnet1D (kept so parameter counts and behaviour match).
-        for first, second, upsample in self.up:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = upsample(second(first(h, cond), cond))
+        for up in self.up:
+            _, h = up(torch.cat([h, skips.pop()], dim=1), cond)
         return rearrange(self.head(h), "b a h -> b h a")
