@@ -33,6 +33,14 @@ def test_spread_conserves_force_and_lights_a_patch():
     assert spread.argmax() != spread.size - 1  # the larger force dominates
 
 
+def test_corner_contacts_fill_the_patch_between_them():
+    corners = np.array([[-0.006, -0.01], [0.006, -0.01], [-0.006, 0.01], [0.006, 0.01]])
+    spread = spread_force(corners, np.full(4, 2.0), sigma=0.0025)
+    assert spread.sum() == pytest.approx(8.0)
+    assert spread[7, 3] > 0.5 * spread.max()  # the middle of the patch presses too
+    assert spread[0, 0] < 1e-3 and spread[14, 7] < 1e-3  # outside it stays quiet
+
+
 def test_sensor_model_saturates_and_quantizes(env_cache):
     env, _ = env_cache("tight_shaft")
     pad = TactilePad(env.model, SensorConfig(noise_std=0.0, drift_std=0.0))

@@ -77,11 +77,9 @@ class TacVLAEnv(gym.Env):
             )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
-        self.render_mode, self.image_size, self.use_point_cloud = (
-            render_mode,
-            image_size,
-            point_cloud,
-        )
+        self.render_mode = render_mode
+        self.image_size = image_size
+        self.use_point_cloud = point_cloud
         self.max_steps = max_steps or self.task.max_steps
         spec = scene.build_scene()
         self.task.build(spec)

@@ -1,9 +1,9 @@
 """The simulated tactile pad: MuJoCo contact forces -> a 15 x 8 map of sensor counts.
 
 MuJoCo reports contacts as points, so a pressed object would light one or two taxels. The
-pad instead spreads each contact's normal force over the taxel centres with a normalized
-Gaussian kernel (total force is conserved exactly), which lights a patch the size of the
-pressed area. A sensor model then turns newtons into what a piezoresistive pad read through
+pad instead spreads the contacts' normal force over the taxel centres: evenly over the
+region the contact points span, plus a normalized Gaussian kernel around each point (total
+force is conserved exactly), which lights a patch the size of the pressed area. A sensor model then turns newtons into what a piezoresistive pad read through
 an 8-bit ADC gives after the usual host calibration (REFERENCE section 6):
 
     raw   = quantize(clip(baseline + drift + COUNTS_PER_NEWTON * force + noise, 0, 255))
@@ -27,14 +27,15 @@ from tacvla import keys
 from tacvla.sim import scene
 
 ROWS, COLS = keys.TACTILE_SHAPE
-COUNTS_PER_NEWTON = 40.0
+COUNTS_PER_NEWTON = 150.0  # one taxel saturates near 1.6 N (a 23 N grasp spreads ~0.2 N)
 ADC_MAX = 255.0
 # Contact gate defaults, shared with the model's contact detector: contact when more than
 # DEFAULT_CONTACT_MIN_TAXELS taxels read above DEFAULT_CONTACT_THRESHOLD counts. The
 # threshold sits well above the noise floor (free space reads exactly 0 almost always) and
-# corresponds to 0.125 N on one taxel.
+# corresponds to 0.033 N on one taxel.
 DEFAULT_CONTACT_THRESHOLD = 5.0
 DEFAULT_CONTACT_MIN_TAXELS = 2
+PATCH_SHARE = 0.8  # share of a contact's force spread evenly over its touching region
 
 
 @dataclass(frozen=True)
@@ -64,18 +65,30 @@ def taxel_centres() -> np.ndarray:
     return np.stack([grid_x, grid_z], axis=-1)
 
 
-def spread_force(points: np.ndarray, forces: np.ndarray, sigma: float) -> np.ndarray:
+def spread_force(
+    points: np.ndarray, forces: np.ndarray, sigma: float, patch_share: float = PATCH_SHARE
+) -> np.ndarray:
     """Spread point forces over the taxels.
 
     points: (N, 2) contact positions (x, z) in the pad frame; forces: (N,) normal forces (N).
+    MuJoCo puts a flat-on-flat contact's points at the corners of the touching region, so
+    `patch_share` of the total force is spread uniformly over the rectangle those points
+    span (grown by `sigma`) and the rest with a Gaussian kernel around each point.
     Returns (15, 8) newtons whose sum equals `forces.sum()`.
     """
     centres = taxel_centres().reshape(-1, 2)  # (120, 2)
     out = np.zeros(ROWS * COLS)
+    if len(points) == 0:
+        return out.reshape(ROWS, COLS)
     for point, force in zip(points, forces, strict=True):
         d2 = np.sum((centres - point) ** 2, axis=-1)  # (120,)
         weights = np.exp(-0.5 * d2 / sigma**2)
-        out += force * weights / weights.sum()
+        out += (1.0 - patch_share) * force * weights / weights.sum()
+    low, high = points.min(axis=0) - sigma, points.max(axis=0) + sigma
+    inside = np.all((centres >= low) & (centres <= high), axis=-1)  # (120,)
+    if not inside.any():  # a patch smaller than one taxel: its nearest taxel
+        inside[np.argmin(np.sum((centres - points.mean(axis=0)) ** 2, axis=-1))] = True
+    out += patch_share * forces.sum() * inside / inside.sum()
     return out.reshape(ROWS, COLS)
 
 
