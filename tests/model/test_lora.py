@@ -17,8 +17,8 @@ from tacvla.model.weights import load_pi05_weights
 
 def _lora_size(g: GemmaConfig, rank: int, backbone: bool) -> int:
     """LoRA parameters of one transformer: rank * (in + out) per wrapped projection. In the
-    backbone's last layer only q/k/v are wrapped: its output is never read (only its keys
-    and values), so o_proj and the MLP would get no gradient."""
+    backbone's last layer only k/v are wrapped: its output is never read (only its keys and
+    values), so q_proj, o_proj and the MLP would get no gradient."""
     q, kv = g.num_heads * g.head_dim, g.num_kv_heads * g.head_dim
     in_out = [
         (g.width, q),  # q_proj
@@ -30,7 +30,7 @@ def _lora_size(g: GemmaConfig, rank: int, backbone: bool) -> int:
         (g.mlp_dim, g.width),  # down_proj
     ]
     per_layer = sum(i + o for i, o in in_out)
-    unused = sum(i + o for i, o in in_out[3:]) if backbone else 0
+    unused = sum(i + o for i, o in (in_out[0], *in_out[3:])) if backbone else 0
     return rank * (g.depth * per_layer - unused)
 
 

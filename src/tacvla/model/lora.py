@@ -6,9 +6,10 @@ attention q/k/v/o and the MLP gate/up/down. `ModelConfig.fully_trained_modules` 
 trains fully (the tactile encoder, the action and time heads, a vision tower that starts from
 scratch); every other parameter is frozen.
 
-One deliberate difference from openpi: the last backbone layer's `o_proj` and MLP are not
-adapted. pi0.5 reads only the prefix's keys and values, never the backbone's output, so
-adapters there would get no gradient (and DDP would stop on the unused parameters).
+One deliberate difference from openpi: in the last backbone layer only k_proj and v_proj are
+adapted. pi0.5 reads only the prefix's keys and values there, never the backbone's output, so
+adapters on its q_proj, o_proj and MLP would get zero or no gradient (and DDP would stop on
+the unused parameters).
 
 Adapters are injected in place (`peft.inject_adapter_in_model`), so the model keeps its
 class and its parameter names gain only `.base_layer` / `.lora_{A,B}.default` under the
@@ -35,7 +36,7 @@ def _pattern(prefix: str, projections: tuple[str, ...]) -> str:
 def _unused_by_actions(config: ModelConfig) -> str:
     """Regex for the projections whose output no action depends on (see module docstring)."""
     last = config.language.depth - 1
-    return rf"(.*\.)?{re.escape(LANGUAGE_PREFIX)}\.layers\.{last}\.(self_attn\.o_proj|mlp\.\w+)"
+    return rf"(.*\.)?{re.escape(LANGUAGE_PREFIX)}\.layers\.{last}\.(self_attn\.[qo]_proj|mlp\.\w+)"
 
 
 def lora_config(config: ModelConfig):  # -> peft.LoraConfig
