@@ -3,8 +3,9 @@
 MuJoCo reports contacts as points, so a pressed object would light one or two taxels. The
 pad instead spreads the contacts' normal force over the taxel centres: evenly over the
 region the contact points span, plus a normalized Gaussian kernel around each point (total
-force is conserved exactly), which lights a patch the size of the pressed area. A sensor model then turns newtons into what a piezoresistive pad read through
-an 8-bit ADC gives after the usual host calibration (REFERENCE section 6):
+force is conserved exactly), which lights a patch the size of the pressed area. A sensor
+model then turns newtons into what a piezoresistive pad read through an 8-bit ADC gives
+after the usual host calibration (REFERENCE section 6):
 
     raw   = quantize(clip(baseline + drift + COUNTS_PER_NEWTON * force + noise, 0, 255))
     value = clip(raw - calibrated_baseline - noise_floor, 0, inf)
