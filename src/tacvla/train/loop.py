@@ -85,11 +85,15 @@ def _run(
     output = Path(config.output_dir)
     checkpoint = output / CHECKPOINT_DIR
     resuming = config.resume and checkpoint.is_dir()
+    # Models get the statistics as plain JSON values (lists), the form they are stored in,
+    # so a fresh run and a resumed one (which reads them back) build identical models.
     if resuming:
-        stats = _arrays(json.loads((output / STATS_FILE).read_text()))
-    elif context.is_main:
-        output.mkdir(parents=True, exist_ok=True)
-        (output / STATS_FILE).write_text(json.dumps(_jsonable(stats)))
+        stats = json.loads((output / STATS_FILE).read_text())
+    else:
+        stats = _jsonable(stats)
+        if context.is_main:
+            output.mkdir(parents=True, exist_ok=True)
+            (output / STATS_FILE).write_text(json.dumps(stats))
     if config.batch_size % context.world_size:
         raise ValueError(
             f"batch_size {config.batch_size} must divide evenly over {context.world_size} workers"
@@ -274,15 +278,8 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
 def _jsonable(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, torch.Tensor | np.ndarray):
+    if isinstance(value, torch.Tensor | np.ndarray | np.generic):
         return value.tolist()
     if isinstance(value, Sequence) and not isinstance(value, str):
         return [_jsonable(v) for v in value]
     return value
-
-
-def _arrays(value: Any) -> Any:
-    # The inverse of `_jsonable` for a stats tree: leaves come back as numpy arrays.
-    if isinstance(value, Mapping):
-        return {k: _arrays(v) for k, v in value.items()}
-    return np.atleast_1d(np.asarray(value))
