@@ -47,7 +47,11 @@ COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for e
 # Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
 # trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
 # afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
-FAST_SAMPLING = {"diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10")}
+# The simulator's state is 17-D; TacVLA's padded state width must hold it.
+MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
+    "diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10"),
+    **{m: ("max_state_dim=32",) for m in ("tacvla", "no_gating", "no_tactile")},
+}
 
 
 @dataclass(frozen=True)
@@ -72,7 +76,7 @@ class Profile:
     extra_conditions: tuple[str, ...] = ()
     model_configs: dict[str, str] = field(default_factory=dict)  # method -> config name
     model_overrides: dict[str, tuple[str, ...]] = field(
-        default_factory=lambda: dict(FAST_SAMPLING)
+        default_factory=lambda: dict(MODEL_OVERRIDES)
     )  # method -> KEY=VALUE overrides
     eval_workers: int = 2
 
@@ -110,7 +114,7 @@ PROFILES: dict[str, Profile] = {
                 "nothing about the methods; run `--profile full` for that."
             ),
             demos_per_task=2,
-            train_steps=30,
+            train_steps=20,
             batch_size=8,
             warmup_steps=5,
             ema_decay=0.0,
@@ -296,6 +300,16 @@ def write_results(
         "",
         f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{_commit()}`. "
         f"Wall time {wall_s / 60:.1f} min. Cells: k/N, rate, [95% Wilson interval] in percent.",
+        "",
+    ]
+    lines += [
+        "Deviations from the paper, forced by a 2-core CPU and no model hub: the TacVLA family "
+        "is trained from scratch (no `pi05_base` weights offline) with the named model config "
+        f"{profile.model_configs or '(method defaults: tiny, dp_small, dp3_small)'} and "
+        f"lr {profile.tacvla_lr:g}; Diffusion Policy samples with DDIM in 10 steps instead of "
+        "DDPM 100. Overrides per method: "
+        + "; ".join(f"{m}: {' '.join(o)}" for m, o in profile.model_overrides.items())
+        + ".",
         "",
     ]
     if skipped:
