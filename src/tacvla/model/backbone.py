@@ -2,7 +2,7 @@
 language model, assembled from `transformers` modules under PaliGemma's parameter names.
 
 Key layout (`lerobot/pi05_base` without its leading `model.`):
-    paligemma_with_expert.paligemma.model.vision_tower.vision_model.*   (HF SiglipVisionModel)
+    paligemma_with_expert.paligemma.model.vision_tower.vision_model.*   (SiglipVisionModel)
     paligemma_with_expert.paligemma.model.multi_modal_projector.linear.{weight,bias}
     paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight
     paligemma_with_expert.paligemma.model.language_model.layers.N.self_attn.{q,k,v,o}_proj.weight
@@ -103,6 +103,20 @@ class Projector(nn.Module):
         self.linear = nn.Linear(vision_width, width)
 
 
+class VisionTower(nn.Module):
+    """Holds the SigLIP model as `vision_model`, the name pi05_base (saved with transformers
+    4.x, where SiglipVisionModel nested its transformer there) uses; transformers 5 flattened
+    that level away."""
+
+    def __init__(self, config: transformers.SiglipVisionConfig) -> None:
+        super().__init__()
+        self.vision_model = transformers.SiglipVisionModel(config)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, R, R) -> (B, N, Dv) patch tokens after SigLIP's final layer norm."""
+        return self.vision_model(pixel_values=pixels).last_hidden_state
+
+
 class PaliGemmaModel(nn.Module):
     """Vision tower + projector + language model."""
 
@@ -117,13 +131,13 @@ class PaliGemmaModel(nn.Module):
             patch_size=vision.patch_size,
             vision_use_head=False,  # PaliGemma reads the patch tokens, not a pooled vector
         )
-        self.vision_tower = transformers.SiglipVisionModel(vision_config)
+        self.vision_tower = VisionTower(vision_config)
         self.multi_modal_projector = Projector(vision.width, language.width)
         self.language_model = LanguageModel(language, vocab_size)
 
     def embed_image(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3, R, R) in [-1, 1] -> (B, N, D) image tokens (not scaled, as in PaliGemma)."""
-        patches = self.vision_tower(pixel_values=pixels).last_hidden_state  # (B, N, Dv)
+        patches = self.vision_tower(pixels)  # (B, N, Dv)
         return self.multi_modal_projector.linear(patches)
 
 

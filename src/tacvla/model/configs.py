@@ -208,7 +208,7 @@ class ModelConfig:
             vocab_size=min(self.vocab_size, 512),
             tokenizer="ascii",  # needs no files; the real tokenizers have their own tests
             tactile=dataclasses.replace(self.tactile, hidden_dim=32, token_dim=16),
-            max_prompt_len=min(self.max_prompt_len, 160),
+            max_prompt_len=160,  # ascii: one token per character
             action_horizon=4,
         )
 
@@ -257,7 +257,7 @@ def _gemma3_270m() -> ModelConfig:
         ),
         vocab_size=262_144,
         tokenizer="gemma3",
-        max_prompt_len=64,
+        max_prompt_len=128,  # Gemma 3 spells numbers digit by digit: ~4 tokens per state dim
         action_horizon=10,
     )
 
