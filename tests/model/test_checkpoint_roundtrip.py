@@ -1,0 +1,30 @@
+"""save_pretrained / load_pretrained reproduce the model exactly."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tacvla.model import load_pretrained, save_pretrained
+
+
+@pytest.mark.parametrize("mode", ["gated", "none"])
+def test_round_trip_reproduces_actions(tmp_path, make_model, make_batch, mode):
+    model = make_model(tactile_mode=mode, **{"tactile.contact_threshold": 33.0})
+    save_pretrained(model, tmp_path / "ckpt")
+    loaded = load_pretrained(tmp_path / "ckpt")
+    assert loaded.config == model.config
+    assert loaded.stats == model.stats
+    batch = make_batch(model, 2, touching=True)
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    expected = model.sample(model.make_observation(batch), noise=noise).actions
+    actual = loaded.sample(loaded.make_observation(batch), noise=noise).actions
+    assert torch.equal(actual, expected)
+
+
+def test_load_refuses_a_foreign_checkpoint(tmp_path):
+    from tacvla.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "other", {"w": torch.zeros(1)}, {"format": "something-else"})
+    with pytest.raises(ValueError, match="expected a tacvla-policy-v1 checkpoint"):
+        load_pretrained(tmp_path / "other")
