@@ -3,7 +3,7 @@ the paper's five tasks, scripted experts and a gymnasium environment.
 
     env = make_env("tight_shaft", seed=0)
     expert = make_expert(env)
-    obs, info = env.reset(); expert.reset(seed=0)
+    obs, info = env.reset(); expert.reset(seed=0)  # the expert after the env
     obs, reward, terminated, truncated, info = env.step(expert.act(obs))
 """
 
@@ -11,16 +11,26 @@ from tacvla.sim.env import TacVLAEnv, make_env
 from tacvla.sim.experts import make_expert
 from tacvla.sim.perturbations import CONDITIONS
 from tacvla.sim.spaces import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES
+from tacvla.sim.tactile_pad import (
+    DEFAULT_CONTACT_MIN_TAXELS,
+    DEFAULT_CONTACT_THRESHOLD,
+    contact_flag,
+)
 from tacvla.sim.tasks import TASKS
+from tacvla.sim.video import render_episode_video
 
 __all__ = [
     "ACTION_DIM",
     "ACTION_NAMES",
     "CONDITIONS",
+    "DEFAULT_CONTACT_MIN_TAXELS",
+    "DEFAULT_CONTACT_THRESHOLD",
     "STATE_DIM",
     "STATE_NAMES",
     "TASKS",
     "TacVLAEnv",
+    "contact_flag",
     "make_env",
     "make_expert",
+    "render_episode_video",
 ]
