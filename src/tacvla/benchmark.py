@@ -253,27 +253,25 @@ def _evaluate(
     profile: Profile, cache: Path, method: str, unit: str, policy: Path, root: Path
 ) -> None:
     output = cache / "eval" / method
-    seeds = eval_seeds(profile.episodes)
-    cells = [(t, c) for t, c in profile.cells() if unit in ("all", t)]
-    for condition in dict.fromkeys(c for _, c in cells):
-        tasks = tuple(t for t, c in cells if c == condition)
-        marker = output / f"{unit}.{condition}"
-        if _done(marker):
-            continue
-        plan = EvalPlan(
-            tasks=tasks,
-            conditions=(condition,),
-            seeds=seeds,
-            max_steps=profile.max_steps,
-            image_size=profile.image_size,
-            workers=profile.eval_workers,
-            method_label=method,
-            video_episodes=1 if condition == "nominal" else 0,
-        )
-        tick = time.perf_counter()
-        records = evaluate(PolicySource(checkpoint=str(policy)), plan, output)
-        _record_cost(root, f"eval/{method}", (time.perf_counter() - tick) / len(records))
-        _mark_done(marker)
+    marker = output / unit
+    if _done(marker):
+        return
+    plan = EvalPlan(
+        cells=tuple((t, c) for t, c in profile.cells() if unit in ("all", t)),
+        seeds=eval_seeds(profile.episodes),
+        max_steps=profile.max_steps,
+        image_size=profile.image_size,
+        workers=profile.eval_workers,
+        method_label=method,
+        videos=2,  # the first seed of the first two nominal cells
+    )
+    tick = time.perf_counter()
+    before = len(read_records(output / EPISODES_FILE))
+    evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+    ran = len(read_records(output / EPISODES_FILE)) - before
+    if ran:
+        _record_cost(root, f"eval/{method}", (time.perf_counter() - tick) / ran)
+    _mark_done(marker)
 
 
 # --- report --------------------------------------------------------------------------------

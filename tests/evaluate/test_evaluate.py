@@ -79,9 +79,13 @@ def test_parallel_workers_give_the_same_records(tmp_path, exported):
 
 
 def test_report_writes_tables_with_intervals_and_the_figure(tmp_path, exported):
-    records = evaluate(PolicySource(checkpoint=exported), _plan(video_episodes=1), tmp_path)
+    records = evaluate(PolicySource(checkpoint=exported), _plan(videos=3), tmp_path)
     videos = sorted(p.name for p in (tmp_path / "videos").iterdir())
-    assert len(videos) == 4 and "tight_shaft_nominal_seed100.mp4" in videos  # first seed only
+    assert videos == [  # the first seed of the first three cells
+        "in_box_nominal_seed100.mp4",
+        "tight_shaft_block_camera_seed100.mp4",
+        "tight_shaft_nominal_seed100.mp4",
+    ]
     report = write_report(cells_from_records(records), tmp_path, ["scripted"])
     text = report.read_text()
     assert "| Scripted | 2/3 67% [21, 94] | 66.7% | 2/3 67% [21, 94] |" in text

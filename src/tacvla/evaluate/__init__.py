@@ -55,8 +55,8 @@ class EvalArgs:
     execute_steps: int | None = None
     max_steps: int | None = None
     workers: int = 1
-    videos: int = 1
-    """Rollout videos (with the tactile overlay) for the first N seeds of every cell."""
+    videos: int = 2
+    """Rollout videos (with the tactile overlay): the first seed of the first N cells."""
     image_size: int = 96
     output_dir: str = "outputs/eval"
 
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=args.workers,
-        video_episodes=args.videos,
+        videos=args.videos,
     )
     output = Path(args.output_dir)
     records = evaluate(source, plan, output)

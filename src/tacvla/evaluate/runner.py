@@ -9,7 +9,7 @@ loading the policy once.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,13 +71,19 @@ class EvalPlan:
 
     tasks: tuple[str, ...] = ALL_TASKS
     conditions: tuple[str, ...] = ("nominal",)
+    cells: tuple[tuple[str, str], ...] | None = None  # (task, condition); None: tasks x conditions
     seeds: tuple[int, ...] = ()
     execute_steps: int | None = None  # None: the method's own (TacVLA 5 of 10, DP 8 of 16)
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
     method_label: str | None = None  # the id written in the records; None: the policy's
-    video_episodes: int = 0  # render the first N episodes (lowest seed) per cell as mp4
+    videos: int = 0  # render the lowest-seed episode of the first N cells as mp4
+
+    def cell_list(self) -> tuple[tuple[str, str], ...]:
+        """(task, condition) pairs to run: `cells`, or every task under every condition."""
+        return self.cells or tuple((t, c) for t in self.tasks for c in self.conditions)
+
     env_factory: EnvFactory = field(default=sim_env)
 
 
@@ -86,7 +92,7 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     of this plan's jobs (earlier ones included)."""
     output = Path(output_dir)
     path = output / EPISODES_FILE
-    jobs = [(t, c, s) for t in plan.tasks for c in plan.conditions for s in plan.seeds]
+    jobs = [(t, c, s) for t, c in plan.cell_list() for s in plan.seeds]
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
@@ -142,7 +148,7 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
             task, condition, plan.image_size, _WORKER["point_cloud"]
         )
     env, prompt = envs[(task, condition)]
-    video = _video_recorder(plan, seed)
+    video = _video_recorder(plan, task, condition, seed)
     fields = run_episode(
         _WORKER["policy"],
         env,
@@ -177,6 +183,6 @@ class _EpisodeFrames:
             render_episode_video(self.cameras, self.tactile, self.contact, path)
 
 
-def _video_recorder(plan: EvalPlan, seed: int) -> _EpisodeFrames | None:
-    first_seeds: Sequence[int] = sorted(plan.seeds)[: plan.video_episodes]
-    return _EpisodeFrames() if seed in first_seeds else None
+def _video_recorder(plan: EvalPlan, task: str, condition: str, seed: int) -> _EpisodeFrames | None:
+    filmed = plan.cell_list()[: plan.videos]
+    return _EpisodeFrames() if (task, condition) in filmed and seed == min(plan.seeds) else None
