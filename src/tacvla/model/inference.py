@@ -1,0 +1,129 @@
+"""`TacVLAChunkPolicy`: one raw observation frame in, one action chunk out (the
+`tacvla.interface.ChunkPolicy` that evaluation, the server and the robot call).
+
+The contact flag goes through an optional debouncer (off by default) and then overrides the
+model's detector for that frame. When the gate is closed the tactile tokens are left out of
+the sequence entirely (`drop_closed_tactile`), which gives the same actions as keeping them
+masked and skips their cost.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tacvla import keys
+from tacvla.interface import InferResult
+from tacvla.model.build import build_policy_model, load_pretrained
+from tacvla.model.fakes import fake_stats
+from tacvla.model.policy import TacVLAPolicyModel
+from tacvla.model.preprocess import as_tensor
+from tacvla.model.tactile import ContactDebouncer
+
+
+class TacVLAChunkPolicy:
+    """Wraps a `TacVLAPolicyModel` for single-frame inference.
+
+    prompt: used when an observation carries no `keys.PROMPT`. debounce_on / debounce_off:
+    consecutive frames needed to switch the contact flag on / off (1 = no debouncing).
+    """
+
+    def __init__(
+        self,
+        model: TacVLAPolicyModel,
+        prompt: str | None = None,
+        num_steps: int | None = None,
+        debounce_on: int = 1,
+        debounce_off: int = 1,
+        drop_closed_tactile: bool = True,
+    ) -> None:
+        self.model = model.eval()
+        self.prompt = prompt
+        self.num_steps = num_steps
+        self.drop_closed_tactile = drop_closed_tactile
+        self.debouncer = ContactDebouncer(debounce_on, debounce_off)
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        config = self.model.config
+        resolution = config.vision.image_size
+        spec: dict[str, dict[str, Any]] = {
+            keys.image_key(cam): {"shape": [resolution, resolution, 3], "dtype": "uint8"}
+            for cam in config.cameras
+        }
+        spec[keys.STATE] = {"shape": [self.model.state_dim], "dtype": "float32"}
+        if config.tactile_mode != "none":
+            spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
+        return {
+            "action_horizon": config.action_horizon,
+            "action_dim": self.model.action_dim,
+            "prompt": self.prompt,
+            "observation_spec": spec,
+            "model_config": config.name,
+            "tactile_mode": config.tactile_mode,
+        }
+
+    def reset(self) -> None:
+        self.debouncer.reset()
+
+    @torch.no_grad()
+    def infer(self, observation: Mapping[str, Any]) -> InferResult:
+        """`observation`: one frame (no batch axis) keyed by `tacvla.keys`; images may have
+        any size (they are resized with padding). Raises ValueError naming a bad key."""
+        prompt = observation.get(keys.PROMPT, self.prompt)
+        if not isinstance(prompt, str):
+            raise ValueError(
+                f"{keys.PROMPT}: expected a str in the observation or a default prompt, "
+                f"got {type(prompt).__name__}"
+            )
+        batch: dict[str, Any] = {keys.PROMPT: [prompt]}
+        for key, value in observation.items():
+            if key != keys.PROMPT:
+                batch[key] = np.asarray(value)[None]
+        device = self.model.device
+        contact = activity = None
+        if keys.TACTILE in batch:
+            tactile = as_tensor(batch, keys.TACTILE, device)
+            if tactile.shape[1:] != keys.TACTILE_SHAPE:
+                raise ValueError(
+                    f"{keys.TACTILE}: expected shape {keys.TACTILE_SHAPE}, "
+                    f"got {tuple(tactile.shape[1:])}"
+                )
+            detected, activity = self.model.contact_detector(tactile)
+            flag = self.debouncer.update(bool(detected[0]))
+            contact = torch.tensor([flag], device=device)
+        obs = self.model.make_observation(batch, contact=contact)
+        sample = self.model.sample(
+            obs, num_steps=self.num_steps, drop_closed_tactile=self.drop_closed_tactile
+        )
+        return {
+            "actions": sample.actions[0].float().cpu().numpy(),  # (H, A)
+            "contact": self.model.gate is not None and bool(sample.contact[0]),
+            "tactile_activity": 0.0 if activity is None else float(activity[0]),
+        }
+
+
+def load_policy(
+    checkpoint_dir: str | Path, device: str = "cpu", **kwargs: Any
+) -> TacVLAChunkPolicy:
+    """A `TacVLAChunkPolicy` for a checkpoint written by `save_pretrained`."""
+    return TacVLAChunkPolicy(load_pretrained(checkpoint_dir, device), **kwargs)
+
+
+def random_policy(
+    config_name: str,
+    state_dim: int,
+    action_dim: int,
+    prompt: str | None = None,
+    seed: int = 0,
+    **overrides: Any,
+) -> TacVLAChunkPolicy:
+    """A randomly initialized policy (no weights read), e.g. for `tacvla serve --random-init`;
+    its normalization statistics span [-1, 1] for state and actions."""
+    torch.manual_seed(seed)
+    model = build_policy_model(config_name, fake_stats(state_dim, action_dim), **overrides)
+    return TacVLAChunkPolicy(model, prompt=prompt)

@@ -1,0 +1,81 @@
+"""The ChunkPolicy wrapper: single frames in, chunks out, debouncing, loading."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tacvla import keys
+from tacvla.interface import ChunkPolicy
+from tacvla.model import save_pretrained
+from tacvla.model.inference import TacVLAChunkPolicy, load_policy, random_policy
+
+
+def _frame(make_batch, model, touching: bool) -> dict:
+    batch = make_batch(model, 1, touching=touching)
+    frame = {k: np.asarray(v[0]) for k, v in batch.items() if k not in (keys.PROMPT,)}
+    del frame[keys.ACTION], frame[keys.ACTION_IS_PAD]
+    frame[keys.PROMPT] = batch[keys.PROMPT][0]
+    return frame
+
+
+def test_infer_returns_an_unnormalized_chunk(make_model, make_batch):
+    model = make_model()
+    policy = TacVLAChunkPolicy(model)
+    assert isinstance(policy, ChunkPolicy)
+    meta = policy.metadata
+    assert meta["action_horizon"] == model.config.action_horizon
+    assert meta["action_dim"] == model.action_dim
+    assert meta["observation_spec"][keys.TACTILE]["shape"] == [15, 8]
+    for touching in (False, True):
+        frame = _frame(make_batch, model, touching)
+        result = policy.infer(frame)
+        assert result["actions"].shape == (model.config.action_horizon, model.action_dim)
+        assert result["actions"].dtype == np.float32
+        assert result["contact"] is touching
+        assert result["tactile_activity"] == (16.0 if touching else 0.0)
+        # Same noise through the model with the tactile tokens kept (masked or open).
+        torch.manual_seed(3)
+        fast = policy.infer(frame)["actions"]
+        torch.manual_seed(3)
+        batch = {k: (v if k == keys.PROMPT else np.asarray(v)[None]) for k, v in frame.items()}
+        batch[keys.PROMPT] = [frame[keys.PROMPT]]
+        slow = model.sample_actions(batch)[0].numpy()
+        np.testing.assert_allclose(fast, slow, atol=1e-5)
+
+
+def test_debounced_contact_and_reset(make_model, make_batch):
+    model = make_model()
+    policy = TacVLAChunkPolicy(model, debounce_on=2)
+    touch = _frame(make_batch, model, touching=True)
+    assert [policy.infer(touch)["contact"] for _ in range(3)] == [False, True, True]
+    policy.reset()
+    assert policy.infer(touch)["contact"] is False
+
+
+def test_prompt_default_and_errors(make_model, make_batch):
+    model = make_model()
+    frame = _frame(make_batch, model, touching=False)
+    del frame[keys.PROMPT]
+    with pytest.raises(ValueError, match="prompt: expected a str"):
+        TacVLAChunkPolicy(model).infer(frame)
+    assert TacVLAChunkPolicy(model, prompt="Pick.").infer(frame)["actions"].shape[0] == 4
+    frame[keys.TACTILE] = frame[keys.TACTILE][:5]
+    with pytest.raises(ValueError, match=r"observation\.tactile: expected shape"):
+        TacVLAChunkPolicy(model, prompt="Pick.").infer(frame)
+
+
+def test_load_policy_and_random_policy(tmp_path, make_model, make_batch):
+    model = make_model()
+    save_pretrained(model, tmp_path / "ckpt")
+    loaded = load_policy(tmp_path / "ckpt", prompt="Pick.")
+    assert loaded.metadata["prompt"] == "Pick."
+    frame = _frame(make_batch, model, touching=True)
+    torch.manual_seed(0)
+    expected = TacVLAChunkPolicy(model).infer(frame)["actions"]
+    torch.manual_seed(0)
+    np.testing.assert_array_equal(loaded.infer(frame)["actions"], expected)
+    policy = random_policy("tiny", state_dim=model.state_dim, action_dim=3, prompt="Pick.")
+    frame.pop(keys.PROMPT)
+    assert policy.infer(frame)["actions"].shape == (10, 3)
