@@ -75,7 +75,7 @@ def test_tacvla_serve_command_with_api_key(tmp_path):
     with socket.socket() as probe:  # a free loopback port for the child process
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    serve = ["serve", "--config", "tiny", "--random-init", "--port", str(port)]
+    serve = ["serve", "--config", "tiny", "--random-init", "--port", str(port), "--prompt", "Go."]
     command = [sys.executable, "-m", "tacvla.cli", *serve]
     env = os.environ | {"TACVLA_API_KEY": "k3y"}
     child = subprocess.Popen(command, env=env, stderr=subprocess.PIPE, text=True)
@@ -92,6 +92,7 @@ def test_tacvla_serve_command_with_api_key(tmp_path):
         with RemotePolicy(f"ws://127.0.0.1:{port}", api_key="k3y") as remote:
             spec = remote.metadata["observation_spec"]
             observation = {key: np.zeros(e["shape"], e["dtype"]) for key, e in spec.items()}
+            assert remote.metadata["prompt"] == "Go."
             assert remote.infer(observation)["actions"].shape[1] == 7
     finally:
         child.terminate()

@@ -268,8 +268,8 @@ class ServeArgs:
     """robot state dimension (with --random-init)"""
     action_dim: int = 7
     """robot action dimension (with --random-init)"""
-    prompt: str = "Disassemble the object from the shaft and place it in the bowl."
-    """default prompt (with --random-init); clients may send their own"""
+    prompt: str | None = None
+    """default prompt for requests without one (clients may always send their own)"""
     host: str = "127.0.0.1"
     """interface to bind; 0.0.0.0 exposes the policy to the network"""
     port: int = 8000
@@ -287,7 +287,8 @@ def _load_policy(args: ServeArgs) -> ChunkPolicy:
     from tacvla.model import inference
 
     if args.checkpoint is not None:
-        return inference.load_policy(args.checkpoint, device=args.device)
+        extra = {} if args.prompt is None else {"prompt": args.prompt}
+        return inference.load_policy(args.checkpoint, device=args.device, **extra)
     assert args.config is not None
     return inference.random_policy(args.config, args.state_dim, args.action_dim, prompt=args.prompt)
 
