@@ -265,12 +265,12 @@ def _evaluate(
         method_label=method,
         videos=2,  # the first seed of the first two nominal cells
     )
-    tick = time.perf_counter()
     before = len(read_records(output / EPISODES_FILE))
     evaluate(PolicySource(checkpoint=str(policy)), plan, output)
-    ran = len(read_records(output / EPISODES_FILE)) - before
-    if ran:
-        _record_cost(root, f"eval/{method}", (time.perf_counter() - tick) / ran)
+    new = read_records(output / EPISODES_FILE)[before:]
+    if new:  # a worker's seconds per control step (policy + simulation)
+        seconds = sum(r.wall_s for r in new) / max(1, sum(r.steps for r in new))
+        _record_cost(root, f"eval_step/{method}", seconds)
     _mark_done(marker)
 
 
@@ -360,8 +360,10 @@ def _protocol_text(profile: Profile) -> str:
 # --- plan and cost estimate ----------------------------------------------------------------
 
 # Used until a run on this machine has measured its own (REFERENCE section 7 and the first
-# runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per episode.
-DEFAULT_COSTS = {"collect": 15.0, "train": 0.5, "eval": 15.0}
+# runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per
+# control step of an evaluation episode.
+DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.1}
+LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
 
 
 def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -> str:
@@ -369,19 +371,34 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
     units = len(profile.tasks) if profile.protocol == "per_task" else 1
     cells = profile.cells()
 
-    def cost(prefix: str, default: str, scale: float = 1.0) -> float:
+    def mean_cost(prefix: str, default: float) -> float:
         found = [v for k, v in costs.items() if k.startswith(prefix)]
-        return sum(found) / len(found) if found else DEFAULT_COSTS[default] * scale
+        return sum(found) / len(found) if found else default
 
-    collect_s = sum(cost(f"collect/{t}", "collect") * profile.demos_per_task for t in profile.tasks)
-    train_s = {
-        m: units
-        * profile.train_steps
-        * cost(f"train/{m}/batch{profile.batch_size}", "train", profile.batch_size / 32)
+    def step_cost(method: str) -> float:
+        # Measured at some batch size b0: scale linearly to the profile's batch.
+        measured = {
+            int(k.rsplit("batch", 1)[1]): v
+            for k, v in costs.items()
+            if k.startswith(f"train/{method}/batch")
+        }
+        if not measured:
+            return DEFAULT_COSTS["train"] * profile.batch_size / 32
+        b0 = min(measured, key=lambda b: abs(b - profile.batch_size))
+        return measured[b0] * profile.batch_size / b0
+
+    collect_s = sum(
+        mean_cost(f"collect/{t}", DEFAULT_COSTS["collect"]) * profile.demos_per_task
+        for t in profile.tasks
+    )
+    train_s = {m: units * profile.train_steps * step_cost(m) for m in profile.methods}
+    steps = profile.max_steps or LONGEST_EPISODE
+    eval_s = {
+        m: len(cells) * profile.episodes * steps
+        * mean_cost(f"eval_step/{m}", DEFAULT_COSTS["eval_step"])
+        / max(1, profile.eval_workers)
         for m in profile.methods
-    }
-    eval_s = {m: len(cells) * profile.episodes * cost(f"eval/{m}", "eval") for m in profile.methods}
-    eval_s = {m: s / max(1, profile.eval_workers) for m, s in eval_s.items()}
+    }  # fmt: skip
     total = collect_s + sum(train_s.values()) + sum(eval_s.values())
     lines = [
         f"benchmark `{profile.name}`: {_protocol_text(profile)}",
