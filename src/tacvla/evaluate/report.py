@@ -154,7 +154,7 @@ def plot_condition_bars(
     bars = [(m, cond) for m in methods for cond in conditions]
     width = 0.8 / len(bars)
     colours = plt.get_cmap("tab10")
-    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks)), 3.8))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks)), 3.2 + 0.18 * len(bars)))
     for i, (method, condition) in enumerate(bars):
         xs, heights, errors = [], [], [[], []]
         for j, task in enumerate(tasks):
@@ -181,7 +181,7 @@ def plot_condition_bars(
     ax.set_xticks(range(len(tasks)), [TASK_LABELS.get(t, t) for t in tasks])
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncols=2, loc="upper right")
+    ax.legend(fontsize=7, ncols=2, loc="upper center", bbox_to_anchor=(0.5, -0.12))
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=130)

@@ -9,6 +9,7 @@ their normalization statistics and hands both to it.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -54,6 +55,8 @@ def train_on_datasets(config: TrainConfig) -> TrainResult:
 def main(argv: list[str] | None = None) -> None:
     config = tyro.cli(TrainConfig, args=sys.argv[1:] if argv is None else argv)
     result = train_on_datasets(config)
+    if os.environ.get("RANK", "0") != "0":
+        return  # under torchrun only the first worker reports
     where = result.policy_dir or f"{result.output_dir} (stopped early; --resume continues)"
     print(f"trained {config.method} for {result.step} steps, last loss {result.last_loss:.4f}")
     print(f"policy: {where}")

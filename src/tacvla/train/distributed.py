@@ -59,7 +59,11 @@ def wrap_for_training(model: torch.nn.Module, context: DistContext) -> torch.nn.
     wrapped: torch.nn.Module = LossModule(model)
     if context.world_size > 1:
         device_ids = [context.device.index] if context.device.type == "cuda" else None
-        wrapped = torch.nn.parallel.DistributedDataParallel(wrapped, device_ids=device_ids)
+        # find_unused_parameters: some parameters legitimately get no gradient in a step
+        # (TacVLA's last backbone layer feeds no action; the no-tactile ablation's encoder).
+        wrapped = torch.nn.parallel.DistributedDataParallel(
+            wrapped, device_ids=device_ids, find_unused_parameters=True
+        )
     return wrapped
 
 
