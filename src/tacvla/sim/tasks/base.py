@@ -1,5 +1,6 @@
 """What every task shares: the graspable object, the jointed mount that holds it (the
-mechanism), success, and the phase machine the scripted experts run.
+mechanism), the per-episode randomization, and success. (The experts' shared phase
+machine lives in `tacvla.sim.expert`.)
 
 A mechanism is a chain of joints fixed on the table ("carrier"), whose last body is welded
 to the free object. Each joint may be locked by an equality constraint that the task
@@ -22,6 +23,7 @@ OBJECT_GEOM = "object_geom"
 WELD = "mount_weld"
 LIFT_JOINT = "lift"
 _EPS = 1e-3
+SEATED = 0.002  # m: the lift counts as at the bottom of its travel
 
 
 @dataclass(frozen=True)
@@ -39,8 +41,9 @@ class CarrierJoint:
 
 @dataclass
 class Task:
-    """Base of the five tasks. Subclasses set the class attributes and override
-    `mechanism()`, `initialize()`, `update_locks()` and the expert's manipulation phases."""
+    """Base of the five tasks. Subclasses set the fields (name, prompt, step limit, object)
+    and override what differs: `mechanism()`, `build_mount()`, `update_locks()`, and for a
+    free object `place_free_object()` (plus `sample_mount()`, `wrist_view()`, `disturb()`)."""
 
     name: str = ""
     prompt: str = ""
@@ -97,6 +100,7 @@ class Task:
                     type=mujoco.mjtEq.mjEQ_JOINT,
                     name1=joint.name,
                     data=[joint.range[0], 0, 0, 0, 0] + [0] * 7,
+                    solref=[0.005, 1.0],  # stiff: a hard pull barely moves a lock
                 )
         parent.name = "carrier_tip"
         self.build_object(spec)
@@ -195,8 +199,22 @@ class Task:
         if data.eq_active[self.ids["weld"]] and self.joint_pos(data, LIFT_JOINT) > lift_top - _EPS:
             data.eq_active[self.ids["weld"]] = False
 
+    def unlocked(self, data: mujoco.MjData) -> bool:
+        """The physical condition that frees the lift (tasks with a locked lift override)."""
+        return True
+
     def update_locks(self, data: mujoco.MjData) -> None:
-        """Release or engage locks from physical conditions (none by default)."""
+        """The lift lock, with hysteresis: it opens only when `unlocked()` holds and closes
+        again only with the object back at the bottom and the condition gone, so the small
+        creep of a soft constraint under a hard pull can never open it."""
+        lock = self.ids.get(f"lock_{LIFT_JOINT}")
+        if lock is None:
+            return
+        free = self.unlocked(data)
+        if data.eq_active[lock] and free:
+            data.eq_active[lock] = False
+        elif not data.eq_active[lock] and not free:
+            data.eq_active[lock] = self.joint_pos(data, LIFT_JOINT) < SEATED
 
     def released(self, data: mujoco.MjData) -> bool:
         """Whether the object has come off its mount (always, without a mechanism)."""

@@ -80,9 +80,8 @@ class PressClip(Task):
     def pressed(self, data: mujoco.MjData) -> bool:
         return all(self.joint_pos(data, name) > UNLATCH_TRAVEL for name in TABS)
 
-    def update_locks(self, data: mujoco.MjData) -> None:
-        seated = self.joint_pos(data, LIFT_JOINT) < 0.002
-        data.eq_active[self.ids[f"lock_{LIFT_JOINT}"]] = seated and not self.pressed(data)
+    def unlocked(self, data: mujoco.MjData) -> bool:
+        return self.pressed(data)
 
 
 class PressClipExpert(Expert):

@@ -60,10 +60,8 @@ class ShaftRotation(Task):
             conaffinity=0,
         )
 
-    def update_locks(self, data: mujoco.MjData) -> None:
-        seated = self.joint_pos(data, LIFT_JOINT) < 0.002
-        locked = self.joint_pos(data, TWIST_JOINT) < UNLOCK_ANGLE and seated
-        data.eq_active[self.ids[f"lock_{LIFT_JOINT}"]] = locked
+    def unlocked(self, data: mujoco.MjData) -> bool:
+        return self.joint_pos(data, TWIST_JOINT) >= UNLOCK_ANGLE
 
 
 class ShaftRotationExpert(Expert):

@@ -55,10 +55,8 @@ class SlidePull(Task):
             conaffinity=0,
         )
 
-    def update_locks(self, data: mujoco.MjData) -> None:
-        seated = self.joint_pos(data, LIFT_JOINT) < 0.002
-        locked = self.joint_pos(data, SLIDE_JOINT) < UNLOCK_TRAVEL and seated
-        data.eq_active[self.ids[f"lock_{LIFT_JOINT}"]] = locked
+    def unlocked(self, data: mujoco.MjData) -> bool:
+        return self.joint_pos(data, SLIDE_JOINT) >= UNLOCK_TRAVEL
 
 
 class SlidePullExpert(Expert):
