@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,11 @@ import torch
 from safetensors.torch import save_file
 
 from tacvla.model import get_config
-from tacvla.model.weights import load_gemma3_language_model, load_pi05_weights
+from tacvla.model.weights import (
+    check_gemma3_backbone,
+    load_gemma3_language_model,
+    load_pi05_weights,
+)
 
 EMBED = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
 DROPPED = "paligemma_with_expert.gemma_expert.model.layers.1.mlp.down_proj.weight"
@@ -131,6 +136,9 @@ def test_gemma3_weights_make_our_backbone_match_hf(make_model) -> None:
             "sliding_attention": {"rope_type": "default", "rope_theta": g.rope_theta},
         },
     )
+    check_gemma3_backbone(hf_config, config)
+    with pytest.raises(ValueError, match="layer_rope_thetas"):
+        check_gemma3_backbone(hf_config, config.replace(language=replace(g, rope_theta=1e4 + 1)))
     torch.manual_seed(0)
     reference = transformers.Gemma3ForCausalLM(hf_config).eval()
     with torch.no_grad():  # HF initializes norms at 0 (= identity); make every weight count

@@ -131,7 +131,6 @@ def gemma3_config_from_gguf(reader: Any) -> Any:
         bos_token_id=int(_field(reader, "tokenizer.ggml.bos_token_id")),
         eos_token_id=int(_field(reader, "tokenizer.ggml.eos_token_id")),
         pad_token_id=int(_field(reader, "tokenizer.ggml.padding_token_id")),
-        unk_token_id=int(_field(reader, "tokenizer.ggml.unknown_token_id")),
         tie_word_embeddings=True,
     )
 

@@ -18,15 +18,15 @@ import os
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from tacvla.model.configs import TokenizerKind
 
 STATE_BINS = 256
 PALIGEMMA_REPO = "google/paligemma-3b-pt-224"
 PALIGEMMA_TOKENIZER_FILE = "tokenizer.model"
-
-TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 
 
 @runtime_checkable

@@ -16,16 +16,19 @@ layers.
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import re
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
 
-from tacvla.model.configs import LANGUAGE_PREFIX, TACTILE_PREFIX
+from tacvla.model.configs import LANGUAGE_PREFIX, TACTILE_PREFIX, ModelConfig
 
 PI05_CHECKPOINT_PREFIX = "model."
 _LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
@@ -197,16 +200,55 @@ def load_pi05_weights(model: nn.Module, source: str | Path, *, strict: bool = Fa
     def entries() -> Iterable[tuple[str, str | None, Callable[[], torch.Tensor]]]:
         for handle in handles:
             for key in handle.keys():  # noqa: SIM118 (safe_open has no __iter__)
-                ours: str | None = pi05_key_to_ours(key)
-                if ours == _LM_HEAD:
+                name = pi05_key_to_ours(key)
+                ours: str | None = name
+                if name == _LM_HEAD:
                     # tied to the embedding: fill it only where the checkpoint lacks it
                     ours = _EMBED if _EMBED not in names else None
-                elif _IGNORED.match(ours):
+                elif _IGNORED.match(name):
                     ours = None
-                yield key, ours, lambda h=handle, k=key: h.get_tensor(k)
+                yield key, ours, functools.partial(handle.get_tensor, key)
 
     report = _copy_tensors(model, entries(), lambda name: not name.startswith(TACTILE_PREFIX))
     return _finish(report, str(source), strict)
+
+
+def _close(a: float | tuple[float, ...], b: float | tuple[float, ...]) -> bool:
+    """Equal up to float32 rounding: GGUF stores eps 1e-6 as 9.99999997e-07."""
+    a_items = a if isinstance(a, tuple) else (a,)
+    b_items = b if isinstance(b, tuple) else (b,)
+    return len(a_items) == len(b_items) and all(
+        math.isclose(x, y, rel_tol=1e-6) for x, y in zip(a_items, b_items, strict=True)
+    )
+
+
+def check_gemma3_backbone(hf_config: Any, config: ModelConfig | None) -> None:
+    """Raise if the model's language config would run Gemma 3's weights differently (shapes
+    alone do not catch a wrong RoPE base, norm epsilon or layer pattern)."""
+    if config is None:
+        return
+    rope = hf_config.rope_parameters
+    pretrained = {
+        "width": hf_config.hidden_size,
+        "depth": hf_config.num_hidden_layers,
+        "mlp_dim": hf_config.intermediate_size,
+        "num_heads": hf_config.num_attention_heads,
+        "num_kv_heads": hf_config.num_key_value_heads,
+        "head_dim": hf_config.head_dim,
+        "rms_norm_eps": hf_config.rms_norm_eps,
+        "layer_rope_thetas": tuple(rope[t]["rope_theta"] for t in hf_config.layer_types),
+    }
+    g = config.language
+    ours = {name: getattr(g, name) for name in pretrained if name != "layer_rope_thetas"}
+    ours["layer_rope_thetas"] = g.layer_rope_thetas()
+    differ = {k: (ours[k], v) for k, v in pretrained.items() if not _close(ours[k], v)}
+    if g.family != "gemma3":
+        differ["family"] = (g.family, "gemma3")
+    if differ:
+        raise ValueError(
+            f"config {config.name!r}: language backbone differs from Gemma 3 270M in "
+            f"(ours, pretrained) {differ}; use the 'gemma3-270m' config"
+        )
 
 
 def load_gemma3_language_model(
@@ -218,23 +260,25 @@ def load_gemma3_language_model(
     """Copy Gemma 3 270M into the language backbone of a `gemma3-270m` model.
 
     `state` is an HF `Gemma3ForCausalLM` state dict (`model.layers.N...`); by default the
-    PyPI GGUF package's weights (`gemma3_gguf.load_gemma3_270m`). Everything outside the
+    PyPI GGUF package's weights (`gemma3_gguf.load_gemma3_270m`), checked against
+    `model.config.language` (dims, norm epsilon, per-layer RoPE base). Everything outside the
     language model (vision tower, projector, expert, heads, tactile encoder) is reported as
     `new_parameters`. `strict` raises if a language-model tensor is missing or mis-shaped.
     """
     if state is None:
         from tacvla.model.gemma3_gguf import load_gemma3_270m
 
-        _, state, _ = load_gemma3_270m()
+        hf_config, state, _ = load_gemma3_270m()
+        check_gemma3_backbone(hf_config, getattr(model, "config", None))
 
     def entries() -> Iterable[tuple[str, str | None, Callable[[], torch.Tensor]]]:
-        for key, value in state.items():
+        for key in state:
             ours: str | None = key  # no `model.` prefix: reported as unexpected
             if key == "lm_head.weight":
                 ours = None  # tied to the embedding
             elif key.startswith("model."):
                 ours = f"{LANGUAGE_PREFIX}.{key.removeprefix('model.')}"
-            yield key, ours, lambda v=value: v
+            yield key, ours, functools.partial(state.__getitem__, key)
 
     report = _copy_tensors(model, entries(), lambda name: name.startswith(LANGUAGE_PREFIX))
     return _finish(report, "Gemma 3 270M", strict)
