@@ -148,8 +148,14 @@ def build_scene() -> mujoco.MjSpec:
     spec.add_exclude(bodyname1="panda0_leftfinger", bodyname2="panda0_rightfinger")
     hand = spec.body(HAND_BODY)
     hand.add_site(name=GRASP_SITE, pos=[0, 0, FINGER_Z_IN_HAND + PAD_CENTER_Z], quat=_FINGER_QUAT)
-    # The wrist camera looks down the fingers (a MuJoCo camera looks along its -z).
-    hand.add_camera(name=WRIST_CAMERA_NAME, pos=[0.07, -0.07, 0.09], quat=[0, 1, 0, 0], fovy=75)
+    # The wrist camera sits 8 cm to the side of the fingers and looks at the point between
+    # the pads (a MuJoCo camera looks along its -z); the fingers close left-right in its image.
+    hand.add_camera(
+        name=WRIST_CAMERA_NAME,
+        pos=[0.0566, -0.0566, 0.12],
+        quat=[0.27647, 0.88154, 0.36515, 0.11452],
+        fovy=70,
+    )
     world.add_camera(
         name=FRONT_CAMERA_NAME,
         pos=[1.05, 0.06, 0.5],

@@ -10,7 +10,7 @@ import numpy as np
 
 PANEL_HEIGHT = 240
 TIMELINE_HEIGHT = 16
-TACTILE_MAX = 120.0  # counts mapped to the top of the colour scale
+TACTILE_MAX = 60.0  # counts mapped to the top of the colour scale
 
 
 def _nearest_resize(image: np.ndarray, height: int) -> np.ndarray:
