@@ -3,9 +3,11 @@
     python benchmarks/serve_latency.py --policy echo --json cache/serve_latency.json
     python benchmarks/serve_latency.py --policy tiny      # once tacvla.model.inference exists
 
-Both columns run the same policy on the same observation in one process; the difference is
-what the network path costs (msgpack-numpy both ways, validation, the worker hand-off and
-the loopback socket). Target: <= 5 ms per request.
+Both columns run the same policy on the same observation in one process, interleaved so
+that load from other processes hits both alike. The serving overhead of a request is its
+round trip minus the policy's own time inside the server (`server_timing.infer_ms`): what
+the network path costs (msgpack-numpy both ways, validation, the worker hand-off, the
+loopback socket). Target: <= 5 ms per request.
 """
 
 from __future__ import annotations
@@ -64,15 +66,6 @@ def _observation(policy: ChunkPolicy, image_size: int) -> dict[str, Any]:
     return observation
 
 
-def _time_ms(call, count: int, label: str) -> list[float]:
-    samples = []
-    for _ in tqdm(range(count), desc=label, leave=False):
-        start = time.perf_counter()
-        call()
-        samples.append((time.perf_counter() - start) * 1e3)
-    return samples
-
-
 def _summary(samples: list[float]) -> dict[str, float]:
     ordered = sorted(samples)
     return {
@@ -85,29 +78,33 @@ def _summary(samples: list[float]) -> dict[str, float]:
 def main(args: Args) -> dict[str, Any]:
     policy = _make_policy(args)
     observation = _observation(policy, args.image_size)
-    for _ in range(args.warmup):
-        policy.infer(observation)
-    local = _time_ms(lambda: policy.infer(observation), args.requests, "in-process")
-
-    server_overhead: list[float] = []
+    local, remote, server_infer, server_side = [], [], [], []
     with serve_in_background(policy) as server:
         client = WebsocketClientPolicy(server.url)
         for _ in range(args.warmup):
+            policy.infer(observation)
             client.infer(observation)
-
-        def round_trip() -> None:
+        # Interleaved, so that load from other processes hits both columns alike.
+        for _ in tqdm(range(args.requests), desc="in-process / loopback"):
+            start = time.perf_counter()
+            policy.infer(observation)
+            middle = time.perf_counter()
             timing = client.infer(observation)["server_timing"]
-            server_overhead.append(timing["total_ms"] - timing["infer_ms"])
-
-        remote = _time_ms(round_trip, args.requests, "loopback")
+            end = time.perf_counter()
+            local.append((middle - start) * 1e3)
+            remote.append((end - middle) * 1e3)
+            server_infer.append(timing["infer_ms"])
+            server_side.append(timing["total_ms"] - timing["infer_ms"])
         client._ws.close()
 
-    rows = {"in-process": _summary(local), "loopback round trip": _summary(remote)}
-    rows["overhead (difference)"] = {
-        name: rows["loopback round trip"][name] - rows["in-process"][name]
-        for name in rows["in-process"]
+    # The overhead of a request is its round trip minus the server's own inference time.
+    overhead = [rt - infer for rt, infer in zip(remote, server_infer, strict=True)]
+    rows = {
+        "in-process infer": _summary(local),
+        "loopback round trip": _summary(remote),
+        "serving overhead": _summary(overhead),
+        "  of which server-side": _summary(server_side),
     }
-    rows["  of which server-side"] = _summary(server_overhead[-args.requests :])
     print(f"\npolicy={args.policy} requests={args.requests} request={len(pack(observation))} B")
     print(f"{'':24} {'median ms':>10} {'p90 ms':>10} {'mean ms':>10}")
     for name, row in rows.items():
