@@ -141,3 +141,19 @@ def test_registered_gymnasium_ids():
     assert keys.TACTILE in obs
     assert {"TacVLA/InBox-v0", "TacVLA/PressClip-v0"} <= set(gym.registry)
     env.close()
+
+
+def test_in_box_front_camera_cannot_see_inside(env_cache):
+    import mujoco
+
+    env, _ = env_cache("in_box")
+    env.reset(seed=0)
+    seen = env._image("front_camera")
+    env.task.disturb(env.model, env.data, np.random.default_rng(0))  # move it in the box
+    mujoco.mj_forward(env.model, env.data)
+    np.testing.assert_array_equal(env._image("front_camera"), seen)
+    env.task.set_object_pose(env.data, [0.6, 0.15, 0.02], [1, 0, 0, 0])  # on the open table
+    mujoco.mj_forward(env.model, env.data)
+    assert np.abs(env._image("front_camera").astype(int) - seen).sum() > 1000  # now seen
+    wrist = env._observation()[keys.WRIST_IMAGE]
+    assert wrist.mean() < 0.5 * env._image("wrist_camera").mean()  # and the wrist is dim
