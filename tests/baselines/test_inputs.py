@@ -84,3 +84,23 @@ def test_float_state_dtypes_are_cast():
     batch = fake_batch()
     batch[keys.STATE] = batch[keys.STATE].double()
     assert torch.isfinite(build_tiny("dp3").compute_loss(batch))
+
+
+def test_dotted_overrides_reach_nested_configs():
+    model = build_diffusion_policy(
+        "dp_small", fake_stats(), **{"noise.scheduler": "ddim", "unet.down_dims": [32, 64]}
+    )
+    assert model.config.noise.scheduler == "ddim" and model.config.noise.inference_steps == 100
+    assert model.config.unet.down_dims == (32, 64)
+    with pytest.raises(ValueError, match=r"'noise\.steps'.*no field 'steps'"):
+        build_diffusion_policy("dp_small", fake_stats(), **{"noise.steps": 3})
+
+
+def test_per_point_cloud_stats_are_enveloped_per_axis():
+    stats = fake_stats()
+    low = torch.tensor([[-0.5, -0.2, 0.0], [-0.1, -0.6, 0.1]])  # (N = 2, 3), as datasets store
+    stats[keys.POINT_CLOUD] = {"min": low.tolist(), "max": (low + 1.0).tolist()}
+    model = build_dp3("dp3_small", stats)
+    normalizer = model.encoder.point_normalizer
+    corners = torch.tensor([[-0.5, -0.6, 0.0], [0.9, 0.8, 1.1]])  # per-axis min / max
+    torch.testing.assert_close(normalizer(corners), torch.tensor([[-1.0] * 3, [1.0] * 3]))

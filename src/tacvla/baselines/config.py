@@ -91,9 +91,24 @@ def config_from_dict(cls: type[Config], values: Mapping[str, Any]) -> Config:
 def resolve_config(
     registry: Mapping[str, Config], config: str | Config, overrides: Mapping[str, Any]
 ) -> Config:
-    """A registry name or a config instance, with `overrides` applied to its fields."""
-    if isinstance(config, str):
-        if config not in registry:
-            raise ValueError(f"unknown config {config!r}; known: {sorted(registry)}")
-        config = registry[config]
-    return dataclasses.replace(config, **overrides)  # type: ignore[type-var]
+    """A registry name or a config instance, with `overrides` applied to its fields; a
+    dotted name reaches a nested config (`{"noise.inference_steps": 10}`) and lists become
+    tuples (overrides parsed from JSON on the command line)."""
+    if isinstance(config, str) and config not in registry:
+        raise ValueError(f"unknown config {config!r}; known: {sorted(registry)}")
+    resolved = registry[config] if isinstance(config, str) else config
+    for name, value in overrides.items():
+        resolved = _replace_path(resolved, name.split("."), value, name)
+    return resolved
+
+
+def _replace_path(config: Any, path: list[str], value: Any, name: str) -> Any:
+    head, rest = path[0], path[1:]
+    fields = [f.name for f in dataclasses.fields(config)]
+    if head not in fields:
+        raise ValueError(f"override {name!r}: {type(config).__name__} has no field {head!r}")
+    if rest:
+        value = _replace_path(getattr(config, head), rest, value, name)
+    elif isinstance(value, list):
+        value = tuple(value)
+    return dataclasses.replace(config, **{head: value})

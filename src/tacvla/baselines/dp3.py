@@ -75,10 +75,11 @@ class PointTactileEncoder(nn.Module):
         self.tactile_normalizer = MinMaxNormalizer.scalar_from_stats(
             stats, keys.TACTILE, config.tactile.default_range
         )
-        # DP3 normalizes x, y, z by their limits over the data; a dataset without cloud
-        # stats keeps metres (world-frame workspaces are about a metre across).
+        # DP3 normalizes x, y, z by their limits over the data (dataset stats per point are
+        # enveloped per axis); without cloud stats it keeps metres (the world-frame
+        # workspace is about a metre across).
         if keys.POINT_CLOUD in stats:
-            self.point_normalizer = MinMaxNormalizer.from_stats(stats, keys.POINT_CLOUD, (3,))
+            self.point_normalizer = MinMaxNormalizer.envelope_from_stats(stats, keys.POINT_CLOUD, 3)
         else:
             self.point_normalizer = MinMaxNormalizer(torch.full((3,), -1.0), torch.ones(3))
         self.point_encoder = PointCloudEncoder(config.point_hidden, config.point_feature_dim)

@@ -68,6 +68,19 @@ class MinMaxNormalizer(nn.Module):
         return cls(minimum, maximum)
 
     @classmethod
+    def envelope_from_stats(
+        cls, stats: Mapping[str, Mapping[str, Any]], key: str, size: int
+    ) -> MinMaxNormalizer:
+        """Bounds per trailing dimension of size `size`, enveloping every leading index:
+        point-cloud stats come per point, (N, 3), while DP3 normalizes each axis."""
+        minimum, maximum = _bounds(stats, key)
+        if minimum.numel() % size:
+            raise ValueError(
+                f"stats[{key!r}] min/max have {minimum.numel()} values, not a multiple of {size}"
+            )
+        return cls(minimum.reshape(-1, size).amin(0), maximum.reshape(-1, size).amax(0))
+
+    @classmethod
     def scalar_from_stats(
         cls, stats: Mapping[str, Mapping[str, Any]], key: str, default: tuple[float, float]
     ) -> MinMaxNormalizer:
