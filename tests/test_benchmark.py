@@ -87,3 +87,24 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
     again = run_benchmark(PROFILES["micro"], cache, results, "tacvla benchmark --profile micro")
     assert json.loads((Path(again) / "summary.json").read_text())["cells"] == summary["cells"]
     assert json.loads((Path(again) / "summary.json").read_text())["wall_s"] < 30
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    any(importlib.util.find_spec(p) is None for p in PIECES), reason="needs every piece"
+)
+def test_micro_profile_per_task_protocol(tmp_path):
+    profile = dataclasses.replace(
+        PROFILES["micro"],
+        tasks=("tight_shaft", "in_box"),
+        protocol="per_task",
+        methods=("tacvla", "diffusion_policy"),
+    )
+    out = run_benchmark(profile, tmp_path / "cache", tmp_path / "results", "per-task test")
+    summary = json.loads((Path(out) / "summary.json").read_text())
+    assert {(c["method"], c["task"]) for c in summary["cells"]} == {
+        (m, t) for m in profile.methods for t in profile.tasks
+    }
+    for method in profile.methods:  # one model per task
+        for task in profile.tasks:
+            assert (tmp_path / "cache" / "micro" / "train" / method / task / "policy").is_dir()
