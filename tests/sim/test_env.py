@@ -130,6 +130,8 @@ def test_point_cloud_observation():
     assert np.all(cloud[:, 2] > 0.0) and np.all(cloud[:, 0] > 0.2)
     assert len(np.unique(cloud, axis=0)) > 400  # spread, not repeated points
     assert env.observation_space.contains(obs)
+    frame = env.render()  # the video frame, detailed meshes
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8 and frame.std() > 10
     env.close()
 
 
