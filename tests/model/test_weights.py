@@ -17,6 +17,7 @@ from tacvla.model.weights import (
     check_gemma3_backbone,
     load_gemma3_language_model,
     load_pi05_weights,
+    load_pretrained_weights,
 )
 
 EMBED = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
@@ -174,7 +175,7 @@ def test_real_gemma3_270m_in_our_backbone_knows_paris() -> None:
     from tacvla.model.fakes import fake_stats
 
     model = build_policy_model("gemma3-270m", fake_stats()).eval()
-    report = load_gemma3_language_model(model)
+    report = load_pretrained_weights(model, "gemma3-270m")  # what `--pretrained gemma3-270m` does
     assert report.ok
     tok = model.tokenizer
     ids = torch.tensor([[tok.bos_id, *tok.encode("The capital of France is")]])

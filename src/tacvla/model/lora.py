@@ -8,8 +8,8 @@ scratch); every other parameter is frozen.
 
 One deliberate difference from openpi: in the last backbone layer only k_proj and v_proj are
 adapted. pi0.5 reads only the prefix's keys and values there, never the backbone's output, so
-adapters on its q_proj, o_proj and MLP would get zero or no gradient (and DDP would stop on
-the unused parameters).
+adapters on its q_proj, o_proj and MLP would get zero or no gradient: dead trainable weights
+that cost optimizer memory and DDP's unused-parameter search.
 
 Adapters are injected in place (`peft.inject_adapter_in_model`), so the model keeps its
 class and its parameter names gain only `.base_layer` / `.lora_{A,B}.default` under the

@@ -40,6 +40,7 @@ _IGNORED = re.compile(
     r"|norm)\.weight$"
     r"|state_proj\.)"
 )
+GEMMA3_SOURCE = "gemma3-270m"  # `load_pretrained_weights` source: the PyPI GGUF package
 SAFETENSORS_INDEX = "model.safetensors.index.json"
 SAFETENSORS_SINGLE = "model.safetensors"
 
@@ -282,3 +283,15 @@ def load_gemma3_language_model(
 
     report = _copy_tensors(model, entries(), lambda name: name.startswith(LANGUAGE_PREFIX))
     return _finish(report, "Gemma 3 270M", strict)
+
+
+def load_pretrained_weights(
+    model: nn.Module, source: str | Path, *, strict: bool = False
+) -> LoadReport:
+    """What `--pretrained` means: `"gemma3-270m"` loads Gemma 3 270M from the PyPI package
+    into the language backbone (`load_gemma3_language_model`, always strict: the package
+    holds every language tensor); anything else is a `pi05_base`-layout folder, file or hub
+    repo (`load_pi05_weights`)."""
+    if str(source) == GEMMA3_SOURCE and not Path(source).exists():
+        return load_gemma3_language_model(model, strict=True)
+    return load_pi05_weights(model, source, strict=strict)
