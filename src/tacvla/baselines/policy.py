@@ -72,8 +72,10 @@ class BaselineConfig(Protocol):
 class DiffusionBaseline(nn.Module):
     """Diffusion Policy or DP3, depending on the observation encoder it composes.
 
-    `config` is kept as `self.config`; the training loop reads `config.training` (learning
-    rate, betas, weight decay, EMA schedule, batch size) and trains every parameter.
+    `config` is kept as `self.config`; `config.training` records the public training
+    recipe (AdamW 1e-4, betas, weight decay, EMA schedule, batch size) for the training
+    loop. Every parameter trains. `sample_actions` follows the module's mode: in training
+    mode images are randomly cropped, so call `.eval()` before deploying.
     """
 
     def __init__(
