@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tacvla.model.bench import LatencyArgs, latency, main
 
 
@@ -20,8 +22,7 @@ def test_latency_smoke_writes_ratios(tmp_path, capsys):
 
 
 def test_cli_parses_the_latency_subcommand(capsys):
-    try:
+    with pytest.raises(SystemExit) as exit_:
         main(["latency", "--help"])
-    except SystemExit as exit_:
-        assert exit_.code == 0
+    assert exit_.value.code == 0
     assert "--config" in capsys.readouterr().out

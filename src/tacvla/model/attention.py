@@ -14,7 +14,7 @@ Mask and position rules (openpi: make_attn_mask / pi0.embed_prefix):
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
@@ -76,7 +76,7 @@ class JointLayer(Protocol):
 def _project_qkv(
     layer: JointLayer, normed: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    attn = layer.self_attn
+    attn: Any = layer.self_attn
     hd = attn.head_dim
     q = rearrange(attn.q_proj(normed), "b t (h d) -> b h t d", d=hd)  # (B, H, T, hd)
     k = rearrange(attn.k_proj(normed), "b t (h d) -> b h t d", d=hd)  # (B, KV, T, hd)

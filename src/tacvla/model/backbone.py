@@ -17,6 +17,7 @@ output (only its keys and values), so it is not applied.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 import transformers
@@ -27,9 +28,9 @@ from transformers.models.gemma3.modeling_gemma3 import Gemma3DecoderLayer
 from tacvla.model.configs import GemmaConfig, VisionConfig
 
 
-def hf_text_config(g: GemmaConfig, vocab_size: int = 1) -> transformers.PretrainedConfig:
-    """The `transformers` config of one Gemma-family transformer."""
-    common = dict(
+def hf_text_config(g: GemmaConfig, vocab_size: int = 1) -> Any:
+    """The `transformers` config (GemmaConfig or Gemma3TextConfig) of one transformer."""
+    common: dict[str, Any] = dict(
         hidden_size=g.width,
         intermediate_size=g.mlp_dim,
         num_hidden_layers=g.depth,
@@ -43,7 +44,10 @@ def hf_text_config(g: GemmaConfig, vocab_size: int = 1) -> transformers.Pretrain
         return transformers.Gemma3TextConfig(
             **common,
             query_pre_attn_scalar=g.head_dim,
-            sliding_window_pattern=g.sliding_window_pattern,
+            layer_types=[
+                "full_attention" if theta == g.global_rope_theta else "sliding_attention"
+                for theta in g.layer_rope_thetas()
+            ],
         )
     return transformers.GemmaConfig(**common, hidden_act="gelu_pytorch_tanh")
 
@@ -86,6 +90,9 @@ class LanguageModel(nn.Module):
         config = hf_text_config(g, vocab_size)
         layer_cls = Gemma3JointLayer if g.family == "gemma3" else GemmaJointLayer
         self.embed_tokens = nn.Embedding(vocab_size, g.width)
+        # Gemma's initializer (std 0.02): after the sqrt(width) scale, prompt tokens start at
+        # the magnitude of image tokens instead of sqrt(width) times larger.
+        nn.init.normal_(self.embed_tokens.weight, std=0.02)
         self.layers = nn.ModuleList([layer_cls(config, i) for i in range(g.depth)])
         self.norm = GemmaRMSNorm(g.width, eps=g.rms_norm_eps)
         self.width = g.width

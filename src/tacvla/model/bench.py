@@ -63,11 +63,10 @@ def _frame(batch: dict[str, Any]) -> dict[str, Any]:
 
 
 def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
-    dims = dict(state_dim=args.state_dim, action_dim=args.action_dim)
-    gated = random_policy(args.config, **dims)
-    masked = random_policy(args.config, **dims)
+    gated = random_policy(args.config, args.state_dim, args.action_dim)
+    masked = random_policy(args.config, args.state_dim, args.action_dim)
     masked.drop_closed_tactile = False
-    plain = random_policy(args.config, tactile_mode="none", **dims)
+    plain = random_policy(args.config, args.state_dim, args.action_dim, tactile_mode="none")
     for policy in (gated, masked, plain):
         policy.num_steps = args.num_steps
     config = gated.model.config
@@ -81,8 +80,10 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
     }
     if args.kv:
         vision = dataclasses.replace(config.vision, image_size=16 * config.vision.patch_size)
-        overrides = dict(vision=vision, max_prompt_len=200, action_horizon=50)
-        model = random_policy(args.config, **dims, **overrides).model
+        model = random_policy(
+            args.config, args.state_dim, args.action_dim,
+            vision=vision, max_prompt_len=200, action_horizon=50,
+        ).model  # fmt: skip
         batch = fake_batch(model.config, 1, args.state_dim, args.action_dim, touching=True)
         batch[keys.PROMPT] = [LONG_PROMPT]
         obs = model.make_observation(batch)

@@ -169,7 +169,7 @@ class ModelConfig:
         """Module-name prefixes that train fully in a LoRA run: what pi05_base lacks (the
         tactile encoder, the action and time heads, the adaRMS dense layers of the expert's
         norms) and the vision tower when it starts from scratch."""
-        modules = (TACTILE_PREFIX, *HEAD_MODULES)
+        modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
         if not self.vision_pretrained:
             modules += VISION_PREFIXES
         return modules

@@ -44,8 +44,9 @@ class ExpertLayer(GemmaDecoderLayer):
 
     def __init__(self, g: GemmaConfig, layer_idx: int) -> None:
         super().__init__(hf_text_config(g), layer_idx)
-        self.input_layernorm = AdaRMSNorm(g.width, g.width, g.rms_norm_eps)
-        self.post_attention_layernorm = AdaRMSNorm(g.width, g.width, g.rms_norm_eps)
+        # The Gemma norms are replaced by time-conditioned ones under the same names.
+        self.input_layernorm = AdaRMSNorm(g.width, g.width, g.rms_norm_eps)  # type: ignore[assignment]
+        self.post_attention_layernorm = AdaRMSNorm(g.width, g.width, g.rms_norm_eps)  # type: ignore[assignment]
 
     def attention_input(
         self, x: torch.Tensor, cond: torch.Tensor | None

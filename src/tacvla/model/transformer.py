@@ -3,6 +3,8 @@ attention (see `attention.py`), with an optional prefix KV cache for sampling.""
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -52,7 +54,7 @@ class PaliGemmaWithExpert(nn.Module):
         }
         new_cache: KVCache = []
         for i, theta in enumerate(self.rope_thetas):
-            streams = []
+            streams: list[tuple[Any, torch.Tensor, torch.Tensor | None]] = []
             if prefix is not None:
                 streams.append((backbone_layers[i], hidden[0], None))
             if suffix is not None:
