@@ -170,17 +170,17 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         try:
             result, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
-            reply = {
-                "actions": np.asarray(result["actions"], dtype=np.float32),
+            actions = np.asarray(result["actions"], dtype=np.float32)  # (H, A)
+            if actions.ndim != 2 or actions.shape[1] != self._metadata["action_dim"]:
+                raise RuntimeError(
+                    f"policy returned actions of shape {list(actions.shape)}; its metadata "
+                    f"promises (H, {self._metadata['action_dim']})"
+                )
+            reply: dict[str, Any] = {
+                "actions": actions,
                 "contact": bool(result["contact"]),
                 "tactile_activity": float(result["tactile_activity"]),
             }
-            actions_shape = reply["actions"].shape
-            if len(actions_shape) != 2 or actions_shape[1] != self._metadata["action_dim"]:
-                raise RuntimeError(
-                    f"policy returned actions of shape {list(actions_shape)}; its metadata "
-                    f"promises (H, {self._metadata['action_dim']})"
-                )
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return f"{OBSERVATION_ERROR}: {exc}"
         except Exception as exc:
