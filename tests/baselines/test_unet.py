@@ -53,3 +53,11 @@ def test_public_default_sizes(build, name):
     unet = sum(p.numel() for p in model.head.unet.parameters())
     assert 2.4e8 < unet < 2.7e8
     assert model.head.unet.downsamplings == 2
+
+
+def test_bench_prints_a_row_per_config(capsys):
+    from tacvla.baselines import bench
+
+    bench.main(["--configs", "dp3_small", "--batch-size", "2", "--steps", "1", "--state-dim", "3"])
+    rows = capsys.readouterr().out.strip().splitlines()
+    assert len(rows) == 3 and rows[-1].startswith("| dp3_small | ")
