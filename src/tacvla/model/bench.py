@@ -1,7 +1,7 @@
 """`tacvla bench latency`: per-chunk inference latency of TacVLA's variants on this machine.
 
-Variants are measured side by side in one run, repetitions interleaved (so background load
-hits them alike), and summarized by their median:
+Variants are measured side by side in one run, repetitions interleaved in a rotating order
+(so background load hits them alike), and summarized by their median:
 - `no-tactile` (plain pi0.5), `gate-open` (TacVLA in contact), `gate-closed-skip` (no
   contact, tactile tokens dropped), `gate-closed-masked` (no contact, tokens kept masked),
   each a full `ChunkPolicy.infer` on one frame (preprocessing included);
@@ -101,10 +101,12 @@ def latency(args: LatencyArgs) -> dict[str, Any]:
     get_config(args.config)  # fail early on an unknown name
     variants = _variants(args)
     times: dict[str, list[float]] = {name: [] for name in variants}
+    names = list(variants)
     for rep in tqdm(range(args.warmup + args.repeats), desc="latency", unit="round"):
-        for name, run in variants.items():
+        # Rotate the order each round so that no variant always runs first (or last).
+        for name in names[rep % len(names) :] + names[: rep % len(names)]:
             start = time.perf_counter()
-            run()
+            variants[name]()
             if rep >= args.warmup:
                 times[name].append((time.perf_counter() - start) * 1000)
     median = {name: statistics.median(t) for name, t in times.items()}
