@@ -297,7 +297,8 @@ def write_results(
         f"> {profile.note}",
         "",
         f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{_commit()}`. "
-        f"Wall time {wall_s / 60:.1f} min. Cells: k/N, rate, [95% Wilson interval] in percent.",
+        f"Wall time {wall_s / 60:.1f} min (this invocation; cached stages cost nothing). "
+        "Cells: k/N, rate, [95% Wilson interval] in percent.",
         "",
     ]
     lines += [
