@@ -59,11 +59,12 @@ def test_infer_result_and_metadata(method):
     frame[keys.TACTILE] = np.zeros(keys.TACTILE_SHAPE, np.float32)
     frame[keys.TACTILE][3:5, 2:5] = 120.0  # 6 taxels pressed
     result = policy.infer(frame)
-    assert result["actions"].shape == (6, ACTION_DIM) and result["actions"].dtype == np.float32
+    assert result["actions"].shape == (HORIZON, ACTION_DIM)
+    assert result["actions"].dtype == np.float32
     assert result["contact"] is False
     assert result["tactile_activity"] == 6.0
     meta = policy.metadata
-    assert meta["action_horizon"] == 6 and meta["prediction_horizon"] == HORIZON
+    assert meta["action_horizon"] == HORIZON and meta["execute_steps"] == 6
     assert meta["action_dim"] == ACTION_DIM and meta["prompt"] == frame[keys.PROMPT]
     assert set(meta["observation_spec"]) == set(policy.model.frame_spec())
     assert meta["observation_spec"][keys.TACTILE] == {"shape": [15, 8], "dtype": "float32"}

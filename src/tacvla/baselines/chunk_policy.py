@@ -26,7 +26,9 @@ ACTIVITY_THRESHOLD = 20.0
 
 
 class DiffusionChunkPolicy:
-    """One raw frame per `infer` call -> the next `execute_steps` actions (robot units).
+    """One raw frame per `infer` call -> the predicted (H, A) chunk in robot units, starting
+    at the current frame. `execute_steps` (Diffusion Policy's 8 of 16) is what a broker
+    should run of each chunk; it is published in `metadata`.
 
     Sampling draws from a generator seeded with `seed` at construction and at every
     `reset`, so an episode replayed with the same observations gets the same actions.
@@ -57,8 +59,8 @@ class DiffusionChunkPolicy:
             for key, (shape, dtype) in self.model.frame_spec().items()
         }
         return {
-            "action_horizon": self.execute_steps,
-            "prediction_horizon": self.model.horizon,
+            "action_horizon": self.model.horizon,
+            "execute_steps": self.execute_steps,
             "action_dim": self.model.action_dim,
             "n_obs_steps": self.model.n_obs_steps,
             "prompt": self._prompt,
@@ -91,7 +93,7 @@ class DiffusionChunkPolicy:
         chunk = self.model.sample_actions(batch, generator=self._generator)[0]  # (H, A)
         tactile = self._history[-1][keys.TACTILE]
         return {
-            "actions": chunk[: self.execute_steps].cpu().numpy().astype(np.float32),
+            "actions": chunk.cpu().numpy().astype(np.float32),
             "contact": False,
             "tactile_activity": float((tactile > self.activity_threshold).sum()),
         }
