@@ -65,30 +65,35 @@ def render(args: Render) -> None:
     print(f"{path}: {len(frames)} frames, success={info['success']}")
 
 
-def _steps_per_s(env, steps: int, observe: bool) -> float:
+def _steps_per_s(env, steps: int, observe: bool) -> tuple[float, float]:
+    """Control steps per second of wall time and of this process's CPU time."""
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(steps):
         action = np.concatenate([rng.uniform(-0.01, 0.01, 6), [0.0]])
         if observe:
             env.step(action)
         else:
             env.advance(action)
-    return steps / (time.perf_counter() - start)
+    return steps / (time.perf_counter() - start), steps / (time.process_time() - cpu_start)
 
 
 def bench(args: Bench) -> None:
-    result: dict[str, dict] = {"steps_per_s": {}, "physics_steps_per_s": {}}
+    modes = ("steps_per_s", "physics_steps_per_s", "cpu_steps_per_s", "cpu_physics_steps_per_s")
+    result: dict[str, dict] = {mode: {} for mode in modes}
     if args.episodes:
         result["expert_episodes"] = {}
     for task in tqdm(args.tasks, desc="tasks"):
         env = make_env(task, image_size=args.image_size)
-        result["steps_per_s"][task] = _steps_per_s(env, args.steps, observe=True)
-        result["physics_steps_per_s"][task] = _steps_per_s(env, args.steps, observe=False)
+        wall, cpu = _steps_per_s(env, args.steps, observe=True)
+        result["steps_per_s"][task], result["cpu_steps_per_s"][task] = wall, cpu
+        wall, cpu = _steps_per_s(env, args.steps, observe=False)
+        result["physics_steps_per_s"][task], result["cpu_physics_steps_per_s"][task] = wall, cpu
         if args.episodes:
             expert = make_expert(env)
-            start, successes, steps = time.perf_counter(), 0, 0
+            # CPU time too: on a shared machine wall time mostly measures the neighbours
+            start, cpu_start, successes, steps = time.perf_counter(), time.process_time(), 0, 0
             for seed in range(args.episodes):
                 observations, info = run_expert_episode(env, expert, seed)
                 successes += info["success"]
@@ -96,17 +101,19 @@ def bench(args: Bench) -> None:
             result["expert_episodes"][task] = {
                 "episodes": args.episodes,
                 "wall_s": time.perf_counter() - start,
+                "cpu_s": time.process_time() - cpu_start,
                 "success_rate": successes / args.episodes,
                 "mean_steps": steps / args.episodes,
             }
         env.close()
-    print(f"{'task':<16}{'steps/s (cams+tactile)':>24}{'steps/s (physics)':>20}")
+    print("control steps/s, wall (per CPU-second): cameras + tactile | physics only")
     for task in args.tasks:
-        full, physics = result["steps_per_s"][task], result["physics_steps_per_s"][task]
-        print(f"{task:<16}{full:>24.1f}{physics:>20.1f}")
+        row = [result[mode][task] for mode in modes]
+        print(f"{task:<16}{row[0]:>8.1f} ({row[2]:.1f}) | {row[1]:>8.1f} ({row[3]:.1f})")
     for task, row in result.get("expert_episodes", {}).items():
         print(
-            f"{task:<16} {row['episodes']} expert episodes: {row['wall_s']:.1f} s, "
+            f"{task:<16} {row['episodes']} expert episodes: {row['wall_s']:.1f} s wall, "
+            f"{row['cpu_s']:.1f} s CPU, "
             f"success {row['success_rate']:.0%}, {row['mean_steps']:.0f} steps each"
         )
     if args.json is not None:
