@@ -9,7 +9,8 @@ Variants are measured side by side in one run, repetitions interleaved in a rota
   ~200 prompt tokens, 36 tactile tokens, H = 50 action tokens) at the config's widths, with
   the prefix in a KV cache vs recomputed at every Euler step.
 Ratios written to `--json`: tactile_overhead = gate-open / no-tactile, gate_closed_skip_ratio =
-gate-closed-skip / no-tactile, kv_cache_speedup = kv-recompute / kv-cached.
+gate-closed-skip / no-tactile, kv_cache_speedup = kv-recompute / kv-cached, and
+tactile_overhead_pi05_proportions = kv-cached / kv-cached-no-tactile (in contact, model only).
 """
 
 from __future__ import annotations
@@ -80,10 +81,11 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
     }
     if args.kv:
         vision = dataclasses.replace(config.vision, image_size=16 * config.vision.patch_size)
-        model = random_policy(
-            args.config, args.state_dim, args.action_dim,
-            vision=vision, max_prompt_len=200, action_horizon=50,
-        ).model  # fmt: skip
+        proportions: dict[str, Any] = dict(vision=vision, max_prompt_len=200, action_horizon=50)
+        model = random_policy(args.config, args.state_dim, args.action_dim, **proportions).model
+        plain_model = random_policy(
+            args.config, args.state_dim, args.action_dim, tactile_mode="none", **proportions
+        ).model
         batch = fake_batch(model.config, 1, args.state_dim, args.action_dim, touching=True)
         batch[keys.PROMPT] = [LONG_PROMPT]
         obs = model.make_observation(batch)
@@ -91,6 +93,7 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
         variants["kv-recompute"] = lambda: model.sample(
             obs, num_steps=args.num_steps, use_kv_cache=False
         )
+        variants["kv-cached-no-tactile"] = lambda: plain_model.sample(obs, num_steps=args.num_steps)
     return variants
 
 
@@ -124,10 +127,18 @@ def latency(args: LatencyArgs) -> dict[str, Any]:
     }
     if args.kv:
         results["kv_cache_speedup"] = median["kv-recompute"] / median["kv-cached"]
+        results["tactile_overhead_pi05_proportions"] = (
+            median["kv-cached"] / median["kv-cached-no-tactile"]
+        )
     print(f"{'variant':<20} {'median ms':>10} {'min ms':>10}")
     for name in variants:
         print(f"{name:<20} {median[name]:>10.1f} {results['min_ms'][name]:>10.1f}")
-    for key in ("tactile_overhead", "gate_closed_skip_ratio", "kv_cache_speedup"):
+    for key in (
+        "tactile_overhead",
+        "gate_closed_skip_ratio",
+        "kv_cache_speedup",
+        "tactile_overhead_pi05_proportions",
+    ):
         if key in results:
             print(f"{key:<24} {results[key]:.3f}")
     if args.json is not None:
