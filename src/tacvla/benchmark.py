@@ -67,7 +67,11 @@ class Profile:
     train_steps: int = 3000
     batch_size: int = 32
     warmup_steps: int = 100
-    tacvla_lr: float = 3e-4  # the TacVLA family trains from scratch here, not from pi05_base
+    # The TacVLA family trains from scratch here (no pi05_base offline), so it needs a higher
+    # peak than pi0.5's fine-tuning 2.5e-5; the baselines keep their published 1e-4.
+    learning_rates: dict[str, float] = field(
+        default_factory=lambda: {m: 3e-4 for m in ABLATION_METHODS}
+    )
     ema_decay: float | None = None  # None: each method's default (EMA for the baselines)
     episodes: int = 20
     max_steps: int | None = None  # None: each task's own time limit
@@ -175,8 +179,8 @@ def run_benchmark(
     print(format_plan(profile, costs, skipped))
     if plan_only:
         return None
-    point_cloud = any(get_method(m).data.point_cloud for m in profile.methods)
-    datasets = {task: _collect(profile, cache, task, point_cloud, cache_root) for task in available}
+    _check_cache(profile, cache)
+    datasets = {task: _collect(profile, cache, task, cache_root) for task in available}
     for method in profile.methods:
         for unit, roots in _training_units(profile, datasets):
             policy = _train(profile, cache, method, unit, roots, cache_root)
@@ -188,7 +192,7 @@ def run_benchmark(
 # --- stages --------------------------------------------------------------------------------
 
 
-def _collect(profile: Profile, cache: Path, task: str, point_cloud: bool, root: Path) -> Path:
+def _collect(profile: Profile, cache: Path, task: str, root: Path) -> Path:
     from tacvla.data.collect import CollectConfig, collect
 
     out = cache / "data" / task
@@ -199,7 +203,7 @@ def _collect(profile: Profile, cache: Path, task: str, point_cloud: bool, root: 
                 episodes=profile.demos_per_task,
                 out=out,
                 image_size=profile.image_size,
-                point_cloud=point_cloud,
+                point_cloud=True,  # one dataset serves every method, DP3 included
             )
         )
         if report.saved:
@@ -224,7 +228,6 @@ def _train(
 
     output = cache / "train" / method / unit
     if not _done(output):
-        family_lr = profile.tacvla_lr if get_method(method).supports_lora else None
         config = TrainConfig(
             method=method,
             model_config=profile.model_configs.get(method),
@@ -233,7 +236,7 @@ def _train(
             output_dir=str(output),
             steps=profile.train_steps,
             batch_size=profile.batch_size,
-            lr=family_lr,
+            lr=profile.learning_rates.get(method),
             warmup_steps=profile.warmup_steps,
             ema_decay=profile.ema_decay,
             save_every=max(1, min(500, profile.train_steps // 4)),
@@ -304,8 +307,9 @@ def write_results(
     lines += [
         "Deviations from the paper, forced by a 2-core CPU and no model hub: the TacVLA family "
         "is trained from scratch (no `pi05_base` weights offline) with the named model config "
-        f"{profile.model_configs or '(method defaults: tiny, dp_small, dp3_small)'} and "
-        f"lr {profile.tacvla_lr:g}; Diffusion Policy samples with DDIM in 10 steps instead of "
+        f"{profile.model_configs or '(method defaults: tiny, dp_small, dp3_small)'}, "
+        f"learning rates {profile.learning_rates} (others: the method's own); "
+        "Diffusion Policy samples with DDIM in 10 steps instead of "
         "DDPM 100. Overrides per method: "
         + "; ".join(f"{m}: {' '.join(o)}" for m, o in profile.model_overrides.items())
         + ".",
@@ -438,6 +442,21 @@ def _available_tasks(tasks: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]
     from tacvla.sim import TASKS
 
     return tuple(t for t in tasks if t in TASKS), [t for t in tasks if t not in TASKS]
+
+
+def _check_cache(profile: Profile, cache: Path) -> None:
+    # Stages are cached by name only: refuse a cache that a differently configured profile
+    # wrote rather than mix its stages with ours. Methods may differ (partial runs share).
+    settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ("methods",)}
+    stamp = cache / "profile.json"
+    text = json.dumps(settings, indent=2, sort_keys=True)
+    if stamp.is_file() and stamp.read_text() != text:
+        raise SystemExit(
+            f"{cache} was written by a different `{profile.name}` configuration (see "
+            f"{stamp}); delete it or pass another --cache-dir"
+        )
+    cache.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(text)
 
 
 def _done(path: Path) -> bool:
