@@ -50,7 +50,18 @@ class ScriptedPolicy:
 
     @property
     def metadata(self):
-        return {"action_horizon": HORIZON, "action_dim": ACTION_DIM}
+        spec = {
+            keys.STATE: {"shape": [1], "dtype": "float32"},
+            keys.TACTILE: {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"},
+            keys.FRONT_IMAGE: {"shape": [16, 16, 3], "dtype": "uint8"},
+            keys.WRIST_IMAGE: {"shape": [16, 16, 3], "dtype": "uint8"},
+        }
+        return {
+            "action_horizon": HORIZON,
+            "action_dim": ACTION_DIM,
+            "prompt": "reach",
+            "observation_spec": spec,
+        }
 
     def infer(self, observation):
         assert observation[keys.PROMPT].startswith("reach")

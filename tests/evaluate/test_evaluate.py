@@ -98,3 +98,21 @@ def test_report_writes_tables_with_intervals_and_the_figure(tmp_path, exported):
 def test_policy_source_needs_exactly_one_origin():
     with pytest.raises(ValueError, match="exactly one"):
         PolicySource().open()
+
+
+def test_a_remote_policy_is_evaluated_through_the_server(tmp_path):
+    pytest.importorskip("websockets")
+    from tacvla.serve.server import serve_in_background
+
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), execute_steps=3)
+    with serve_in_background(ScriptedPolicy()) as server:
+        remote = evaluate(PolicySource(remote=server.url), plan, tmp_path / "remote")
+    local = evaluate(
+        PolicySource(checkpoint=str(SCRIPTED.export(None, tmp_path / "p"))),
+        plan,
+        tmp_path / "local",
+    )
+    assert [(r.seed, r.success, r.steps) for r in remote] == [
+        (r.seed, r.success, r.steps) for r in local
+    ]
+    assert {r.method for r in remote} == {"remote"}
