@@ -142,7 +142,7 @@ def _build_tacvla(
     return build_policy_model(config_name, stats, **overrides)
 
 
-def _save_tacvla(model: PolicyModel, directory: Path) -> Any:
+def _save_tacvla(model: Any, directory: Path) -> Any:
     from tacvla.model import save_pretrained
 
     return save_pretrained(model, directory)
@@ -154,7 +154,7 @@ def _load_tacvla(directory: Path) -> PolicyModel:
     return load_pretrained(directory)
 
 
-def _wrap_tacvla(model: PolicyModel) -> ChunkPolicy:
+def _wrap_tacvla(model: Any) -> ChunkPolicy:
     from tacvla.model.inference import TacVLAChunkPolicy
 
     return TacVLAChunkPolicy(model)
@@ -245,7 +245,7 @@ def _baseline_config(registry: Mapping[str, Any], name: str, overrides: Mapping[
     return config
 
 
-def _save_baseline(model: PolicyModel, directory: Path) -> Any:
+def _save_baseline(model: Any, directory: Path) -> Any:
     from tacvla.baselines import save_baseline
 
     return save_baseline(model, directory)
@@ -257,7 +257,7 @@ def _load_baseline(directory: Path) -> PolicyModel:
     return load_baseline(directory)
 
 
-def _wrap_baseline(model: PolicyModel) -> ChunkPolicy:
+def _wrap_baseline(model: Any) -> ChunkPolicy:
     from tacvla.baselines import DiffusionChunkPolicy
 
     return DiffusionChunkPolicy(model)

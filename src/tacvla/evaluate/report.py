@@ -156,7 +156,9 @@ def plot_condition_bars(
     colours = plt.get_cmap("tab10")
     fig, ax = plt.subplots(figsize=(max(6.0, 1.8 * len(tasks)), 3.2 + 0.18 * len(bars)))
     for i, (method, condition) in enumerate(bars):
-        xs, heights, errors = [], [], [[], []]
+        xs: list[float] = []
+        heights: list[float] = []
+        errors: list[list[float]] = [[], []]
         for j, task in enumerate(tasks):
             cell = by_key.get((method, task, condition))
             if cell is None:

@@ -9,7 +9,7 @@ loading the policy once.
 from __future__ import annotations
 
 import multiprocessing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,7 +49,7 @@ class PolicySource:
             return policy, "remote", max(1, int(meta["action_horizon"]) // 2), needs_cloud
         from tacvla.methods import load_exported
 
-        method, model = load_exported(self.checkpoint)
+        method, model = load_exported(str(self.checkpoint))
         return method.wrap(model), method.name, method.execute_steps, method.data.point_cloud
 
 
@@ -99,7 +99,7 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     if todo:
         if plan.workers <= 1:
             _init_worker(source, plan, output, limit_threads=False)
-            results = map(_run_job, todo)
+            results: Iterator[EpisodeRecord] = map(_run_job, todo)
         else:
             context = multiprocessing.get_context("spawn")
             pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))

@@ -46,6 +46,8 @@ class LossModule(torch.nn.Module):
     """Makes `compute_loss` the module's `forward`, which is what DDP hooks to average
     gradients across workers."""
 
+    module: Any  # the PolicyModel
+
     def __init__(self, model: torch.nn.Module):
         super().__init__()
         self.module = model

@@ -125,7 +125,7 @@ def _run(
     wrapped = wrap_for_training(model, context)
     use_bf16 = _use_bf16(config, context)
     local_batch = config.batch_size // context.world_size
-    sampler = DistributedSampler(
+    sampler: DistributedSampler[int] = DistributedSampler(
         dataset,
         num_replicas=context.world_size,
         rank=context.rank,
@@ -136,7 +136,8 @@ def _run(
     batches_per_epoch = len(sampler) // local_batch
     if batches_per_epoch == 0:
         raise ValueError(
-            f"dataset has {len(dataset)} samples, fewer than one batch of {config.batch_size}"
+            f"dataset has {len(sampler) * context.world_size} usable samples, "
+            f"fewer than one batch of {config.batch_size}"
         )
     run_config = {"method": method.name, "train": asdict(config)}
     last_step = config.steps if config.stop_after is None else min(config.steps, config.stop_after)
@@ -227,10 +228,10 @@ def _run(
     return TrainResult(output, state.step, loss_value, policy_dir)
 
 
-def _build(config: TrainConfig, method: Method, stats: Mapping[str, Any]) -> torch.nn.Module:
+def _build(config: TrainConfig, method: Method, stats: Mapping[str, Any]) -> Any:
     if (config.lora or config.pretrained) and not method.supports_lora:
         raise ValueError(f"--lora and --pretrained apply to the TacVLA family, not {method.name!r}")
-    model = method.build_model(stats, config.model_config, config.parsed_overrides())
+    model: Any = method.build_model(stats, config.model_config, config.parsed_overrides())
     if config.pretrained:
         from tacvla.model.weights import load_pi05_weights
 
