@@ -208,7 +208,7 @@ class ModelConfig:
             vocab_size=min(self.vocab_size, 512),
             tokenizer="ascii",  # needs no files; the real tokenizers have their own tests
             tactile=dataclasses.replace(self.tactile, hidden_dim=32, token_dim=16),
-            max_prompt_len=160,  # ascii: one token per character
+            max_prompt_len=256,  # ascii, as in `tiny`
             action_horizon=4,
         )
 
@@ -227,11 +227,12 @@ def _tiny() -> ModelConfig:
         ),
         vocab_size=259,  # the ascii tokenizer: PAD, BOS, EOS + 256 bytes
         tokenizer="ascii",
-        max_prompt_len=192,
+        # One token per character: the longest task prompt with a 32-dim state of 3-digit bins
+        # is 253 tokens. Padding columns no batch uses are dropped, so the budget costs nothing.
+        max_prompt_len=256,
         tactile=TactileConfig(hidden_dim=128, token_dim=32),
         action_horizon=10,
         max_action_dim=16,
-        max_state_dim=16,
     )
 
 
@@ -257,7 +258,9 @@ def _gemma3_270m() -> ModelConfig:
         ),
         vocab_size=262_144,
         tokenizer="gemma3",
-        max_prompt_len=128,  # Gemma 3 spells numbers digit by digit: ~4 tokens per state dim
+        # Gemma 3 spells numbers digit by digit (up to 4 tokens per state dim with the space):
+        # the longest task prompt with a 32-dim state is 160 tokens.
+        max_prompt_len=192,
         action_horizon=10,
     )
 
