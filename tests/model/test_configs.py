@@ -64,6 +64,8 @@ def test_lora_and_fully_trained_prefixes_name_real_modules(name):
         assert len(wrapped) == 7 * config.reduced().language.depth
     for prefix in config.fully_trained_modules:
         assert prefix in modules, prefix
+    # A module starts either pretrained (adapted) or from scratch (fully trained), never both.
+    assert not set(config.lora_target_modules) & set(config.fully_trained_modules)
 
 
 def test_tactile_mode_none_has_no_tactile_tokens(make_model, make_batch):

@@ -40,24 +40,45 @@ def _heads_size(c: ModelConfig) -> int:
     return (a * w + w) + (w * a + a) + 2 * (w * w + w)
 
 
-@pytest.mark.parametrize("name", ["pi05", "tiny"])
+def _expert_size(g: GemmaConfig) -> int:
+    """The whole action expert: per layer q/k/v/o and the MLP (no biases) and two adaRMS dense
+    layers (width -> 3 * width, with bias); plus the adaptive final norm."""
+    q, kv = g.num_heads * g.head_dim, g.num_kv_heads * g.head_dim
+    ada_rms = g.width * 3 * g.width + 3 * g.width
+    attention = g.width * (q + 2 * kv) + q * g.width
+    per_layer = attention + 3 * g.width * g.mlp_dim + 2 * ada_rms
+    return g.depth * per_layer + ada_rms
+
+
+@pytest.mark.parametrize("name", ["pi05", "gemma3-270m"])
 def test_trainable_and_frozen_counts_follow_the_dimensions(make_model, name: str) -> None:
     config = get_config(name).reduced()
     model = make_model(config)
     total = sum(p.numel() for p in model.parameters())
     fully_trained = _heads_size(config) + sum(p.numel() for p in model.tactile_encoder.parameters())
-    if not config.vision_pretrained:  # tiny: the vision tower starts from scratch and trains
+    if not config.vision_pretrained:  # gemma3-270m: vision starts from scratch and trains
         backbone = model.paligemma_with_expert.paligemma.model
         fully_trained += sum(p.numel() for p in backbone.vision_tower.parameters())
         fully_trained += sum(p.numel() for p in backbone.multi_modal_projector.parameters())
-    lora = _lora_size(config.language, 16, True) + _lora_size(config.expert, 32, False)
+    lora = _lora_size(config.language, 16, True)
+    if config.expert_pretrained:
+        lora += _lora_size(config.expert, 32, False)
+    else:  # gemma3-270m: the expert starts from scratch, so it trains fully (no adapters)
+        fully_trained += _expert_size(config.expert)
 
     apply_lora(model)
     assert count_parameters(model) == (lora + fully_trained, total - fully_trained)
 
 
+def test_lora_is_refused_when_nothing_is_pretrained(make_model) -> None:
+    model = make_model("tiny")
+    with pytest.raises(ValueError, match="no transformer starts pretrained"):
+        apply_lora(model)
+    assert all(p.requires_grad for p in model.parameters())  # nothing was frozen
+
+
 def test_frozen_parameters_get_no_gradient(make_model, make_batch) -> None:
-    model = apply_lora(make_model())
+    model = apply_lora(make_model("pi05"))
     model.compute_loss(make_batch(model, 2)).backward()
     frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
     trainable = [n for n, p in model.named_parameters() if p.requires_grad]
@@ -69,7 +90,7 @@ def test_frozen_parameters_get_no_gradient(make_model, make_batch) -> None:
 
 
 def test_merged_model_matches_the_adapted_one(make_model, make_batch) -> None:
-    model = make_model()
+    model = make_model("pi05")
     obs = model.make_observation(make_batch(model, 2, touching=True))
     noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
     with torch.no_grad():
@@ -84,7 +105,7 @@ def test_merged_model_matches_the_adapted_one(make_model, make_batch) -> None:
         merged = model.sample(obs, noise=noise).actions
     torch.testing.assert_close(merged, adapted, atol=1e-5, rtol=1e-4)
 
-    fresh = make_model(seed=5)
+    fresh = make_model("pi05", seed=5)
     assert sorted(model.state_dict()) == sorted(fresh.state_dict())
     fresh.load_state_dict(model.state_dict(), strict=True)
     with torch.no_grad():
@@ -92,7 +113,7 @@ def test_merged_model_matches_the_adapted_one(make_model, make_batch) -> None:
 
 
 def test_lora_model_still_trains(make_model, make_batch) -> None:
-    model = apply_lora(make_model()).train()
+    model = apply_lora(make_model("pi05")).train()
     batch = make_batch(model, 2)
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     losses = []
@@ -111,6 +132,6 @@ def test_lora_model_still_trains(make_model, make_batch) -> None:
 def test_pretrained_weights_must_load_before_lora(make_model, tmp_path: Path) -> None:
     save_file({}, str(tmp_path / "model.safetensors"))
     with pytest.raises(ValueError, match="before apply_lora"):
-        load_pi05_weights(apply_lora(make_model()), tmp_path)
+        load_pi05_weights(apply_lora(make_model("pi05")), tmp_path)
     with pytest.raises(ValueError, match="already has LoRA"):
-        apply_lora(apply_lora(make_model()))
+        apply_lora(apply_lora(make_model("pi05")))

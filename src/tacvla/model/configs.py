@@ -125,8 +125,11 @@ class ModelConfig:
     max_state_dim: int = 32
     num_sampling_steps: int = 10
     normalization: NormalizationMode = "quantile"
-    # True when the vision tower comes pretrained (pi05_base), so LoRA runs may freeze it.
+    # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
+    # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False
+    language_pretrained: bool = False
+    expert_pretrained: bool = False
 
     def __post_init__(self) -> None:
         lm, ex = self.language, self.expert
@@ -160,18 +163,31 @@ class ModelConfig:
     def lora_target_modules(self) -> dict[str, tuple[int, tuple[str, ...]]]:
         """Module-name prefix -> (LoRA rank = alpha, projection names wrapped under it).
 
-        pi0.5: rank 16 on the language backbone, rank 32 on the action expert.
+        pi0.5: rank 16 on the language backbone, rank 32 on the action expert; only for the
+        transformers that start pretrained (LoRA on random frozen weights would learn only a
+        low-rank correction to noise). Empty when nothing is pretrained (`tiny`).
         """
-        return {LANGUAGE_PREFIX: (16, LORA_PROJECTIONS), EXPERT_PREFIX: (32, LORA_PROJECTIONS)}
+        targets: dict[str, tuple[int, tuple[str, ...]]] = {}
+        if self.language_pretrained:
+            targets[LANGUAGE_PREFIX] = (16, LORA_PROJECTIONS)
+        if self.expert_pretrained:
+            targets[EXPERT_PREFIX] = (32, LORA_PROJECTIONS)
+        return targets
 
     @property
     def fully_trained_modules(self) -> tuple[str, ...]:
         """Module-name prefixes that train fully in a LoRA run: what pi05_base lacks (the
-        tactile encoder, the action and time heads, the adaRMS dense layers of the expert's
-        norms) and the vision tower when it starts from scratch."""
+        tactile encoder; the action and time heads, new as in openpi's pi0.5 fine-tuning) and
+        every part that starts from scratch (vision tower and projector, language model,
+        action expert). A pretrained expert's adaRMS dense layers stay frozen with the rest of
+        it, as openpi's LoRA freeze filter does."""
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
         if not self.vision_pretrained:
             modules += VISION_PREFIXES
+        if not self.language_pretrained:
+            modules += (LANGUAGE_PREFIX,)
+        if not self.expert_pretrained:
+            modules += (EXPERT_PREFIX,)
         return modules
 
     def replace(self, **changes: object) -> ModelConfig:
@@ -262,6 +278,7 @@ def _gemma3_270m() -> ModelConfig:
         # the longest task prompt with a 32-dim state is 160 tokens.
         max_prompt_len=192,
         action_horizon=10,
+        language_pretrained=True,
     )
 
 
@@ -282,6 +299,8 @@ def _pi05() -> ModelConfig:
         max_prompt_len=200,
         action_horizon=10,
         vision_pretrained=True,
+        language_pretrained=True,
+        expert_pretrained=True,
     )
 
 

@@ -2,9 +2,11 @@
 
 `ModelConfig.lora_target_modules` names, per module prefix, the rank (alpha = rank) and the
 projections to wrap: rank 16 on the language backbone, rank 32 on the action expert, on
-attention q/k/v/o and the MLP gate/up/down. `ModelConfig.fully_trained_modules` lists what
-trains fully (the tactile encoder, the action and time heads, a vision tower that starts from
-scratch); every other parameter is frozen.
+attention q/k/v/o and the MLP gate/up/down, for the transformers that start pretrained.
+`ModelConfig.fully_trained_modules` lists what trains fully (the tactile encoder, the action
+and time heads, and every part that starts from scratch); every other parameter is frozen.
+So `gemma3-270m` adapts its pretrained Gemma 3 backbone and trains its vision tower and
+expert fully, and `tiny` (nothing pretrained) refuses LoRA.
 
 One deliberate difference from openpi: in the last backbone layer only k_proj and v_proj are
 adapted. pi0.5 reads only the prefix's keys and values there, never the backbone's output, so
@@ -48,7 +50,11 @@ def lora_config(config: ModelConfig):  # -> peft.LoraConfig
         for prefix, (rank, projections) in config.lora_target_modules.items()
     }
     if not patterns:
-        raise ValueError(f"config {config.name!r}: lora_target_modules is empty")
+        raise ValueError(
+            f"config {config.name!r}: no transformer starts pretrained (language_pretrained and "
+            "expert_pretrained are False), so LoRA would only freeze random weights; train "
+            "without --lora"
+        )
     return LoraConfig(
         r=max(patterns.values()),
         lora_alpha=max(patterns.values()),
