@@ -428,7 +428,9 @@ def _read_costs(root: Path) -> dict[str, float]:
 
 def _record_cost(root: Path, key: str, seconds: float) -> None:
     costs = _read_costs(root)
-    costs[key] = round(seconds, 4)
+    # Keep the best measurement: a run sharing the cores with other jobs measures the load,
+    # not the work, and would inflate every later estimate.
+    costs[key] = round(min(seconds, costs.get(key, seconds)), 4)
     root.mkdir(parents=True, exist_ok=True)
     tmp = root / f".{COSTS_FILE}.tmp"
     tmp.write_text(json.dumps(costs, indent=2, sort_keys=True))
