@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
+import torch
 
 from tacvla import keys
-from tacvla.methods import _baseline_config, _per_axis, get_method, method_names
+from tacvla.methods import get_method, method_names
 
 PAPER_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 
@@ -31,27 +32,32 @@ def test_the_ablated_part_cannot_be_overridden():
         get_method("no_tactile").build_model({}, overrides={"tactile_mode": "gated"})
 
 
+def _baseline_stats(points: int = 4) -> dict:
+    cloud_min = np.tile([-0.5, -0.4, 0.0], (points, 1))  # dataset stats come per point, (N, 3)
+    return {
+        keys.STATE: {"min": [-1.0] * 3, "max": [1.0] * 3},
+        keys.ACTION: {"min": [-0.1] * 7, "max": [0.1] * 7},
+        keys.TACTILE: {"min": [0.0] * 120, "max": [200.0] * 120},
+        keys.POINT_CLOUD: {"min": cloud_min.tolist(), "max": (cloud_min + 1).tolist()},
+    }
+
+
 def test_baseline_overrides_reach_nested_configs_by_dotted_name():
     pytest.importorskip("diffusers")
     from tacvla.baselines import DP_CONFIGS
 
-    config = _baseline_config(
-        DP_CONFIGS, "dp_small", {"noise.scheduler": "ddim", "noise.inference_steps": 10}
-    )
+    method = get_method("diffusion_policy")
+    overrides = {"noise.scheduler": "ddim", "noise.inference_steps": 10}
+    config = method.build_model(_baseline_stats(), "dp_small", overrides).config
     assert (config.noise.scheduler, config.noise.inference_steps) == ("ddim", 10)
     assert config.noise.train_steps == DP_CONFIGS["dp_small"].noise.train_steps
     with pytest.raises(ValueError, match="no field 'nosie'"):
-        _baseline_config(DP_CONFIGS, "dp_small", {"nosie.scheduler": "ddim"})
+        method.build_model(_baseline_stats(), "dp_small", {"nosie.scheduler": "ddim"})
 
 
-def test_point_cloud_stats_reduce_from_per_point_to_per_axis():
-    cloud = np.array([[[0.0, 1.0, 2.0], [4.0, -1.0, 0.0]]])  # (1, N=2, 3)
-    stats = {
-        keys.POINT_CLOUD: {"min": cloud[0], "max": cloud[0] + 1, "mean": cloud[0], "count": [5]},
-        keys.STATE: {"min": np.zeros(2)},
-    }
-    reduced = _per_axis(stats)[keys.POINT_CLOUD]
-    np.testing.assert_array_equal(reduced["min"], [0.0, -1.0, 0.0])
-    np.testing.assert_array_equal(reduced["max"], [5.0, 2.0, 3.0])
-    np.testing.assert_array_equal(reduced["mean"], [2.0, 0.0, 1.0])
-    assert _per_axis(stats)[keys.STATE] is stats[keys.STATE]
+def test_dp3_takes_per_point_cloud_stats_from_the_dataset():
+    pytest.importorskip("diffusers")
+    model = get_method("dp3").build_model(_baseline_stats(), "dp3_small")
+    cloud = torch.tensor([[-0.5, -0.4, 0.0], [0.5, 0.6, 1.0]])  # the per-axis envelope
+    normalized = model.encoder.point_normalizer(cloud)
+    torch.testing.assert_close(normalized, torch.tensor([[-1.0] * 3, [1.0] * 3]))

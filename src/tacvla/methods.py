@@ -10,14 +10,12 @@ when a method is used, so importing this registry never pulls transformers or di
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from tacvla.interface import ChunkPolicy, PolicyModel
@@ -196,53 +194,17 @@ for _name, _label, _mode, _text in (
 def _build_diffusion_policy(
     config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
 ) -> PolicyModel:
-    from tacvla.baselines import DP_CONFIGS, build_diffusion_policy
+    from tacvla.baselines import build_diffusion_policy
 
-    return build_diffusion_policy(_baseline_config(DP_CONFIGS, config_name, overrides), stats)
+    return build_diffusion_policy(config_name, stats, **overrides)
 
 
 def _build_dp3(
     config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
 ) -> PolicyModel:
-    from tacvla.baselines import DP3_CONFIGS, build_dp3
+    from tacvla.baselines import build_dp3
 
-    return build_dp3(_baseline_config(DP3_CONFIGS, config_name, overrides), _per_axis(stats))
-
-
-def _per_axis(stats: Mapping[str, Any]) -> dict[str, Any]:
-    # Dataset stats describe the point cloud per point, (N, 3); DP3 normalizes each axis, so
-    # reduce over the points (the envelope for min / max, the average for the rest).
-    from tacvla import keys
-
-    cloud = stats.get(keys.POINT_CLOUD)
-    if cloud is None or np.asarray(cloud["min"]).size == 3:
-        return dict(stats)
-    reduced = {}
-    for name, value in cloud.items():
-        value = np.asarray(value, dtype=np.float64)
-        if name == "count":
-            reduced[name] = value
-            continue
-        per_point = value.reshape(-1, 3)  # (N, 3)
-        reduce = {"min": np.min, "max": np.max}.get(name, np.mean)
-        reduced[name] = reduce(per_point, axis=0)
-    return {**stats, keys.POINT_CLOUD: reduced}
-
-
-def _baseline_config(registry: Mapping[str, Any], name: str, overrides: Mapping[str, Any]):
-    # Dotted names reach nested configs (`noise.inference_steps=10`), as for TacVLA's configs,
-    # so one `--model-override` syntax serves every method.
-    if name not in registry:
-        raise ValueError(f"unknown baseline config {name!r}; known: {sorted(registry)}")
-    config = registry[name]
-    for key, value in overrides.items():
-        head, _, rest = key.partition(".")
-        if not hasattr(config, head):
-            raise ValueError(f"override {key!r}: {type(config).__name__} has no field {head!r}")
-        if rest:
-            value = dataclasses.replace(getattr(config, head), **{rest: value})
-        config = dataclasses.replace(config, **{head: value})
-    return config
+    return build_dp3(config_name, stats, **overrides)
 
 
 def _save_baseline(model: Any, directory: Path) -> Any:
