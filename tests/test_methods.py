@@ -33,7 +33,8 @@ def test_the_ablated_part_cannot_be_overridden():
 
 
 def _baseline_stats(points: int = 4) -> dict:
-    cloud_min = np.tile([-0.5, -0.4, 0.0], (points, 1))  # dataset stats come per point, (N, 3)
+    # Dataset stats come per point, (N, 3); each point's range differs from the others'.
+    cloud_min = np.array([-0.5, -0.4, 0.0]) + 0.1 * np.arange(points)[:, None]
     return {
         keys.STATE: {"min": [-1.0] * 3, "max": [1.0] * 3},
         keys.ACTION: {"min": [-0.1] * 7, "max": [0.1] * 7},
@@ -58,6 +59,6 @@ def test_baseline_overrides_reach_nested_configs_by_dotted_name():
 def test_dp3_takes_per_point_cloud_stats_from_the_dataset():
     pytest.importorskip("diffusers")
     model = get_method("dp3").build_model(_baseline_stats(), "dp3_small")
-    cloud = torch.tensor([[-0.5, -0.4, 0.0], [0.5, 0.6, 1.0]])  # the per-axis envelope
+    cloud = torch.tensor([[-0.5, -0.4, 0.0], [0.8, 0.9, 1.3]])  # the per-axis envelope
     normalized = model.encoder.point_normalizer(cloud)
     torch.testing.assert_close(normalized, torch.tensor([[-1.0] * 3, [1.0] * 3]))
