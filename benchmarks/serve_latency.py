@@ -13,7 +13,6 @@ loopback socket). Target: <= 5 ms per request.
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import statistics
 import time
@@ -27,6 +26,7 @@ from tqdm import tqdm
 
 from tacvla import keys
 from tacvla.interface import ChunkPolicy
+from tacvla.provenance import write_result_json
 from tacvla.serve.protocol import pack
 from tacvla.serve.server import serve_in_background
 from tacvla.serve.testing import EchoPolicy
@@ -118,8 +118,7 @@ def main(args: Args) -> dict[str, Any]:
         "rows": rows,
     }
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_result_json(args.json, result)
     return result
 
 

@@ -19,7 +19,7 @@ def _check_summary(summary: dict, profile: str):
     assert set(summary) == {"profile", "commit", "command", "wall_s", "cells"}
     assert summary["profile"] == profile
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
-    assert summary["commit"] == head.stdout.strip()
+    assert summary["commit"].removesuffix("-dirty") == head.stdout.strip()
     for cell in summary["cells"]:
         assert set(cell) == {"method", "task", "condition", "successes", "episodes"}
         assert cell["method"] in METHODS and cell["task"] in TASKS

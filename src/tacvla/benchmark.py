@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import shlex
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ from tacvla.evaluate.report import (
 )
 from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.methods import get_method
+from tacvla.provenance import git_commit
 
 ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
@@ -299,7 +299,7 @@ def write_results(
         "",
         f"> {profile.note}",
         "",
-        f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{_commit()}`. "
+        f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{git_commit()}`. "
         f"Wall time {wall_s / 60:.1f} min (this invocation; cached stages cost nothing). "
         "Cells: k/N, rate, [95% Wilson interval] in percent.",
         "",
@@ -330,7 +330,7 @@ def write_results(
     plot_condition_bars(cells, out / "block_camera.png", methods)
     summary = {
         "profile": profile.name,
-        "commit": _commit(),
+        "commit": git_commit(),
         "command": command,
         "wall_s": round(wall_s, 1),
         "cells": [_cell_json(c) for c in cells],
@@ -468,10 +468,3 @@ def _done(path: Path) -> bool:
 def _mark_done(path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.with_name(path.name + ".done").write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
-
-
-def _commit() -> str:
-    result = subprocess.run(
-        ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
-    )
-    return result.stdout.strip() or "unknown"

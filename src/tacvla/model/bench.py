@@ -16,7 +16,6 @@ tactile_overhead_pi05_proportions = kv-cached / kv-cached-no-tactile (in contact
 from __future__ import annotations
 
 import dataclasses
-import json
 import platform
 import statistics
 import time
@@ -33,6 +32,7 @@ from tacvla import keys
 from tacvla.model.configs import get_config
 from tacvla.model.fakes import fake_batch
 from tacvla.model.inference import random_policy
+from tacvla.provenance import write_result_json
 
 # ~190 ascii tokens once the state is appended: pi0.5's 200-token prompt budget.
 LONG_PROMPT = (
@@ -142,8 +142,7 @@ def latency(args: LatencyArgs) -> dict[str, Any]:
         if key in results:
             print(f"{key:<24} {results[key]:.3f}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
+        write_result_json(args.json, results)
     return results
 
 

@@ -3,7 +3,6 @@ second per task, and the wall time of expert episodes)."""
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,6 +12,7 @@ import tyro
 from tqdm import tqdm
 
 from tacvla import keys
+from tacvla.provenance import write_result_json
 from tacvla.sim.env import make_env
 from tacvla.sim.experts import make_expert
 from tacvla.sim.tactile_pad import contact_flag
@@ -117,8 +117,7 @@ def bench(args: Bench) -> None:
             f"success {row['success_rate']:.0%}, {row['mean_steps']:.0f} steps each"
         )
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        write_result_json(args.json, result)
 
 
 def main(argv: list[str]) -> None:
