@@ -20,7 +20,7 @@ from typing import Literal
 
 from tacvla import keys
 
-TactileMode = Literal["gated", "ungated", "none"]
+TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
@@ -41,6 +41,7 @@ VISION_PREFIXES = (f"{BACKBONE_PREFIX}.vision_tower", f"{BACKBONE_PREFIX}.multi_
 EXPERT_PREFIX = "paligemma_with_expert.gemma_expert.model"
 HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
 TACTILE_PREFIX = "tactile_encoder"
+GATE_PREFIX = "gate"  # the contact gate; it has parameters in mode "graded" only
 
 
 @dataclass(frozen=True)
@@ -177,10 +178,11 @@ class ModelConfig:
     @property
     def fully_trained_modules(self) -> tuple[str, ...]:
         """Module-name prefixes that train fully in a LoRA run: what pi05_base lacks (the
-        tactile encoder; the action and time heads, new as in openpi's pi0.5 fine-tuning) and
-        every part that starts from scratch (vision tower and projector, language model,
-        action expert). A pretrained expert's adaRMS dense layers stay frozen with the rest of
-        it, as openpi's LoRA freeze filter does."""
+        tactile encoder, the graded gate's score, and the action and time heads, which
+        openpi's pi0.5 fine-tuning also trains fully) and every part that starts from scratch
+        (vision tower and projector, language model, action expert). A pretrained expert's
+        adaRMS dense layers stay frozen with the rest of it, as openpi's LoRA freeze filter
+        does."""
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
         if not self.vision_pretrained:
             modules += VISION_PREFIXES
@@ -188,6 +190,8 @@ class ModelConfig:
             modules += (LANGUAGE_PREFIX,)
         if not self.expert_pretrained:
             modules += (EXPERT_PREFIX,)
+        if self.tactile_mode == "graded":
+            modules += (GATE_PREFIX,)
         return modules
 
     def replace(self, **changes: object) -> ModelConfig:

@@ -100,11 +100,17 @@ class TacVLAChunkPolicy:
         sample = self.model.sample(
             obs, num_steps=self.num_steps, drop_closed_tactile=self.drop_closed_tactile
         )
-        return {
+        result: InferResult = {
             "actions": sample.actions[0].float().cpu().numpy(),  # (H, A)
             "contact": self.model.gate is not None and bool(sample.contact[0]),
             "tactile_activity": 0.0 if activity is None else float(activity[0]),
         }
+        if self.model.gate is not None:
+            # Optional key beside InferResult's: the gate's weight g (0 / 1 in the binary
+            # modes, in [0, 1] if graded), for logging; clients that read only the three
+            # declared keys are unaffected, and msgpack carries a float.
+            result["gate"] = float(sample.gate[0])  # type: ignore[typeddict-unknown-key]
+        return result
 
 
 def load_policy(

@@ -50,7 +50,9 @@ def sincos_time_embedding(
 class Prefix:
     """The embedded prefix: tokens (B, P, D), attendable (B, P) (padding and closed-gate
     tokens False), positions (B, P), next_position (B,) = first position after the prefix
-    (dropped tactile slots included), contact (B,) bool, activity (B,) taxels above threshold."""
+    (dropped tactile slots included), contact (B,) bool, activity (B,) taxels above threshold,
+    gate (B,) the gate's weight g (0 / 1, graded in [0, 1]; 0 without tactile tokens),
+    key_bias (B, P) additive attention logits per key (graded gate) or None."""
 
     tokens: torch.Tensor
     attendable: torch.Tensor
@@ -58,15 +60,23 @@ class Prefix:
     next_position: torch.Tensor
     contact: torch.Tensor
     activity: torch.Tensor
+    gate: torch.Tensor
+    key_bias: torch.Tensor | None = None
+
+    def padded_key_bias(self, extra: int) -> torch.Tensor | None:
+        """(B, P + extra) key bias with zeros for `extra` keys after the prefix, or None."""
+        return None if self.key_bias is None else F.pad(self.key_bias, (0, extra))
 
 
 @dataclass(frozen=True)
 class Sample:
-    """Sampled chunks: actions (B, H, A) un-normalized, contact (B,), activity (B,)."""
+    """Sampled chunks: actions (B, H, A) un-normalized, contact (B,), activity (B,),
+    gate (B,) the gate's weight g."""
 
     actions: torch.Tensor
     contact: torch.Tensor
     activity: torch.Tensor
+    gate: torch.Tensor
 
 
 class TacVLAPolicyModel(nn.Module):
@@ -160,20 +170,24 @@ class TacVLAPolicyModel(nn.Module):
         structural.append(prompt_mask)
 
         contact, activity = self.detect_contact(observation)
-        skipped = 0
+        skipped, key_bias = 0, None
+        gate = torch.zeros(observation.batch_size, device=self.device)
         if self.tactile_encoder is not None and self.gate is not None:
-            tactile = self.tactile_normalizer.normalize(observation.tactile)  # (B, 15, 8)
+            raw = observation.tactile  # (B, 15, 8) raw counts: the gate reads absolute force
+            tactile = self.tactile_normalizer.normalize(raw)  # (B, 15, 8)
             gate_open = self.gate.is_open(contact)
             if drop_closed_tactile and not bool(gate_open.any()):
                 skipped = self.config.tactile.num_tokens  # slots kept for the positions only
             else:
-                tactile_tokens, tactile_attendable = self.gate(
-                    self.tactile_encoder(tactile), contact
-                )
-                tokens.append(tactile_tokens)  # (B, 36, D)
-                attendable.append(tactile_attendable)
+                gated = self.gate(self.tactile_encoder(tactile), contact, raw, activity)
+                tokens.append(gated.tokens)  # (B, 36, D)
+                attendable.append(gated.attendable)
                 # Structurally always present: positions come from padding, never contact.
-                structural.append(torch.ones_like(tactile_attendable))
+                structural.append(torch.ones_like(gated.attendable))
+                gate = gated.weight
+                if gated.key_bias is not None:  # zero bias on every non-tactile key
+                    others = sum(part.shape[1] for part in attendable[:-1])
+                    key_bias = F.pad(gated.key_bias, (others, 0))  # (B, P)
         structural_mask = torch.cat(structural, dim=1)  # (B, P)
         return Prefix(
             tokens=torch.cat(tokens, dim=1),
@@ -182,6 +196,8 @@ class TacVLAPolicyModel(nn.Module):
             next_position=structural_mask.sum(dim=1) + skipped,
             contact=contact,
             activity=activity,
+            gate=gate,
+            key_bias=key_bias,
         )
 
     def embed_suffix(
@@ -212,9 +228,10 @@ class TacVLAPolicyModel(nn.Module):
         """(B, H, A) velocity field; recomputes the prefix unless `kv_cache` holds it."""
         suffix_tokens, cond = self.embed_suffix(noisy_actions, time)
         suffix_mask, suffix_positions = self._suffix_layout(prefix)
+        key_bias = prefix.padded_key_bias(suffix_tokens.shape[1])  # (B, P + H) or None
         if kv_cache is not None:
             _, out, _ = self.paligemma_with_expert(
-                None, suffix_tokens, suffix_mask, suffix_positions, cond, kv_cache
+                None, suffix_tokens, suffix_mask, suffix_positions, cond, kv_cache, key_bias
             )
         else:
             prefix_mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
@@ -222,7 +239,7 @@ class TacVLAPolicyModel(nn.Module):
             mask = torch.cat([prefix_mask, suffix_mask], dim=1)  # (B, P + H, P + H)
             positions = torch.cat([prefix.positions, suffix_positions], dim=1)
             _, out, _ = self.paligemma_with_expert(
-                prefix.tokens, suffix_tokens, mask, positions, cond
+                prefix.tokens, suffix_tokens, mask, positions, cond, key_bias=key_bias
             )
         assert out is not None
         return self.action_out_proj(out)
@@ -293,14 +310,18 @@ class TacVLAPolicyModel(nn.Module):
         kv_cache = None
         if use_kv_cache:
             mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
-            _, _, kv_cache = self.paligemma_with_expert(prefix.tokens, None, mask, prefix.positions)
+            _, _, kv_cache = self.paligemma_with_expert(
+                prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias
+            )
         x = noise.to(self.device)
         dt = -1.0 / steps
         for i in range(steps):
             time = torch.full((batch,), 1.0 + i * dt, device=self.device)
             x = x + dt * self.predict_velocity(prefix, x, time, kv_cache)
         actions = self.action_normalizer.unnormalize(x[..., : self.action_dim])
-        return Sample(actions=actions, contact=prefix.contact, activity=prefix.activity)
+        return Sample(
+            actions=actions, contact=prefix.contact, activity=prefix.activity, gate=prefix.gate
+        )
 
     def sample_actions(
         self,

@@ -32,12 +32,15 @@ class PaliGemmaWithExpert(nn.Module):
         positions: torch.Tensor,
         cond: torch.Tensor | None = None,
         kv_cache: KVCache | None = None,
+        key_bias: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None, KVCache]:
         """Run the present streams through every layer.
 
         prefix: (B, P, D) backbone tokens or None; suffix: (B, S, De) action tokens or None.
         mask: (B, P + S, C + P + S) bool, C = cached prefix length (0 without `kv_cache`).
         positions: (B, P + S). cond: (B, De) time embedding (needed with a suffix).
+        key_bias: (B, C + P + S) additive logits per key, for every query (the graded gate's
+        log g on the tactile keys), or None.
         Returns (prefix out, suffix out after the adaptive final norm, per-layer (k, v) of
         everything attended: a prefix-only call's result is the KV cache for later calls).
         """
@@ -48,6 +51,8 @@ class PaliGemmaWithExpert(nn.Module):
             raise ValueError("PaliGemmaWithExpert: got neither a prefix nor a suffix")
         dtype = hidden[0].dtype
         bias = mask_to_bias(mask, dtype)  # (B, 1, T, C + T)
+        if key_bias is not None:
+            bias = bias + key_bias[:, None, None, :].to(dtype)
         tables = {
             theta: rotary_tables(positions, self.head_dim, theta, dtype)
             for theta in set(self.rope_thetas)

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from tacvla.model.configs import LANGUAGE_PREFIX, TACTILE_PREFIX, ModelConfig
+from tacvla.model.configs import GATE_PREFIX, LANGUAGE_PREFIX, TACTILE_PREFIX, ModelConfig
 
 PI05_CHECKPOINT_PREFIX = "model."
 _LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
@@ -210,7 +210,9 @@ def load_pi05_weights(model: nn.Module, source: str | Path, *, strict: bool = Fa
                     ours = None
                 yield key, ours, functools.partial(handle.get_tensor, key)
 
-    report = _copy_tensors(model, entries(), lambda name: not name.startswith(TACTILE_PREFIX))
+    # pi05_base has neither the tactile encoder nor the graded gate's score
+    ours_only = (TACTILE_PREFIX, f"{GATE_PREFIX}.")
+    report = _copy_tensors(model, entries(), lambda name: not name.startswith(ours_only))
     return _finish(report, str(source), strict)
 
 
