@@ -13,6 +13,15 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("args", [["check"], ["format", "--check"]], ids=["lint", "format"])
 def test_ruff(args):
     result = subprocess.run(
-        ["ruff", *args, "src", "tests", "benchmarks"], cwd=ROOT, capture_output=True, text=True
+        ["ruff", *args, "src", "tests", "benchmarks", "docs"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+@pytest.mark.skipif(shutil.which("mypy") is None, reason="mypy not installed")
+def test_mypy_over_the_package():
+    result = subprocess.run(["mypy"], cwd=ROOT, capture_output=True, text=True)  # [tool.mypy]
     assert result.returncode == 0, result.stdout + result.stderr
