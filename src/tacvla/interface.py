@@ -14,7 +14,7 @@ The flow: simulator | robot | dataset -> observation dict -> ChunkPolicy.infer -
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Protocol, TypedDict, runtime_checkable
+from typing import Any, NotRequired, Protocol, TypedDict, runtime_checkable
 
 import numpy as np
 import torch
@@ -26,6 +26,7 @@ class InferResult(TypedDict):
     actions: np.ndarray  # (H, A) float32, un-normalized, robot action units
     contact: bool  # the contact flag the gate saw (False for methods without a gate)
     tactile_activity: float  # number of taxels above the contact threshold
+    gate: NotRequired[float]  # TacVLA's gate weight g in [0, 1] (0 / 1 unless graded)
 
 
 @runtime_checkable

@@ -106,10 +106,9 @@ class TacVLAChunkPolicy:
             "tactile_activity": 0.0 if activity is None else float(activity[0]),
         }
         if self.model.gate is not None:
-            # Optional key beside InferResult's: the gate's weight g (0 / 1 in the binary
-            # modes, in [0, 1] if graded), for logging; clients that read only the three
-            # declared keys are unaffected, and msgpack carries a float.
-            result["gate"] = float(sample.gate[0])  # type: ignore[typeddict-unknown-key]
+            # InferResult's optional key: the gate's weight g (0 / 1 in the binary modes, in
+            # [0, 1] if graded). Readers of the three required keys are unaffected.
+            result["gate"] = float(sample.gate[0])
         return result
 
 
