@@ -15,8 +15,6 @@ from tacvla.model.tokenizer import (
     format_prompt,
     make_tokenizer,
 )
-from tacvla.sim import TASKS
-from tacvla.sim.spaces import STATE_DIM
 
 
 def test_discretize_state_bins_by_hand() -> None:
@@ -132,6 +130,9 @@ def _tokenizer(kind: str, cache: dict[str, PromptTokenizer]) -> PromptTokenizer:
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
 def test_every_task_prompt_fits_the_prompt_budget(name: str, tokenizers) -> None:
+    pytest.importorskip("mujoco", reason="the task prompts live in tacvla.sim (extra 'sim')")
+    from tacvla.sim import STATE_DIM, TASKS
+
     config = CONFIGS[name]
     tok = _tokenizer(config.tokenizer, tokenizers)
     for dim in (STATE_DIM, config.max_state_dim):  # the simulator's state, the widest allowed
