@@ -63,6 +63,21 @@ def test_tiny_policy_served_end_to_end():
 
 
 @_needs_model_loader
+def test_graded_gate_weight_reaches_the_robot():
+    from tacvla.model.inference import random_policy
+
+    graded = random_policy("tiny", 8, 7, prompt="Press the clip.", tactile_mode="graded")
+    spec = graded.metadata["observation_spec"]
+    observation = {key: np.zeros(e["shape"], e["dtype"]) for key, e in spec.items()}
+    observation[keys.TACTILE] = np.full(keys.TACTILE_SHAPE, 120.0, np.float32)  # firm touch
+    local = graded.infer(observation)
+    with serve_in_background(graded) as server, RemotePolicy(server.url) as remote:
+        reply = remote.infer(observation)
+    assert reply["contact"] is True and 0.0 < reply["gate"] <= 1.0
+    assert reply["gate"] == pytest.approx(local["gate"])  # the gate is deterministic; noise isn't
+
+
+@_needs_model_loader
 @pytest.mark.timeout(120)
 def test_tacvla_serve_command_with_api_key(tmp_path):
     import os

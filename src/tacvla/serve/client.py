@@ -59,11 +59,14 @@ class RemotePolicy:
             if message.startswith(f"{INTERNAL_ERROR}:"):
                 raise RuntimeError(f"policy server {self.url} failed: {message}") from None
             raise
-        return {
+        result: InferResult = {
             "actions": np.asarray(reply["actions"], dtype=np.float32),
             "contact": bool(reply["contact"]),
             "tactile_activity": float(reply["tactile_activity"]),
         }
+        if "gate" in reply:
+            result["gate"] = float(reply["gate"])
+        return result
 
     def reset(self) -> None:
         # The openpi protocol has no reset message: per-episode state lives client-side.

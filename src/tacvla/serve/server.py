@@ -181,6 +181,8 @@ class PolicyServer:
                 "contact": bool(result["contact"]),
                 "tactile_activity": float(result["tactile_activity"]),
             }
+            if "gate" in result:  # the graded gate's weight on touch, for robot UIs
+                reply["gate"] = float(result["gate"])
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return f"{OBSERVATION_ERROR}: {exc}"
         except Exception as exc:
