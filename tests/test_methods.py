@@ -12,6 +12,7 @@ def test_registry_holds_the_papers_five_methods_with_their_data_needs():
     assert set(PAPER_METHODS) <= set(method_names())
     modes = {get_method(m).fixed_overrides["tactile_mode"] for m in PAPER_METHODS[:3]}
     assert modes == {"gated", "ungated", "none"}
+    assert get_method("tacvla_graded").fixed_overrides == {"tactile_mode": "graded"}
     for name in PAPER_METHODS[3:]:
         method = get_method(name)
         assert (method.data.n_obs_steps, method.data.action_horizon) == (2, 16)

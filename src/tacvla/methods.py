@@ -168,6 +168,8 @@ for _name, _label, _mode, _text in (
     ("tacvla", "TacVLA", "gated", "tactile tokens behind the contact-aware gate"),
     ("no_gating", "pi0.5 + tactile, no gating", "ungated", "tactile tokens always attended"),
     ("no_tactile", "pi0.5 (no tactile)", "none", "fine-tuned pi0.5 without tactile tokens"),
+    # Beyond the paper: the binary gate times a learned weight on touch (tacvla.model.gate).
+    ("tacvla_graded", "TacVLA, graded gate", "graded", "binary gate x learned touch weight"),
 ):
     register(
         Method(
