@@ -147,6 +147,8 @@ class BenchmarkArgs:
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None
     """Override the profile's methods (a subset for a partial run)."""
+    eval_workers: int | None = None
+    """Override the profile's number of evaluation processes."""
     cache_dir: str = "cache/benchmark"
     results_dir: str = "results"
     plan_only: bool = False
@@ -163,6 +165,8 @@ def main(argv: list[str] | None = None) -> None:
         profile = dataclasses.replace(profile, protocol=args.protocol)
     if args.methods:
         profile = dataclasses.replace(profile, methods=args.methods)
+    if args.eval_workers:
+        profile = dataclasses.replace(profile, eval_workers=args.eval_workers)
     command = "tacvla benchmark " + shlex.join(argv)
     run_benchmark(profile, Path(args.cache_dir), Path(args.results_dir), command, args.plan_only)
 
@@ -448,8 +452,10 @@ def _available_tasks(tasks: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]
 
 def _check_cache(profile: Profile, cache: Path) -> None:
     # Stages are cached by name only: refuse a cache that a differently configured profile
-    # wrote rather than mix its stages with ours. Methods may differ (partial runs share).
-    settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ("methods",)}
+    # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
+    # so may the number of evaluation workers (it changes speed, not results).
+    ignored = ("methods", "eval_workers")
+    settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
     stamp = cache / "profile.json"
     text = json.dumps(settings, indent=2, sort_keys=True)
     if stamp.is_file() and stamp.read_text() != text:
