@@ -82,7 +82,10 @@ class Profile:
     model_overrides: dict[str, tuple[str, ...]] = field(
         default_factory=lambda: dict(MODEL_OVERRIDES)
     )  # method -> KEY=VALUE overrides
-    eval_workers: int = 2
+    # One evaluation process by default: a spawned pool of 2 stalled twice on this 2-core
+    # machine (a worker and a parent thread spinning for minutes, cause not found yet),
+    # while one process runs an episode in about a second. `--eval-workers 2` opts in.
+    eval_workers: int = 1
 
     def cells(self) -> list[tuple[str, str]]:
         """(task, condition) pairs evaluated for every method."""
