@@ -291,6 +291,7 @@ def write_results(
     profile: Profile, cache: Path, out: Path, command: str, wall_s: float, skipped: list[str]
 ) -> Path:
     """Tables, the block-camera figure and `summary.json` from the cached episode records."""
+    commit = git_commit()  # before writing: rewriting tracked results must not read as -dirty
     records = [
         r
         for method in profile.methods
@@ -306,7 +307,7 @@ def write_results(
         "",
         f"> {profile.note}",
         "",
-        f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{git_commit()}`. "
+        f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{commit}`. "
         f"Wall time {wall_s / 60:.1f} min (this invocation; cached stages cost nothing). "
         "Cells: k/N, rate, [95% Wilson interval] in percent.",
         "",
@@ -337,7 +338,7 @@ def write_results(
     plot_condition_bars(cells, out / "block_camera.png", methods)
     summary = {
         "profile": profile.name,
-        "commit": git_commit(),
+        "commit": commit,
         "command": command,
         "wall_s": round(wall_s, 1),
         "cells": [_cell_json(c) for c in cells],
