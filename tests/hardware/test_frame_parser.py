@@ -88,8 +88,18 @@ def test_any_chunking_of_the_stream_gives_the_same_frames(cuts, seed):
         np.testing.assert_array_equal(got, sent)
 
 
+# Junk that carries digits can turn one valid frame into another ("12" -> "112", or a row
+# pushed into a fresh frame): plain ASCII frames have no checksum, so no parser can tell.
+# Junk of other bytes (with whitespace) must never yield a frame that was not sent.
+_DIGITS = frozenset(b"0123456789")
+_WHITESPACE = frozenset(b" \t\r\n")
+_JUNK = st.binary(min_size=1, max_size=12).filter(
+    lambda b: not set(b) & _DIGITS and not set(b) <= _WHITESPACE
+)
+
+
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 10**6), st.binary(min_size=1, max_size=12)), max_size=6))
+@given(st.lists(st.tuples(st.integers(0, 10**6), _JUNK), max_size=6))
 def test_garbage_anywhere_never_crashes_and_never_invents_a_frame(insertions):
     frames = _frames(5)
     wire = bytearray(_wire(frames))
