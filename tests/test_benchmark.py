@@ -48,6 +48,8 @@ def test_summary_and_tables_from_episode_records(tmp_path):
                 )
                 append_record(cache / "eval" / method / "episodes.jsonl", record)
     profile = dataclasses.replace(profile, methods=("tacvla", "no_tactile"))
+    (cache / "train" / "tacvla").mkdir(parents=True)
+    (cache / "train" / "tacvla" / "all.done").write_text("")  # finished, never clocked
     out = write_results(profile, cache, tmp_path / "results", "tacvla benchmark --x", 12.0, [])
     summary = json.loads((out / "summary.json").read_text())
     _check_summary(summary, "micro")
@@ -61,6 +63,8 @@ def test_summary_and_tables_from_episode_records(tmp_path):
         "episodes": 3,
     }
     text = (out / "results.md").read_text()
+    assert "not clocked, run before the stage ledger: train/tacvla/all)" in text
+    assert summary["wall_s"] == 12.0  # no ledger: this invocation's time
     assert "| TacVLA | 2/3 67% [21, 94] | 66.7% | 2/3 67% [21, 94] |" in text
     assert "- TacVLA: 2/3 67% [21, 94]" in text  # the recovery rate under disturbance
     assert (out / "block_camera.png").is_file()
@@ -81,12 +85,25 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
     cells = {(c["method"], c["task"], c["condition"]) for c in summary["cells"]}
     assert cells == {(m, "tight_shaft", c) for m in METHODS for c in ("nominal", "block_camera")}
     assert all(c["episodes"] == 1 for c in summary["cells"])
-    assert (Path(out) / "results.md").is_file()
+    text = (Path(out) / "results.md").read_text()
+    assert "## Open-loop fit on the training demonstrations" in text
+    for method in METHODS:
+        fit = json.loads((cache / "micro" / "fit" / method / "tight_shaft.json").read_text())
+        assert fit["frames"] == PROFILES["micro"].fit_frames
+        assert len(fit["relative_mse"]) == 7  # the simulator's action dims
+    episodes = (Path(out) / "episodes.jsonl").read_text().splitlines()
+    assert len(episodes) == sum(c["episodes"] for c in summary["cells"])
+    ledger = json.loads((cache / "micro" / "stage_seconds.json").read_text())
+    assert {k.split("/")[0] for k in ledger} == {"collect", "train", "eval", "fit"}
+    assert "not clocked" not in text
 
-    # A rerun finds every stage done and only rewrites the report.
+    # A rerun finds every stage done and only rewrites the report: no stage clocks more time,
+    # and the summary still reports the first run's stage time.
     again = run_benchmark(PROFILES["micro"], cache, results, "tacvla benchmark --profile micro")
-    assert json.loads((Path(again) / "summary.json").read_text())["cells"] == summary["cells"]
-    assert json.loads((Path(again) / "summary.json").read_text())["wall_s"] < 30
+    rerun = json.loads((Path(again) / "summary.json").read_text())
+    assert rerun["cells"] == summary["cells"]
+    assert json.loads((cache / "micro" / "stage_seconds.json").read_text()) == ledger
+    assert rerun["wall_s"] >= sum(ledger.values()) - 0.1
 
 
 @pytest.mark.slow

@@ -8,8 +8,11 @@ Stages (each cached under `cache/benchmark/<profile>/`, resumable after a kill):
               and task (`per_task`, the paper's protocol); the loop resumes from its checkpoint
     eval      every (method, task, condition) cell on eval seeds from EVAL_SEED_START (disjoint
               from the demos); resumes per episode from `episodes.jsonl`
+    fit       each trained policy's open-loop action error on its own demonstrations, per
+              task (`tacvla.evaluate.open_loop`): whether a failure is underfitting or drift
     report    Table I (all methods, nominal), Table II (the ablation), the block-camera table and
-              figure, the human-disturbance recovery rate, and `summary.json`
+              figure, the human-disturbance recovery rate, the fit table, `summary.json` and
+              every episode record (`episodes.jsonl`)
 A stage is skipped when its done-marker exists. Every method gets the same datasets, steps
 and batch size; only the ablated part differs. No setting is tuned on evaluation seeds.
 """
@@ -21,6 +24,8 @@ import json
 import shlex
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -30,6 +35,7 @@ import tyro
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
 from tacvla.evaluate.report import (
     DISASSEMBLY_TASKS,
+    TASK_LABELS,
     Cell,
     cells_from_records,
     plot_condition_bars,
@@ -44,6 +50,7 @@ ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
 TASK_ORDER = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
+STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
 # Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
 # trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
 # afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
@@ -86,6 +93,7 @@ class Profile:
     # machine (a worker and a parent thread spinning for minutes, cause not found yet),
     # while one process runs an episode in about a second. `--eval-workers 2` opts in.
     eval_workers: int = 1
+    fit_frames: int = 64  # demonstration frames per task for the open-loop fit
 
     def cells(self) -> list[tuple[str, str]]:
         """(task, condition) pairs evaluated for every method."""
@@ -112,6 +120,7 @@ PROFILES: dict[str, Profile] = {
             max_steps=12,
             image_size=64,
             eval_workers=1,
+            fit_frames=2,
         ),
         Profile(
             name="quick",
@@ -128,6 +137,7 @@ PROFILES: dict[str, Profile] = {
             episodes=1,
             max_steps=60,
             image_size=64,
+            fit_frames=8,
         ),
         Profile(
             name="full",
@@ -192,6 +202,9 @@ def run_benchmark(
         for unit, roots in _training_units(profile, datasets):
             policy = _train(profile, cache, method, unit, roots, cache_root)
             _evaluate(profile, cache, method, unit, policy, cache_root)
+            for task, root in datasets.items():
+                if unit in ("all", task):
+                    _fit(profile, cache, method, task, policy, root)
     wall_s = time.perf_counter() - started
     return write_results(profile, cache, results_root / profile.name, command, wall_s, skipped)
 
@@ -204,15 +217,16 @@ def _collect(profile: Profile, cache: Path, task: str, root: Path) -> Path:
 
     out = cache / "data" / task
     if not _done(out):
-        report = collect(
-            CollectConfig(
-                task=task,
-                episodes=profile.demos_per_task,
-                out=out,
-                image_size=profile.image_size,
-                point_cloud=True,  # one dataset serves every method, DP3 included
+        with _stage_clock(cache, f"collect/{task}"):
+            report = collect(
+                CollectConfig(
+                    task=task,
+                    episodes=profile.demos_per_task,
+                    out=out,
+                    image_size=profile.image_size,
+                    point_cloud=True,  # one dataset serves every method, DP3 included
+                )
             )
-        )
         if report.saved:
             _record_cost(root, f"collect/{task}", report.seconds_per_episode)
         _mark_done(out)
@@ -250,7 +264,8 @@ def _train(
             log_every=max(1, min(10, profile.train_steps // 10)),
             resume=True,
         )
-        train_on_datasets(config)
+        with _stage_clock(cache, f"train/{method}/{unit}"):
+            train_on_datasets(config)
         rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
         if rates:
             per_step = profile.batch_size / (sum(rates) / len(rates))
@@ -276,12 +291,35 @@ def _evaluate(
         videos=2,  # the first seed of the first two nominal cells
     )
     before = len(read_records(output / EPISODES_FILE))
-    evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+    with _stage_clock(cache, f"eval/{method}/{unit}"):
+        evaluate(PolicySource(checkpoint=str(policy)), plan, output)
     new = read_records(output / EPISODES_FILE)[before:]
     if new:  # a worker's seconds per control step (policy + simulation)
         seconds = sum(r.wall_s for r in new) / max(1, sum(r.steps for r in new))
         _record_cost(root, f"eval_step/{method}", seconds)
     _mark_done(marker)
+
+
+def _fit(profile: Profile, cache: Path, method: str, task: str, policy: Path, data: Path) -> None:
+    from tacvla.evaluate.open_loop import open_loop_fit
+    from tacvla.methods import load_exported
+
+    output = cache / "fit" / method / f"{task}.json"
+    if _read_json(output).get("frames_asked") == profile.fit_frames:
+        return
+    with _stage_clock(cache, f"fit/{method}/{task}"):
+        spec, model = load_exported(policy)
+        fit = open_loop_fit(
+            spec.wrap(model),
+            data,
+            n_obs_steps=spec.data.n_obs_steps,
+            action_horizon=spec.data.action_horizon,
+            execute_steps=spec.execute_steps,
+            point_cloud=spec.data.point_cloud,
+            frames=profile.fit_frames,
+        )
+    record = {"frames_asked": profile.fit_frames, **dataclasses.asdict(fit), "mean": fit.mean}
+    _write_json(output, record)
 
 
 # --- report --------------------------------------------------------------------------------
@@ -299,6 +337,7 @@ def write_results(
         if (r.task, r.condition) in profile.cells() and r.method == method
     ]
     cells = cells_from_records(records)
+    staged, unclocked = _stage_seconds(profile, cache)
     out.mkdir(parents=True, exist_ok=True)
     methods = list(profile.methods)
     ablation = [m for m in ABLATION_METHODS if m in methods]
@@ -308,8 +347,14 @@ def write_results(
         f"> {profile.note}",
         "",
         f"Protocol: {_protocol_text(profile)}. Command: `{command}`. Commit `{commit}`. "
-        f"Wall time {wall_s / 60:.1f} min (this invocation; cached stages cost nothing). "
-        "Cells: k/N, rate, [95% Wilson interval] in percent.",
+        f"Stage time {staged / 60:.1f} min summed over every invocation, "
+        f"{wall_s / 60:.1f} min in this one"
+        + (
+            f" (not clocked, run before the stage ledger: {', '.join(unclocked)})"
+            if unclocked
+            else ""
+        )
+        + ". Cells: k/N, rate, [95% Wilson interval] in percent.",
         "",
     ]
     lines += [
@@ -334,18 +379,67 @@ def write_results(
     lines += [f"- {get_method(c.method).label}: {c.text()}" for c in recovery] or ["- not run"]
     for condition in profile.extra_conditions:
         lines += ["", f"## {condition}", "", success_table(cells, condition, methods)]
+    lines += ["", *_fit_section(profile, cache)]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot_condition_bars(cells, out / "block_camera.png", methods)
     summary = {
         "profile": profile.name,
         "commit": commit,
         "command": command,
-        "wall_s": round(wall_s, 1),
+        "wall_s": round(max(wall_s, staged), 1),
         "cells": [_cell_json(c) for c in cells],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    with open(out / EPISODES_FILE, "w") as episodes:  # every record behind the tables
+        episodes.writelines(json.dumps(dataclasses.asdict(r)) + "\n" for r in records)
     print((out / "results.md").read_text())
     return out
+
+
+def _stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
+    # (seconds the ledger holds for this profile's stages, finished stages it has no entry for)
+    ledger = _read_json(cache / STAGE_SECONDS_FILE)
+    units = [u for u, _ in _training_units(profile, {t: cache for t in profile.tasks})]
+    finished = [f"collect/{t}" for t in profile.tasks if _done(cache / "data" / t)]
+    finished += [
+        f"{stage}/{m}/{u}"
+        for m in profile.methods
+        for u in units
+        for stage in ("train", "eval")
+        if _done(cache / stage / m / u)
+    ]
+    mine = [k for k in ledger if k.startswith("collect/") or k.split("/")[1] in profile.methods]
+    return sum(ledger[k] for k in mine), [k for k in finished if k not in ledger]
+
+
+def _fit_section(profile: Profile, cache: Path) -> list[str]:
+    # The open-loop fit table: one row per method, one column per task (mean relative MSE).
+    fits = {
+        (method, task): json.loads(path.read_text())
+        for method in profile.methods
+        for task in profile.tasks
+        if (path := cache / "fit" / method / f"{task}.json").is_file()
+    }
+    if not fits:
+        return []
+    frames = max(f["frames"] for f in fits.values())
+    lines = [
+        "## Open-loop fit on the training demonstrations",
+        "",
+        f"Mean relative MSE of the executed actions on {frames} recorded frames per task "
+        "(0 = reproduces the demonstration, 1 = no better than the mean action; "
+        "`tacvla.evaluate.open_loop`). A high value means the policy never fit its data; a "
+        "low value with a failed rollout means it drifts once its own actions steer.",
+        "",
+        "| method | " + " | ".join(TASK_LABELS[t] for t in profile.tasks) + " |",
+        "|" + "---|" * (len(profile.tasks) + 1),
+    ]
+    for method in profile.methods:
+        row = [fits.get((method, t)) for t in profile.tasks]
+        if any(row):
+            values = ["-" if f is None else f"{f['mean']:.2f}" for f in row]
+            lines.append(f"| {get_method(method).label} | " + " | ".join(values) + " |")
+    return lines
 
 
 def _cell_json(cell: Cell) -> dict[str, object]:
@@ -430,8 +524,7 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
 
 
 def _read_costs(root: Path) -> dict[str, float]:
-    path = root / COSTS_FILE
-    return json.loads(path.read_text()) if path.is_file() else {}
+    return _read_json(root / COSTS_FILE)
 
 
 def _record_cost(root: Path, key: str, seconds: float) -> None:
@@ -439,10 +532,7 @@ def _record_cost(root: Path, key: str, seconds: float) -> None:
     # Keep the best measurement: a run sharing the cores with other jobs measures the load,
     # not the work, and would inflate every later estimate.
     costs[key] = round(min(seconds, costs.get(key, seconds)), 4)
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = root / f".{COSTS_FILE}.tmp"
-    tmp.write_text(json.dumps(costs, indent=2, sort_keys=True))
-    tmp.replace(root / COSTS_FILE)
+    _write_json(root / COSTS_FILE, costs)
 
 
 # --- helpers -------------------------------------------------------------------------------
@@ -457,8 +547,9 @@ def _available_tasks(tasks: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]
 def _check_cache(profile: Profile, cache: Path) -> None:
     # Stages are cached by name only: refuse a cache that a differently configured profile
     # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
-    # so may the number of evaluation workers (it changes speed, not results).
-    ignored = ("methods", "eval_workers")
+    # so may the number of evaluation workers (it changes speed, not results) and the open-loop
+    # frame count (the fit stage checks its own count).
+    ignored = ("methods", "eval_workers", "fit_frames")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
     stamp = cache / "profile.json"
     text = json.dumps(settings, indent=2, sort_keys=True)
@@ -469,6 +560,31 @@ def _check_cache(profile: Profile, cache: Path) -> None:
         )
     cache.mkdir(parents=True, exist_ok=True)
     stamp.write_text(text)
+
+
+def _read_json(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _write_json(path: Path, data: dict) -> None:
+    # Atomic: a kill mid-write leaves the previous file, never a torn one.
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+@contextmanager
+def _stage_clock(cache: Path, stage: str) -> Iterator[None]:
+    # Adds the stage's seconds to the ledger even when it is interrupted, so a stage resumed
+    # over several invocations is counted in full and the summary's wall time spans them all.
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        ledger = _read_json(cache / STAGE_SECONDS_FILE)
+        ledger[stage] = round(ledger.get(stage, 0.0) + time.perf_counter() - started, 1)
+        _write_json(cache / STAGE_SECONDS_FILE, ledger)
 
 
 def _done(path: Path) -> bool:

@@ -3,10 +3,13 @@
     tacvla eval outputs/train/policy --tasks tight_shaft in_box \\
         --conditions nominal block_camera --episodes 20 --workers 2
     tacvla eval --remote ws://robot-pc:8000 --tasks in_box --conditions human_disturbance
+    tacvla eval outputs/train/policy --open-loop data/in_box    # fit on recorded frames
 
 Writes to `--output-dir`: `episodes.jsonl` (one record per episode; a rerun resumes),
 `results.md` (k/N with 95% Wilson intervals per condition), `cells.json`, `conditions.png`
-(grouped bars per task, nominal vs each other condition) and `videos/`.
+(grouped bars per task, nominal vs each other condition) and `videos/`. With `--open-loop`
+it rolls nothing out and writes `open_loop.json`: the policy's action error on recorded
+frames of those datasets (`tacvla.evaluate.open_loop`).
 """
 
 from __future__ import annotations
@@ -59,6 +62,10 @@ class EvalArgs:
     """Rollout videos (with the tactile overlay): the first seed of the first N cells."""
     image_size: int = 96
     output_dir: str = "outputs/eval"
+    open_loop: tuple[str, ...] = ()
+    """LeRobot v3 datasets: score the policy's predicted actions on their recorded frames
+    instead of rolling out (tells "never fit the demos" from "drifts when acting")."""
+    open_loop_frames: int = 64
 
 
 def eval_seeds(episodes: int, seed_start: int | None = None) -> tuple[int, ...]:
@@ -90,6 +97,9 @@ def write_report(cells: list[Cell], output_dir: Path, methods: list[str]) -> Pat
 
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(EvalArgs, args=sys.argv[1:] if argv is None else argv)
+    if args.open_loop:
+        _open_loop_main(args)
+        return
     source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=args.api_key)
     plan = EvalPlan(
         tasks=args.tasks,
@@ -106,3 +116,29 @@ def main(argv: list[str] | None = None) -> None:
     cells = cells_from_records(records)
     report = write_report(cells, output, list(dict.fromkeys(c.method for c in cells)))
     print(report.read_text())
+
+
+def _open_loop_main(args: EvalArgs) -> None:
+    from tacvla.evaluate.open_loop import open_loop_fit
+    from tacvla.methods import load_exported
+
+    if args.policy is None:
+        raise SystemExit("--open-loop scores a policy folder; a --remote policy is not supported")
+    method, model = load_exported(args.policy)
+    fit = open_loop_fit(
+        method.wrap(model),
+        args.open_loop,
+        n_obs_steps=method.data.n_obs_steps,
+        action_horizon=method.data.action_horizon,
+        execute_steps=args.execute_steps or method.execute_steps,
+        point_cloud=method.data.point_cloud,
+        frames=args.open_loop_frames,
+    )
+    output = Path(args.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    (output / "open_loop.json").write_text(json.dumps(asdict(fit), indent=2) + "\n")
+    scores = ", ".join("-" if v is None else f"{v:.2f}" for v in fit.relative_mse)
+    print(
+        f"{method.name}: open-loop relative MSE {fit.mean:.3f} over {fit.frames} frames "
+        f"(per action dim: {scores}; 0 = exact, 1 = no better than the mean action)"
+    )
