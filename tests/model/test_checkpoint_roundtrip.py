@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -20,6 +21,20 @@ def test_round_trip_reproduces_actions(tmp_path, make_model, make_batch, mode):
     expected = model.sample(model.make_observation(batch), noise=noise).actions
     actual = loaded.sample(loaded.make_observation(batch), noise=noise).actions
     assert torch.equal(actual, expected)
+
+
+def test_numpy_statistics_are_saved_as_json(tmp_path):
+    # Stats as `tacvla.data` computes them: numpy float32 arrays, not lists.
+    from tacvla.model import build_policy_model
+    from tacvla.model.fakes import fake_stats
+
+    stats = {
+        key: {name: np.asarray(values, np.float32) for name, values in entry.items()}
+        for key, entry in fake_stats().items()
+    }
+    model = build_policy_model("tiny", stats)
+    save_pretrained(model, tmp_path / "ckpt")
+    assert load_pretrained(tmp_path / "ckpt").stats == model.stats
 
 
 def test_load_refuses_a_foreign_checkpoint(tmp_path):

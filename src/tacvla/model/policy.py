@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -89,7 +90,11 @@ class TacVLAPolicyModel(nn.Module):
     def __init__(self, config: ModelConfig, stats: Stats) -> None:
         super().__init__()
         self.config = config
-        self.stats = {k: {s: list(v) for s, v in d.items()} for k, d in stats.items()}
+        # Plain JSON values (numpy arrays and scalars become lists of floats / ints), so
+        # `save_pretrained` can write stats computed by `tacvla.data` as they come.
+        self.stats = {
+            k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()
+        }
         mode = config.normalization
         self.state_normalizer = Normalizer(keys.STATE, stats, mode)
         self.action_normalizer = Normalizer(keys.ACTION, stats, mode)
