@@ -37,6 +37,16 @@ def test_profiles_plan_the_papers_cells():
     assert "dp3" in plan and "estimated total" in plan
 
 
+def test_task_and_method_overrides_shape_the_plan(capsys):
+    from tacvla.benchmark import main
+
+    main(["--profile", "full", "--tasks", "in_box", "--methods", "tacvla", "--plan-only"])
+    plan = capsys.readouterr().out
+    assert "tasks in_box\n" in plan and "tacvla " in plan and "dp3" not in plan
+    with pytest.raises(SystemExit, match="unknown task ids \\['in_bx'\\]"):
+        main(["--profile", "full", "--tasks", "in_bx", "--plan-only"])
+
+
 def test_summary_and_tables_from_episode_records(tmp_path):
     profile = dataclasses.replace(PROFILES["micro"], tasks=("tight_shaft", "in_box"))
     cache = tmp_path / "cache"

@@ -160,6 +160,8 @@ class BenchmarkArgs:
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None
     """Override the profile's methods (a subset for a partial run)."""
+    tasks: tuple[str, ...] | None = None
+    """Override the profile's tasks (a cache written for other tasks is refused)."""
     eval_workers: int | None = None
     """Override the profile's number of evaluation processes."""
     cache_dir: str = "cache/benchmark"
@@ -178,6 +180,11 @@ def main(argv: list[str] | None = None) -> None:
         profile = dataclasses.replace(profile, protocol=args.protocol)
     if args.methods:
         profile = dataclasses.replace(profile, methods=args.methods)
+    if args.tasks:
+        unknown = sorted(set(args.tasks) - set(TASK_ORDER))
+        if unknown:
+            raise SystemExit(f"unknown task ids {unknown}; expected some of {list(TASK_ORDER)}")
+        profile = dataclasses.replace(profile, tasks=args.tasks)
     if args.eval_workers:
         profile = dataclasses.replace(profile, eval_workers=args.eval_workers)
     command = "tacvla benchmark " + shlex.join(argv)
