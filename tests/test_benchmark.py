@@ -47,6 +47,21 @@ def test_task_and_method_overrides_shape_the_plan(capsys):
         main(["--profile", "full", "--tasks", "in_bx", "--plan-only"])
 
 
+def test_a_cache_refuses_other_settings_but_shares_per_task_subsets(tmp_path):
+    from tacvla.benchmark import _check_cache
+
+    full = PROFILES["full"]
+    _check_cache(full, tmp_path / "multi")
+    _check_cache(dataclasses.replace(full, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
+    with pytest.raises(SystemExit, match="different `full` configuration"):
+        _check_cache(dataclasses.replace(full, tasks=("in_box",)), tmp_path / "multi")
+    per_task = dataclasses.replace(full, protocol="per_task")
+    _check_cache(dataclasses.replace(per_task, tasks=("in_box",)), tmp_path / "per_task")
+    _check_cache(dataclasses.replace(per_task, tasks=("tight_shaft",)), tmp_path / "per_task")
+    with pytest.raises(SystemExit, match="different `full` configuration"):
+        _check_cache(dataclasses.replace(per_task, train_steps=10), tmp_path / "per_task")
+
+
 def test_summary_and_tables_from_episode_records(tmp_path):
     profile = dataclasses.replace(PROFILES["micro"], tasks=("tight_shaft", "in_box"))
     cache = tmp_path / "cache"

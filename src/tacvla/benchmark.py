@@ -555,8 +555,11 @@ def _check_cache(profile: Profile, cache: Path) -> None:
     # Stages are cached by name only: refuse a cache that a differently configured profile
     # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
     # so may the number of evaluation workers (it changes speed, not results) and the open-loop
-    # frame count (the fit stage checks its own count).
-    ignored = ("methods", "eval_workers", "fit_frames")
+    # frame count (the fit stage checks its own count). Under the per-task protocol every
+    # stage belongs to one task, so runs over different task subsets share a cache too.
+    ignored = ["methods", "eval_workers", "fit_frames"]
+    if profile.protocol == "per_task":
+        ignored.append("tasks")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
     stamp = cache / "profile.json"
     text = json.dumps(settings, indent=2, sort_keys=True)
