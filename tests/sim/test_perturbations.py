@@ -21,6 +21,20 @@ def test_block_camera_blanks_the_front_view(env_cache):
         assert obs[keys.WRIST_IMAGE].max() > 0
 
 
+def test_block_camera_blocks_the_point_cloud_too():
+    # DP3's cloud is the front camera's depth: a blocked camera must not still see in 3D.
+    from tacvla.sim import make_env
+
+    env = make_env("slide_pull", condition="block_camera", point_cloud=True, image_size=64)
+    obs, _ = env.reset(seed=0)
+    assert np.abs(obs[keys.POINT_CLOUD]).sum() > 0
+    start = CONDITIONS["block_camera"].block_front_from_step
+    for step in range(1, start + 2):
+        obs, *_ = env.step(np.zeros(7))
+        assert (not obs[keys.POINT_CLOUD].any()) == (step >= start)
+    env.close()
+
+
 def test_dim_light_darkens_images(env_cache):
     bright, _ = env_cache("tight_shaft")
     dim, _ = env_cache("tight_shaft", "dim_light")

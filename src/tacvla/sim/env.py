@@ -262,7 +262,8 @@ class TacVLAEnv(gym.Env):
 
     def _observation(self) -> dict:
         front = self._image(scene.FRONT_CAMERA_NAME)
-        if self.condition.front_blocked(self.step_count):
+        front_blocked = self.condition.front_blocked(self.step_count)
+        if front_blocked:
             front = blank(front)
         wrist = self.task.wrist_view(self._image(scene.WRIST_CAMERA_NAME))
         state = np.concatenate(
@@ -281,13 +282,18 @@ class TacVLAEnv(gym.Env):
             keys.PROMPT: self.task.prompt,
         }
         if self.use_point_cloud:
-            self.renderer.enable_depth_rendering()
-            self.renderer.update_scene(self.data, camera=scene.FRONT_CAMERA_NAME)
-            depth = self.renderer.render()
-            self.renderer.disable_depth_rendering()
-            world = cloud.depth_to_points(depth, self.model, self.data, scene.FRONT_CAMERA_NAME)
+            # The cloud comes from the front camera's depth: when that camera is blocked, the
+            # occluder at its lens leaves no point inside the workspace crop (all zeros).
+            world = np.empty((0, 3)) if front_blocked else self._front_depth_points()
             obs[keys.POINT_CLOUD] = cloud.workspace_cloud(world, self.np_random)
         return obs
+
+    def _front_depth_points(self) -> np.ndarray:
+        self.renderer.enable_depth_rendering()
+        self.renderer.update_scene(self.data, camera=scene.FRONT_CAMERA_NAME)
+        depth = self.renderer.render()
+        self.renderer.disable_depth_rendering()
+        return cloud.depth_to_points(depth, self.model, self.data, scene.FRONT_CAMERA_NAME)
 
     def _info(self) -> dict:
         return {
