@@ -111,15 +111,25 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
     assert cells == {(m, "tight_shaft", c) for m in METHODS for c in ("nominal", "block_camera")}
     assert all(c["episodes"] == 1 for c in summary["cells"])
     text = (Path(out) / "results.md").read_text()
-    assert "## Open-loop fit on the training demonstrations" in text
+    assert "## Open-loop fit: training / held-out demonstrations" in text
     for method in METHODS:
         fit = json.loads((cache / "micro" / "fit" / method / "tight_shaft.json").read_text())
-        assert fit["frames"] == PROFILES["micro"].fit_frames
-        assert len(fit["relative_mse"]) == 7  # the simulator's action dims
+        for split in ("train", "held_out"):
+            assert fit[split]["frames"] == PROFILES["micro"].fit_frames
+            assert len(fit[split]["relative_mse"]) == 7  # the simulator's action dims
+        assert fit["held_out"]["datasets"] == [str(cache / "micro" / "validation" / "tight_shaft")]
+    from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+
+    from tacvla.data.collect import SEED_COLUMN
+    from tacvla.data.seeds import VALIDATION_SEED_START
+
+    held_out = LeRobotV3Dataset(cache / "micro" / "validation" / "tight_shaft")
+    assert held_out.num_episodes == PROFILES["micro"].validation_demos
+    assert all(e[SEED_COLUMN] >= VALIDATION_SEED_START for e in held_out.episodes)
     episodes = (Path(out) / "episodes.jsonl").read_text().splitlines()
     assert len(episodes) == sum(c["episodes"] for c in summary["cells"])
     ledger = json.loads((cache / "micro" / "stage_seconds.json").read_text())
-    assert {k.split("/")[0] for k in ledger} == {"collect", "train", "eval", "fit"}
+    assert {k.split("/")[0] for k in ledger} == {"collect", "validation", "train", "eval", "fit"}
     assert "not clocked" not in text
 
     # A rerun finds every stage done and only rewrites the report: no stage clocks more time,

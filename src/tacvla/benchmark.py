@@ -3,13 +3,15 @@ evaluate every cell and write the paper's tables to `results/<profile>/`.
 
 Stages (each cached under `cache/benchmark/<profile>/`, resumable after a kill):
     collect   one LeRobot v3 dataset per task (scripted expert, demo seeds from DEMO_SEED_START);
-              `tacvla.data.collect` resumes mid-way by itself
+              `tacvla.data.collect` resumes mid-way by itself; plus a few held-out
+              demonstrations per task (seeds from VALIDATION_SEED_START), never trained on
     train     one model per method over all tasks (protocol `multi_task`), or one per method
               and task (`per_task`, the paper's protocol); the loop resumes from its checkpoint
     eval      every (method, task, condition) cell on eval seeds from EVAL_SEED_START (disjoint
               from the demos); resumes per episode from `episodes.jsonl`
-    fit       each trained policy's open-loop action error on its own demonstrations, per
-              task (`tacvla.evaluate.open_loop`): whether a failure is underfitting or drift
+    fit       each trained policy's open-loop action error per task on its training
+              demonstrations and on the held-out ones (`tacvla.evaluate.open_loop`): whether
+              a failure is underfitting, failing to generalize, or drift
     report    Table I (all methods, nominal), Table II (the ablation), the block-camera table and
               figure, the human-disturbance recovery rate, the fit table, `summary.json` and
               every episode record (`episodes.jsonl`)
@@ -94,6 +96,7 @@ class Profile:
     # while one process runs an episode in about a second. `--eval-workers 2` opts in.
     eval_workers: int = 1
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
+    validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
 
     def cells(self) -> list[tuple[str, str]]:
         """(task, condition) pairs evaluated for every method."""
@@ -121,6 +124,7 @@ PROFILES: dict[str, Profile] = {
             image_size=64,
             eval_workers=1,
             fit_frames=2,
+            validation_demos=1,
         ),
         Profile(
             name="quick",
@@ -138,6 +142,7 @@ PROFILES: dict[str, Profile] = {
             max_steps=60,
             image_size=64,
             fit_frames=8,
+            validation_demos=1,
         ),
         Profile(
             name="full",
@@ -205,13 +210,14 @@ def run_benchmark(
         return None
     _check_cache(profile, cache)
     datasets = {task: _collect(profile, cache, task, cache_root) for task in available}
+    held_out = {task: _collect(profile, cache, task, cache_root, True) for task in available}
     for method in profile.methods:
         for unit, roots in _training_units(profile, datasets):
             policy = _train(profile, cache, method, unit, roots, cache_root)
             _evaluate(profile, cache, method, unit, policy, cache_root)
             for task, root in datasets.items():
                 if unit in ("all", task):
-                    _fit(profile, cache, method, task, policy, root)
+                    _fit(profile, cache, method, task, policy, (root, held_out[task]))
     wall_s = time.perf_counter() - started
     return write_results(profile, cache, results_root / profile.name, command, wall_s, skipped)
 
@@ -219,17 +225,22 @@ def run_benchmark(
 # --- stages --------------------------------------------------------------------------------
 
 
-def _collect(profile: Profile, cache: Path, task: str, root: Path) -> Path:
+def _collect(
+    profile: Profile, cache: Path, task: str, root: Path, validation: bool = False
+) -> Path:
     from tacvla.data.collect import CollectConfig, collect
+    from tacvla.data.seeds import DEMO_SEED_START, VALIDATION_SEED_START
 
-    out = cache / "data" / task
+    stage = "validation" if validation else "collect"
+    out = cache / ("validation" if validation else "data") / task
     if not _done(out):
-        with _stage_clock(cache, f"collect/{task}"):
+        with _stage_clock(cache, f"{stage}/{task}"):
             report = collect(
                 CollectConfig(
                     task=task,
-                    episodes=profile.demos_per_task,
+                    episodes=profile.validation_demos if validation else profile.demos_per_task,
                     out=out,
+                    seed_start=VALIDATION_SEED_START if validation else DEMO_SEED_START,
                     image_size=profile.image_size,
                     point_cloud=True,  # one dataset serves every method, DP3 included
                 )
@@ -307,25 +318,31 @@ def _evaluate(
     _mark_done(marker)
 
 
-def _fit(profile: Profile, cache: Path, method: str, task: str, policy: Path, data: Path) -> None:
+def _fit(
+    profile: Profile, cache: Path, method: str, task: str, policy: Path, data: tuple[Path, Path]
+) -> None:
+    # The open-loop fit on the (training, held-out) demonstrations of one task.
     from tacvla.evaluate.open_loop import open_loop_fit
     from tacvla.methods import load_exported
 
     output = cache / "fit" / method / f"{task}.json"
-    if _read_json(output).get("frames_asked") == profile.fit_frames:
+    cached = _read_json(output)
+    if cached.get("frames_asked") == profile.fit_frames and "held_out" in cached:
         return
+    record: dict[str, object] = {"frames_asked": profile.fit_frames}
     with _stage_clock(cache, f"fit/{method}/{task}"):
         spec, model = load_exported(policy)
-        fit = open_loop_fit(
-            spec.wrap(model),
-            data,
-            n_obs_steps=spec.data.n_obs_steps,
-            action_horizon=spec.data.action_horizon,
-            execute_steps=spec.execute_steps,
-            point_cloud=spec.data.point_cloud,
-            frames=profile.fit_frames,
-        )
-    record = {"frames_asked": profile.fit_frames, **dataclasses.asdict(fit), "mean": fit.mean}
+        for split, root in zip(("train", "held_out"), data, strict=True):
+            fit = open_loop_fit(
+                spec.wrap(model),
+                root,
+                n_obs_steps=spec.data.n_obs_steps,
+                action_horizon=spec.data.action_horizon,
+                execute_steps=spec.execute_steps,
+                point_cloud=spec.data.point_cloud,
+                frames=profile.fit_frames,
+            )
+            record[split] = {**dataclasses.asdict(fit), "mean": fit.mean}
     _write_json(output, record)
 
 
@@ -415,28 +432,36 @@ def _stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
         for stage in ("train", "eval")
         if _done(cache / stage / m / u)
     ]
-    mine = [k for k in ledger if k.startswith("collect/") or k.split("/")[1] in profile.methods]
+    mine = [
+        k
+        for k in ledger
+        if k.startswith(("collect/", "validation/")) or k.split("/")[1] in profile.methods
+    ]
     return sum(ledger[k] for k in mine), [k for k in finished if k not in ledger]
 
 
 def _fit_section(profile: Profile, cache: Path) -> list[str]:
-    # The open-loop fit table: one row per method, one column per task (mean relative MSE).
+    # The open-loop fit table: one row per method, one column per task, each cell the mean
+    # relative MSE on the training demonstrations / on the held-out ones.
     fits = {
-        (method, task): json.loads(path.read_text())
+        (method, task): fit
         for method in profile.methods
         for task in profile.tasks
-        if (path := cache / "fit" / method / f"{task}.json").is_file()
+        if "held_out" in (fit := _read_json(cache / "fit" / method / f"{task}.json"))
     }
     if not fits:
         return []
-    frames = max(f["frames"] for f in fits.values())
+    frames = max(f["frames_asked"] for f in fits.values())
     lines = [
-        "## Open-loop fit on the training demonstrations",
+        "## Open-loop fit: training / held-out demonstrations",
         "",
-        f"Mean relative MSE of the executed actions on {frames} recorded frames per task "
-        "(0 = reproduces the demonstration, 1 = no better than the mean action; "
-        "`tacvla.evaluate.open_loop`). A high value means the policy never fit its data; a "
-        "low value with a failed rollout means it drifts once its own actions steer.",
+        f"Mean relative MSE of the executed actions on up to {frames} recorded frames per "
+        f"task, first on the training demonstrations, then on {profile.validation_demos} "
+        "held-out ones per task (seeds from 500,000, never trained on). 0 reproduces the "
+        "demonstration, 1 is no better than the mean action (`tacvla.evaluate.open_loop`). "
+        "High on both: the policy never fit its data. Low on training, high on held-out: it "
+        "memorized rather than generalized. Low on both with a failed rollout: it drifts once "
+        "its own actions steer.",
         "",
         "| method | " + " | ".join(TASK_LABELS[t] for t in profile.tasks) + " |",
         "|" + "---|" * (len(profile.tasks) + 1),
@@ -444,7 +469,10 @@ def _fit_section(profile: Profile, cache: Path) -> list[str]:
     for method in profile.methods:
         row = [fits.get((method, t)) for t in profile.tasks]
         if any(row):
-            values = ["-" if f is None else f"{f['mean']:.2f}" for f in row]
+            values = [
+                "-" if f is None else f"{f['train']['mean']:.2f} / {f['held_out']['mean']:.2f}"
+                for f in row
+            ]
             lines.append(f"| {get_method(method).label} | " + " | ".join(values) + " |")
     return lines
 
@@ -555,9 +583,10 @@ def _check_cache(profile: Profile, cache: Path) -> None:
     # Stages are cached by name only: refuse a cache that a differently configured profile
     # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
     # so may the number of evaluation workers (it changes speed, not results) and the open-loop
-    # frame count (the fit stage checks its own count). Under the per-task protocol every
+    # frame count and held-out demonstrations (they feed only the fit, which checks its own
+    # count). Under the per-task protocol every
     # stage belongs to one task, so runs over different task subsets share a cache too.
-    ignored = ["methods", "eval_workers", "fit_frames"]
+    ignored = ["methods", "eval_workers", "fit_frames", "validation_demos"]
     if profile.protocol == "per_task":
         ignored.append("tasks")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
