@@ -166,7 +166,8 @@ class BenchmarkArgs:
     methods: tuple[str, ...] | None = None
     """Override the profile's methods (a subset for a partial run)."""
     tasks: tuple[str, ...] | None = None
-    """Override the profile's tasks (a cache written for other tasks is refused)."""
+    """Override the profile's tasks (per-task caches share stages across task subsets; a
+    multi-task cache written for other tasks is refused)."""
     eval_workers: int | None = None
     """Override the profile's number of evaluation processes."""
     cache_dir: str = "cache/benchmark"
