@@ -118,9 +118,8 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
             assert fit[split]["frames"] == PROFILES["micro"].fit_frames
             assert len(fit[split]["relative_mse"]) == 7  # the simulator's action dims
         assert fit["held_out"]["datasets"] == [str(cache / "micro" / "validation" / "tight_shaft")]
-    from tacvla.data.lerobot_v3 import LeRobotV3Dataset
-
     from tacvla.data.collect import SEED_COLUMN
+    from tacvla.data.lerobot_v3 import LeRobotV3Dataset
     from tacvla.data.seeds import VALIDATION_SEED_START
 
     held_out = LeRobotV3Dataset(cache / "micro" / "validation" / "tight_shaft")
