@@ -232,8 +232,8 @@ def _collect(
     from tacvla.data.collect import CollectConfig, collect
     from tacvla.data.seeds import DEMO_SEED_START, VALIDATION_SEED_START
 
-    stage = "validation" if validation else "collect"
-    out = cache / ("validation" if validation else "data") / task
+    folder, stage = ("validation", "validation") if validation else ("data", "collect")
+    out = cache / folder / task
     if not _done(out):
         with _stage_clock(cache, f"{stage}/{task}"):
             report = collect(
@@ -252,11 +252,17 @@ def _collect(
     return out
 
 
+def _unit_names(profile: Profile) -> list[str]:
+    # "all" for one multi-task model, else one unit per task.
+    return ["all"] if profile.protocol == "multi_task" else list(profile.tasks)
+
+
 def _training_units(profile: Profile, datasets: dict[str, Path]) -> list[tuple[str, list[str]]]:
-    # (unit name, dataset roots): "all" for one multi-task model, else one unit per task.
-    if profile.protocol == "multi_task":
-        return [("all", [str(p) for p in datasets.values()])]
-    return [(task, [str(path)]) for task, path in datasets.items()]
+    # (unit name, dataset roots) for every model to train.
+    return [
+        (unit, [str(p) for task, p in datasets.items() if unit in ("all", task)])
+        for unit in _unit_names(profile)
+    ]
 
 
 def _train(
@@ -323,7 +329,7 @@ def _fit(
     profile: Profile, cache: Path, method: str, task: str, policy: Path, data: tuple[Path, Path]
 ) -> None:
     # The open-loop fit on the (training, held-out) demonstrations of one task.
-    from tacvla.evaluate.open_loop import open_loop_fit
+    from tacvla.evaluate.open_loop import method_open_loop_fit
     from tacvla.methods import load_exported
 
     output = cache / "fit" / method / f"{task}.json"
@@ -334,15 +340,7 @@ def _fit(
     with _stage_clock(cache, f"fit/{method}/{task}"):
         spec, model = load_exported(policy)
         for split, root in zip(("train", "held_out"), data, strict=True):
-            fit = open_loop_fit(
-                spec.wrap(model),
-                root,
-                n_obs_steps=spec.data.n_obs_steps,
-                action_horizon=spec.data.action_horizon,
-                execute_steps=spec.execute_steps,
-                point_cloud=spec.data.point_cloud,
-                frames=profile.fit_frames,
-            )
+            fit = method_open_loop_fit(spec, model, root, frames=profile.fit_frames)
             record[split] = {**dataclasses.asdict(fit), "mean": fit.mean}
     _write_json(output, record)
 
@@ -424,12 +422,11 @@ def write_results(
 def _stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
     # (seconds the ledger holds for this profile's stages, finished stages it has no entry for)
     ledger = _read_json(cache / STAGE_SECONDS_FILE)
-    units = [u for u, _ in _training_units(profile, {t: cache for t in profile.tasks})]
     finished = [f"collect/{t}" for t in profile.tasks if _done(cache / "data" / t)]
     finished += [
         f"{stage}/{m}/{u}"
         for m in profile.methods
-        for u in units
+        for u in _unit_names(profile)
         for stage in ("train", "eval")
         if _done(cache / stage / m / u)
     ]
@@ -511,7 +508,7 @@ LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
 
 def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -> str:
     """The stages with their unit counts and an estimate from measured per-unit costs."""
-    units = len(profile.tasks) if profile.protocol == "per_task" else 1
+    units = len(_unit_names(profile))
     cells = profile.cells()
 
     def mean_cost(prefix: str, default: float) -> float:

@@ -119,20 +119,18 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _open_loop_main(args: EvalArgs) -> None:
-    from tacvla.evaluate.open_loop import open_loop_fit
+    from tacvla.evaluate.open_loop import method_open_loop_fit
     from tacvla.methods import load_exported
 
     if args.policy is None:
         raise SystemExit("--open-loop scores a policy folder; a --remote policy is not supported")
     method, model = load_exported(args.policy)
-    fit = open_loop_fit(
-        method.wrap(model),
+    fit = method_open_loop_fit(
+        method,
+        model,
         args.open_loop,
-        n_obs_steps=method.data.n_obs_steps,
-        action_horizon=method.data.action_horizon,
-        execute_steps=args.execute_steps or method.execute_steps,
-        point_cloud=method.data.point_cloud,
         frames=args.open_loop_frames,
+        execute_steps=args.execute_steps,
     )
     output = Path(args.output_dir)
     output.mkdir(parents=True, exist_ok=True)

@@ -19,12 +19,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from tacvla import keys
-from tacvla.interface import ChunkPolicy
+from tacvla.interface import ChunkPolicy, PolicyModel
+
+if TYPE_CHECKING:
+    from tacvla.methods import Method
 
 _CONSTANT_VARIANCE = 1e-12  # recorded actions varying less than this have no score
 
@@ -94,6 +98,27 @@ def open_loop_fit(
         float(m / v) if v > _CONSTANT_VARIANCE else None for m, v in zip(mse, variance, strict=True)
     )
     return OpenLoopFit(tuple(str(r) for r in roots), len(rows), execute_steps, scores)
+
+
+def method_open_loop_fit(
+    method: Method,
+    model: PolicyModel,
+    datasets: str | Path | Sequence[str | Path],
+    *,
+    frames: int = 64,
+    execute_steps: int | None = None,
+) -> OpenLoopFit:
+    """`open_loop_fit` of a trained `model` of `method`, with the method's data spec and (by
+    default) its own number of executed actions per chunk."""
+    return open_loop_fit(
+        method.wrap(model),
+        datasets,
+        n_obs_steps=method.data.n_obs_steps,
+        action_horizon=method.data.action_horizon,
+        execute_steps=execute_steps or method.execute_steps,
+        point_cloud=method.data.point_cloud,
+        frames=frames,
+    )
 
 
 def _frame(item: dict, observation_keys: Sequence[str], t: int, n_obs_steps: int) -> dict:
