@@ -24,6 +24,9 @@ IMAGE_KEYS: tuple[str, ...] = tuple(image_key(c) for c in CAMERAS)
 STATE = "observation.state"  # (S,) float32 proprioception
 TACTILE = "observation.tactile"  # (15, 8) float32, calibrated sensor counts (0-255 scale)
 POINT_CLOUD = "observation.point_cloud"  # (N, 3) float32, world frame, metres (DP3 only)
+# (9,) float32, privileged simulator state (LeRobot's name for it): the object's position
+# and the first two columns of its rotation. Recorded for diagnosis; no method reads it.
+ENVIRONMENT_STATE = "observation.environment_state"
 ACTION = "action"  # (A,) float32 per frame; (H, A) as a chunk
 ACTION_IS_PAD = "action_is_pad"  # (H,) bool: chunk steps past the episode's end
 PROMPT = "prompt"  # str: the task's instruction (LeRobot stores it as `task`)

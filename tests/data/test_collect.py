@@ -56,7 +56,7 @@ class FakeExpert:
 
 FAKE_SIM = SimpleNamespace(
     TASKS={"tight_shaft": SimpleNamespace(prompt=PROMPT)},
-    make_env=lambda task, image_size, point_cloud: FakeEnv(image_size, point_cloud),
+    make_env=lambda task, image_size, point_cloud, privileged: FakeEnv(image_size, point_cloud),
     make_expert=lambda env: FakeExpert(),
     STATE_NAMES=("seed", "t", "half"),
     ACTION_NAMES=tuple(f"a{i}" for i in range(7)),

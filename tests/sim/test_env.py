@@ -135,6 +135,23 @@ def test_point_cloud_observation():
     env.close()
 
 
+def test_privileged_observation_is_the_object_pose_and_only_when_asked():
+    plain = make_env("in_box", seed=2, image_size=32)
+    assert keys.ENVIRONMENT_STATE not in plain.reset()[0]
+    env = make_env("in_box", seed=2, image_size=32, privileged=True)
+    obs, _ = env.reset()
+    assert env.observation_space.contains(obs)
+    pose = obs[keys.ENVIRONMENT_STATE]
+    np.testing.assert_allclose(pose[:3], env.task.object_pos(env.data), atol=1e-6)
+    # in-box objects lie with a random yaw: the rotation's first column is (cos, sin, 0)
+    assert abs(np.hypot(pose[3], pose[4]) - 1.0) < 1e-5 and abs(pose[5]) < 1e-5
+    for _ in range(3):
+        obs, *_ = env.step(np.zeros(7, np.float32))
+    np.testing.assert_allclose(obs[keys.ENVIRONMENT_STATE][:3], env.task.object_pos(env.data))
+    plain.close()
+    env.close()
+
+
 def test_registered_gymnasium_ids():
     env = gym.make("TacVLA/TightShaft-v0", seed=0)
     assert env.unwrapped.task.name == "tight_shaft"

@@ -58,8 +58,10 @@ def dataset_features(
     state_names: list[str] | None = None,
     action_names: list[str] | None = None,
     point_cloud: bool = False,
+    environment_state_names: list[str] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """LeRobot features for our frames, shaped after one simulator observation."""
+    """LeRobot features for our frames, shaped after one simulator observation (with
+    `keys.ENVIRONMENT_STATE` when the observation carries it)."""
     features: dict[str, dict[str, Any]] = {
         key: {
             "dtype": "video",
@@ -81,6 +83,12 @@ def dataset_features(
             "dtype": "float32",
             "shape": [num_points, 3],
             "names": ["points", "xyz"],
+        }
+    if keys.ENVIRONMENT_STATE in observation:
+        features[keys.ENVIRONMENT_STATE] = {
+            "dtype": "float32",
+            "shape": list(observation[keys.ENVIRONMENT_STATE].shape),
+            "names": environment_state_names,
         }
     features[keys.ACTION] = {"dtype": "float32", "shape": [action_dim], "names": action_names}
     return features
@@ -111,7 +119,14 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
     prompt = sim.TASKS[config.task].prompt
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
-    env = sim.make_env(config.task, image_size=config.image_size, point_cloud=config.point_cloud)
+    # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
+    # no benchmarked method does.
+    env = sim.make_env(
+        config.task,
+        image_size=config.image_size,
+        point_cloud=config.point_cloud,
+        privileged=True,
+    )
     expert = sim.make_expert(env)
     observation, _ = env.reset(seed=seed)
     features = dataset_features(
@@ -120,6 +135,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         list(sim.STATE_NAMES),
         list(sim.ACTION_NAMES),
         config.point_cloud,
+        list(getattr(sim, "ENVIRONMENT_STATE_NAMES", ())) or None,
     )
     feature_keys = [key for key in features if key != keys.ACTION]
     saved = failed = 0

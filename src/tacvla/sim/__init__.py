@@ -10,7 +10,13 @@ the paper's five tasks, scripted experts and a gymnasium environment.
 from tacvla.sim.env import TacVLAEnv, make_env
 from tacvla.sim.experts import make_expert
 from tacvla.sim.perturbations import CONDITIONS
-from tacvla.sim.spaces import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES
+from tacvla.sim.spaces import (
+    ACTION_DIM,
+    ACTION_NAMES,
+    ENVIRONMENT_STATE_NAMES,
+    STATE_DIM,
+    STATE_NAMES,
+)
 from tacvla.sim.tactile_pad import (
     DEFAULT_CONTACT_MIN_TAXELS,
     DEFAULT_CONTACT_THRESHOLD,
@@ -25,6 +31,7 @@ __all__ = [
     "CONDITIONS",
     "DEFAULT_CONTACT_MIN_TAXELS",
     "DEFAULT_CONTACT_THRESHOLD",
+    "ENVIRONMENT_STATE_NAMES",
     "STATE_DIM",
     "STATE_NAMES",
     "TASKS",

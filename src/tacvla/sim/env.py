@@ -13,9 +13,10 @@ winding up.
 
 Observation (keys from `tacvla.keys`): both camera images (H, W, 3) uint8, the tactile map
 (15, 8) float32 counts, the state (17,) float32 named by STATE_NAMES, the prompt, and the
-point cloud (512, 3) float32 when `point_cloud=True`. No privileged state is observed;
-`info` carries `success`, `contact_true` (the pad truly touches something), and
-`object_in_hand` for analysis.
+point cloud (512, 3) float32 when `point_cloud=True`. Privileged state is observed only
+with `privileged=True` (`keys.ENVIRONMENT_STATE`: the object's pose, for recording and
+for diagnostic policies; no benchmarked method reads it); `info` carries `success`,
+`contact_true` (the pad truly touches something), and `object_in_hand` for analysis.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from tacvla.sim.spaces import (
     ACTION_DIM,
     ACTION_HIGH,
     ACTION_LOW,
+    ENVIRONMENT_STATE_DIM,
     STATE_DIM,
     rotation_6d,
 )
@@ -66,6 +68,7 @@ class TacVLAEnv(gym.Env):
         image_size: int = 96,
         condition: str = "nominal",
         point_cloud: bool = False,
+        privileged: bool = False,
         render_mode: str | None = None,
         max_steps: int | None = None,
     ):
@@ -80,6 +83,7 @@ class TacVLAEnv(gym.Env):
         self.render_mode = render_mode
         self.image_size = image_size
         self.use_point_cloud = point_cloud
+        self.privileged = privileged
         self.max_steps = max_steps or self.task.max_steps
         spec = scene.build_scene()
         self.task.build(spec)
@@ -114,6 +118,10 @@ class TacVLAEnv(gym.Env):
         if point_cloud:
             spaces[keys.POINT_CLOUD] = gym.spaces.Box(
                 -np.inf, np.inf, (cloud.NUM_POINTS, 3), dtype=np.float32
+            )
+        if privileged:
+            spaces[keys.ENVIRONMENT_STATE] = gym.spaces.Box(
+                -np.inf, np.inf, (ENVIRONMENT_STATE_DIM,), dtype=np.float32
             )
         self.observation_space = gym.spaces.Dict(spaces)
         self._seed = seed
@@ -286,7 +294,16 @@ class TacVLAEnv(gym.Env):
             # occluder at its lens leaves no point inside the workspace crop (all zeros).
             world = np.empty((0, 3)) if front_blocked else self._front_depth_points()
             obs[keys.POINT_CLOUD] = cloud.workspace_cloud(world, self.np_random)
+        if self.privileged:
+            obs[keys.ENVIRONMENT_STATE] = self.environment_state()
         return obs
+
+    def environment_state(self) -> np.ndarray:
+        """Privileged (9,) float32: the object's position and rotation (6-D, as the state's)."""
+        rotation = self.data.xmat[self.task.ids["object"]].reshape(3, 3)
+        return np.concatenate([self.task.object_pos(self.data), rotation_6d(rotation)]).astype(
+            np.float32
+        )
 
     def _front_depth_points(self) -> np.ndarray:
         self.renderer.enable_depth_rendering()
@@ -310,6 +327,7 @@ def make_env(
     image_size: int = 96,
     condition: str = "nominal",
     point_cloud: bool = False,
+    privileged: bool = False,
     render_mode: str | None = None,
     max_steps: int | None = None,
 ) -> TacVLAEnv:
@@ -323,6 +341,7 @@ def make_env(
         image_size=image_size,
         condition=condition,
         point_cloud=point_cloud,
+        privileged=privileged,
         render_mode=render_mode,
         max_steps=max_steps,
     )

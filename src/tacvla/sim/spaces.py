@@ -26,6 +26,9 @@ STATE_NAMES = (
     *(f"joint{i}" for i in range(1, 8)),
 )
 STATE_DIM = len(STATE_NAMES)
+# Privileged, for recording and diagnosis only: the object's position and 6-D rotation.
+ENVIRONMENT_STATE_NAMES = ("obj_x", "obj_y", "obj_z", *(f"obj_rot6d_{i}" for i in range(6)))
+ENVIRONMENT_STATE_DIM = len(ENVIRONMENT_STATE_NAMES)
 
 
 def rotation_6d(matrix: np.ndarray) -> np.ndarray:
