@@ -30,6 +30,8 @@ class DataSpec:
     n_obs_steps: int  # frames of observation history (1 for TacVLA, 2 for the baselines)
     action_horizon: int  # H, the chunk length the model predicts
     point_cloud: bool = False  # DP3 reads `keys.POINT_CLOUD`
+    # Diagnostic methods read the simulator's privileged `keys.ENVIRONMENT_STATE`.
+    environment_state: bool = False
 
 
 @dataclass(frozen=True)
@@ -258,5 +260,72 @@ register(
         load=_load_baseline,
         wrap=_wrap_baseline,
         execute_steps=8,  # Diffusion Policy's published 8 of 16
+    )
+)
+
+
+# --- Diagnostic methods (results/diagnosis/): read the privileged object pose --------------
+# Never benchmarked: no deployed policy sees `keys.ENVIRONMENT_STATE`. They locate a failure
+# between the data and action interface, perception, and reading the state.
+
+_DIAGNOSTIC_DATA = DataSpec(n_obs_steps=1, action_horizon=10, environment_state=True)
+
+
+def _build_privileged_mlp(
+    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+) -> PolicyModel:
+    from tacvla.diagnostics import build_privileged_mlp
+
+    return build_privileged_mlp(config_name, stats, overrides)
+
+
+def _save_privileged_mlp(model: Any, directory: Path) -> Any:
+    from tacvla.diagnostics import save_privileged_mlp
+
+    return save_privileged_mlp(model, directory)
+
+
+def _load_privileged_mlp(directory: Path) -> PolicyModel:
+    from tacvla.diagnostics import load_privileged_mlp
+
+    return load_privileged_mlp(directory)
+
+
+def _wrap_privileged_mlp(model: Any) -> ChunkPolicy:
+    from tacvla.diagnostics import PrivilegedChunkPolicy
+
+    return PrivilegedChunkPolicy(model)
+
+
+register(
+    Method(
+        name="privileged_mlp",
+        label="privileged-state MLP (diagnostic)",
+        description="object pose + state + tactile -> chunk, MSE: the data's upper bound",
+        default_config="default",
+        data=_DIAGNOSTIC_DATA,
+        optimizer=OptimizerDefaults(lr=1e-3, betas=(0.9, 0.999), weight_decay=1e-4, ema_decay=None),
+        build=_build_privileged_mlp,
+        save=_save_privileged_mlp,
+        load=_load_privileged_mlp,
+        wrap=_wrap_privileged_mlp,
+        execute_steps=5,  # as TacVLA: the same chunks and broker
+    )
+)
+register(
+    Method(
+        name="tacvla_privileged",
+        label="TacVLA + object pose (diagnostic)",
+        description="TacVLA with the privileged object pose appended to its state",
+        default_config="tiny",
+        data=_DIAGNOSTIC_DATA,
+        optimizer=_PI05_OPTIMIZER,
+        build=_build_tacvla,
+        save=_save_tacvla,
+        load=_load_tacvla,
+        wrap=_wrap_tacvla,
+        execute_steps=5,
+        supports_lora=True,
+        fixed_overrides={"tactile_mode": "gated", "privileged_state": True},
     )
 )

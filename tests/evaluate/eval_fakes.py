@@ -39,7 +39,7 @@ class ReachEnv:
         }
 
 
-def reach_env(task: str, condition: str, image_size: int, point_cloud: bool):
+def reach_env(task: str, condition: str, image_size: int, needs):
     return ReachEnv(), f"reach ({task}, {condition})"
 
 

@@ -8,7 +8,7 @@ sim = pytest.importorskip("tacvla.sim")
 
 from tacvla import keys  # noqa: E402
 from tacvla.evaluate import run_episode  # noqa: E402
-from tacvla.evaluate.runner import sim_env  # noqa: E402
+from tacvla.evaluate.runner import EnvNeeds, sim_env  # noqa: E402
 
 
 class HoldStill:
@@ -36,7 +36,7 @@ def test_one_short_episode_per_condition(condition):
     task = "in_box" if condition == "human_disturbance" else next(iter(sim.TASKS))
     if task not in sim.TASKS:
         pytest.skip(f"{task} is not in the simulator yet")
-    env, prompt = sim_env(task, condition, 32, False)
+    env, prompt = sim_env(task, condition, 32, EnvNeeds())
     assert prompt == sim.TASKS[task].prompt and prompt
     fields = run_episode(
         HoldStill(), env, seed=1_000_000, execute_steps=2, prompt=prompt, max_steps=6

@@ -17,12 +17,14 @@ STATE_DIM, ACTION_DIM = 8, 7
 
 
 def _make_model(
-    config: ModelConfig | str = "tiny", seed: int = 0, **overrides
+    config: ModelConfig | str = "tiny", seed: int = 0, stats=None, **overrides
 ) -> TacVLAPolicyModel:
-    """A reduced-width model with randomized adaRMS layers, in eval mode."""
+    """A reduced-width model with randomized adaRMS layers, in eval mode (`stats`: default
+    `fake_stats(STATE_DIM, ACTION_DIM)`)."""
     base = get_config(config).reduced() if isinstance(config, str) else config
     torch.manual_seed(seed)
-    model = build_policy_model(base, fake_stats(STATE_DIM, ACTION_DIM), **overrides)
+    stats = fake_stats(STATE_DIM, ACTION_DIM) if stats is None else stats
+    model = build_policy_model(base, stats, **overrides)
     with torch.no_grad():
         for module in model.modules():
             if isinstance(module, AdaRMSNorm):
@@ -38,7 +40,7 @@ def tiny_config() -> ModelConfig:
 
 @pytest.fixture
 def make_model():
-    """`make_model(config="tiny", seed=0, **overrides)`: see `_make_model`."""
+    """`make_model(config="tiny", seed=0, stats=None, **overrides)`: see `_make_model`."""
     return _make_model
 
 

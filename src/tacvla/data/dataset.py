@@ -8,6 +8,8 @@ normalizes inside, from `ChunkDataset.stats`. Each item:
     observation.state         float32 (S,)           or (T, S)
     observation.tactile       float32 (15, 8)        or (T, 15, 8)
     observation.point_cloud   float32 (N, 3)         or (T, N, 3)   (include_point_cloud only)
+    observation.environment_state  float32 (E,)      or (T, E)  (include_environment_state
+                                                      only: privileged, for diagnosis)
     action                    float32 (H, A)         frames t .. t+H-1
     action_is_pad             bool    (H,)           True past the episode's last frame
     prompt                    str
@@ -61,6 +63,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         cameras: Sequence[str] = keys.CAMERAS,
         include_point_cloud: bool = False,
         episodes: Sequence[int] | None = None,
+        include_environment_state: bool = False,
     ):
         if action_horizon < 1 or n_obs_steps < 1:
             raise ValueError(
@@ -74,6 +77,8 @@ class ChunkDataset(torch.utils.data.Dataset):
         self.observation_keys = [*self.image_keys, keys.STATE, keys.TACTILE]
         if include_point_cloud:
             self.observation_keys.append(keys.POINT_CLOUD)
+        if include_environment_state:
+            self.observation_keys.append(keys.ENVIRONMENT_STATE)
         self.datasets = [LeRobotV3Dataset(root) for root in roots]
         self.shapes = self._check_shapes()
         self._sources = [self._load(dataset, episodes) for dataset in self.datasets]
@@ -100,9 +105,10 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def _load(self, dataset: LeRobotV3Dataset, episodes: Sequence[int] | None) -> _Source:
         frames = dataset.frames()
-        arrays = {key: frames[key] for key in [keys.STATE, keys.TACTILE, keys.ACTION]}
-        if keys.POINT_CLOUD in self.observation_keys:
-            arrays[keys.POINT_CLOUD] = frames[keys.POINT_CLOUD]
+        arrays = {
+            key: frames[key] for key in [*self.observation_keys, keys.ACTION]
+            if key not in self.image_keys
+        }  # fmt: skip
         for key in self.image_keys:
             arrays[key] = dataset.video(key)
         num_frames = dataset.num_frames

@@ -4,12 +4,15 @@ A demonstration with seed s is recorded from `env.reset(seed=s)`; evaluation res
 seeds from `EVAL_SEED_START` up. The ranges are disjoint, so no policy is evaluated on an
 initial state it was trained on. Held-out demonstrations (recorded like training ones, never
 trained on: the benchmark's open-loop fit on unseen data) start at `VALIDATION_SEED_START`,
-far above the seeds a training set of any practical size uses.
+far above the seeds a training set of any practical size uses. Recipes are chosen on
+rollouts from `SELECTION_SEED_START` (learning curves, the diagnosis ladder), so nothing is
+ever tuned on the evaluation seeds.
 """
 
 DEMO_SEED_START = 0  # `tacvla collect --seed-start` default
 VALIDATION_SEED_START = 500_000  # held-out demonstrations, never trained on
 EVAL_SEED_START = 1_000_000  # demonstration seeds must stay below this
+SELECTION_SEED_START = 2_000_000  # validation rollouts that choose recipes; never evaluation
 
 
 def check_demo_seed(seed: int) -> int:

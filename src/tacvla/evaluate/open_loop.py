@@ -57,13 +57,15 @@ def open_loop_fit(
     action_horizon: int,
     execute_steps: int,
     point_cloud: bool = False,
+    environment_state: bool = False,
     frames: int = 64,
     seed: int = 0,
     progress: bool = True,
 ) -> OpenLoopFit:
     """Score `policy` on `frames` random frames of `datasets` (see the module docstring).
 
-    `n_obs_steps`, `action_horizon` and `point_cloud` are the policy's data spec
+    `n_obs_steps`, `action_horizon`, `point_cloud` and `environment_state` are the policy's
+    data spec
     (`Method.data`); `execute_steps` how many actions of each chunk a rollout runs."""
     from tacvla.data.dataset import ChunkDataset
 
@@ -73,7 +75,11 @@ def open_loop_fit(
         raise ValueError(f"execute_steps must be in [1, {action_horizon}], got {execute_steps}")
     roots = [datasets] if isinstance(datasets, str | Path) else list(datasets)
     data = ChunkDataset(
-        roots, action_horizon, n_obs_steps=n_obs_steps, include_point_cloud=point_cloud
+        roots,
+        action_horizon,
+        n_obs_steps=n_obs_steps,
+        include_point_cloud=point_cloud,
+        include_environment_state=environment_state,
     )
     observe = getattr(policy, "observe", None)
     if n_obs_steps > 1 and observe is None:
@@ -117,6 +123,7 @@ def method_open_loop_fit(
         action_horizon=method.data.action_horizon,
         execute_steps=execute_steps or method.execute_steps,
         point_cloud=method.data.point_cloud,
+        environment_state=method.data.environment_state,
         frames=frames,
     )
 

@@ -36,8 +36,8 @@ class PolicySource:
     remote: str | None = None
     api_key: str | None = None
 
-    def open(self) -> tuple[ChunkPolicy, str, int, bool]:
-        """(policy, method id, default execute steps, needs point clouds)."""
+    def open(self) -> tuple[ChunkPolicy, str, int, EnvNeeds]:
+        """(policy, method id, default execute steps, what the env must observe)."""
         if (self.checkpoint is None) == (self.remote is None):
             raise ValueError("give exactly one of a policy folder or --remote ws://HOST:PORT")
         if self.remote is not None:
@@ -46,22 +46,41 @@ class PolicySource:
             policy = RemotePolicy(self.remote, api_key=self.api_key)
             meta = policy.metadata
             needs_cloud = any("point_cloud" in key for key in meta.get("observation_spec", {}))
-            return policy, "remote", max(1, int(meta["action_horizon"]) // 2), needs_cloud
+            needs = EnvNeeds(
+                point_cloud=needs_cloud,
+                environment_state=keys.ENVIRONMENT_STATE in meta.get("observation_spec", {}),
+            )
+            return policy, "remote", max(1, int(meta["action_horizon"]) // 2), needs
         from tacvla.methods import load_exported
 
         method, model = load_exported(str(self.checkpoint))
-        return method.wrap(model), method.name, method.execute_steps, method.data.point_cloud
+        needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
+        return method.wrap(model), method.name, method.execute_steps, needs
 
 
-# (task, condition, image_size, point_cloud) -> (env, prompt)
-EnvFactory = Callable[[str, str, int, bool], tuple[Any, str]]
+@dataclass(frozen=True)
+class EnvNeeds:
+    """What the evaluation env must add to its observations for a policy."""
+
+    point_cloud: bool = False  # DP3
+    environment_state: bool = False  # diagnostic policies: the privileged object pose
 
 
-def sim_env(task: str, condition: str, image_size: int, point_cloud: bool) -> tuple[Any, str]:
+# (task, condition, image_size, needs) -> (env, prompt)
+EnvFactory = Callable[[str, str, int, EnvNeeds], tuple[Any, str]]
+
+
+def sim_env(task: str, condition: str, image_size: int, needs: EnvNeeds) -> tuple[Any, str]:
     """The simulated task under `condition`, and the task's prompt."""
     from tacvla.sim import TASKS, make_env
 
-    env = make_env(task, image_size=image_size, condition=condition, point_cloud=point_cloud)
+    env = make_env(
+        task,
+        image_size=image_size,
+        condition=condition,
+        point_cloud=needs.point_cloud,
+        privileged=needs.environment_state,
+    )
     return env, TASKS[task].prompt
 
 
@@ -126,13 +145,13 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, limit_threads: bool):
     if limit_threads:
         torch.set_num_threads(1)  # workers share the cores; one thread each avoids thrashing
-    policy, method, execute_steps, point_cloud = source.open()
+    policy, method, execute_steps, needs = source.open()
     _WORKER.clear()
     _WORKER.update(
         policy=policy,
         method=plan.method_label or method,
         execute_steps=plan.execute_steps or execute_steps,
-        point_cloud=point_cloud,
+        needs=needs,
         plan=plan,
         output=output,
         envs={},
@@ -145,7 +164,7 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
     envs: dict[tuple[str, str], tuple[Any, str]] = _WORKER["envs"]
     if (task, condition) not in envs:
         envs[(task, condition)] = plan.env_factory(
-            task, condition, plan.image_size, _WORKER["point_cloud"]
+            task, condition, plan.image_size, _WORKER["needs"]
         )
     env, prompt = envs[(task, condition)]
     video = _video_recorder(plan, task, condition, seed)

@@ -24,6 +24,7 @@ TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
+StateInput = Literal["prompt", "token"]
 
 # The projections LoRA wraps in both transformers (REFERENCE section 2).
 LORA_PROJECTIONS: tuple[str, ...] = (
@@ -41,6 +42,7 @@ VISION_PREFIXES = (f"{BACKBONE_PREFIX}.vision_tower", f"{BACKBONE_PREFIX}.multi_
 EXPERT_PREFIX = "paligemma_with_expert.gemma_expert.model"
 HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
 TACTILE_PREFIX = "tactile_encoder"
+STATE_PROJECTION = "state_proj"  # the state token's projection (state_input "token")
 GATE_PREFIX = "gate"  # the contact gate; it has parameters in mode "graded" only
 
 
@@ -131,6 +133,18 @@ class ModelConfig:
     max_state_dim: int = 32
     num_sampling_steps: int = 10
     normalization: NormalizationMode = "quantile"
+    # How the state enters the prefix. "prompt" is pi0.5's: the normalized state as 256-bin
+    # integers written into the prompt, which pi05_base reads through its pretrained
+    # tokenizer and language model. "token": one prefix token after the prompt, a learned
+    # projection of the normalized, padded state (pi0's `state_proj`, moved from the suffix
+    # into the prefix so the KV cache holds it); the prompt is then the instruction alone.
+    # A model trained from scratch on one character per token must first learn to read
+    # numbers from digit strings; results/diagnosis/ measures what that costs.
+    state_input: StateInput = "prompt"
+    # Diagnostic only (results/diagnosis/): the simulator's privileged object pose
+    # (`keys.ENVIRONMENT_STATE`) is appended to the state, which isolates perception from
+    # control. No benchmarked method uses it.
+    privileged_state: bool = False
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False
@@ -163,7 +177,8 @@ class ModelConfig:
     def prefix_len(self) -> int:
         """Prefix tokens: images, then prompt, then tactile."""
         images = len(self.cameras) * self.vision.tokens_per_image
-        return images + self.max_prompt_len + self.num_tactile_tokens
+        state = 1 if self.state_input == "token" else 0
+        return images + self.max_prompt_len + state + self.num_tactile_tokens
 
     @property
     def lora_target_modules(self) -> dict[str, tuple[int, tuple[str, ...]]]:
@@ -183,12 +198,15 @@ class ModelConfig:
     @property
     def fully_trained_modules(self) -> tuple[str, ...]:
         """Module-name prefixes that train fully in a LoRA run: what pi05_base lacks (the
-        tactile encoder, the graded gate's score, and the action and time heads, which
-        openpi's pi0.5 fine-tuning also trains fully) and every part that starts from scratch
-        (vision tower and projector, language model, action expert). A pretrained expert's
+        tactile encoder, the graded gate's score, the state token's projection, and the
+        action and time heads, which openpi's pi0.5 fine-tuning also trains fully) and every
+        part that starts from scratch (vision tower and projector, language model, action
+        expert). A pretrained expert's
         adaRMS dense layers stay frozen with the rest of it, as openpi's LoRA freeze filter
         does."""
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
+        if self.state_input == "token":
+            modules += (STATE_PROJECTION,)
         if not self.vision_pretrained:
             modules += VISION_PREFIXES
         if not self.language_pretrained:

@@ -56,6 +56,9 @@ class TacVLAChunkPolicy:
             for cam in config.cameras
         }
         spec[keys.STATE] = {"shape": [self.model.state_dim], "dtype": "float32"}
+        if self.model.environment_normalizer is not None:  # diagnostic models only
+            dim = self.model.environment_normalizer.dim
+            spec[keys.ENVIRONMENT_STATE] = {"shape": [dim], "dtype": "float32"}
         if config.tactile_mode != "none":
             spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
         return {

@@ -1,16 +1,18 @@
 """`TacVLAPolicyModel`: prefix/suffix embedding, the flow-matching loss and Euler sampling
 with a prefix KV cache (pi0.5 semantics, openpi: pi0.py; plus the gated tactile tokens).
 
-Sequence: prefix = [image tokens per camera, prompt tokens, 36 tactile tokens] (all ar = 0,
-bidirectional), suffix = H action tokens (ar = 1 on the first: they see the whole prefix and
-each other, the prefix never sees them). The tactile tokens always hold their slots, so the
-action tokens' RoPE positions do not depend on contact; with the gate closed they are zeroed
-and unattendable, or (inference fast path, `drop_closed_tactile`) left out entirely with the
-positions after them unchanged, which gives the same actions.
+Sequence: prefix = [image tokens per camera, prompt tokens, the state token (config
+`state_input="token"` only; pi0.5 writes the state into the prompt), 36 tactile tokens]
+(all ar = 0, bidirectional), suffix = H action tokens (ar = 1 on the first: they see the
+whole prefix and each other, the prefix never sees them). The tactile tokens always hold
+their slots, so the action tokens' RoPE positions do not depend on contact; with the gate
+closed they are zeroed and unattendable, or (inference fast path, `drop_closed_tactile`)
+left out entirely with the positions after them unchanged, which gives the same actions.
 
 Top-level parameter names (besides `paligemma_with_expert.*`, see backbone.py / expert.py):
 `action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out` as in pi05_base, and ours,
-`tactile_encoder.*`. Normalization statistics are buffers under `*_normalizer`.
+`tactile_encoder.*` and `state_proj` (the state token). Normalization statistics are buffers
+under `*_normalizer`.
 """
 
 from __future__ import annotations
@@ -99,8 +101,13 @@ class TacVLAPolicyModel(nn.Module):
         self.state_normalizer = Normalizer(keys.STATE, stats, mode)
         self.action_normalizer = Normalizer(keys.ACTION, stats, mode)
         self.state_dim, self.action_dim = self.state_normalizer.dim, self.action_normalizer.dim
+        self.environment_normalizer: Normalizer | None = None
+        model_state_dim = self.state_dim  # what the model reads as its state
+        if config.privileged_state:
+            self.environment_normalizer = Normalizer(keys.ENVIRONMENT_STATE, stats, mode)
+            model_state_dim += self.environment_normalizer.dim
         for name, dim, limit in (
-            (keys.STATE, self.state_dim, config.max_state_dim),
+            (keys.STATE, model_state_dim, config.max_state_dim),
             (keys.ACTION, self.action_dim, config.max_action_dim),
         ):
             if dim > limit:
@@ -112,6 +119,9 @@ class TacVLAPolicyModel(nn.Module):
         self.action_out_proj = nn.Linear(expert_width, config.max_action_dim)
         self.time_mlp_in = nn.Linear(expert_width, expert_width)
         self.time_mlp_out = nn.Linear(expert_width, expert_width)
+        self.state_proj: nn.Linear | None = None
+        if config.state_input == "token":
+            self.state_proj = nn.Linear(config.max_state_dim, width)
 
         tac = config.tactile
         self.contact_detector = ContactDetector(tac.contact_threshold, tac.contact_min_count)
@@ -146,7 +156,14 @@ class TacVLAPolicyModel(nn.Module):
         self, batch: Mapping[str, Any], contact: torch.Tensor | None = None
     ) -> Observation:
         """Raw batch -> validated `Observation` (resize, normalize, tokenize)."""
-        return make_observation(batch, self.config, self.tokenizer, self.state_normalizer, contact)
+        return make_observation(
+            batch,
+            self.config,
+            self.tokenizer,
+            self.state_normalizer,
+            contact,
+            self.environment_normalizer,
+        )
 
     # --- embedding -------------------------------------------------------------------------
 
@@ -173,6 +190,11 @@ class TacVLAPolicyModel(nn.Module):
         tokens.append(model.language_model.embed(observation.prompt_tokens[:, :used]))
         attendable.append(prompt_mask)
         structural.append(prompt_mask)
+        if self.state_proj is not None:
+            tokens.append(self.state_proj(observation.state)[:, None])  # (B, 1, D)
+            state_valid = torch.ones_like(prompt_mask[:, :1])
+            attendable.append(state_valid)
+            structural.append(state_valid)
 
         contact, activity = self.detect_contact(observation)
         skipped, key_bias = 0, None

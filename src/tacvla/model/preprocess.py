@@ -1,8 +1,10 @@
 """Raw batches (the dataset reader's, the simulator's, a robot's) -> `Observation`.
 
 Images are resized with padding to the config's square resolution and scaled to [-1, 1];
-an absent camera becomes a zero image with mask False. The state is normalized, written
-into the prompt (pi0.5 discretizes the normalized, unpadded state) and zero-padded. The
+an absent camera becomes a zero image with mask False. The state is normalized (with the
+privileged object pose appended in the diagnostic `privileged_state` mode), written into
+the prompt when `state_input == "prompt"` (pi0.5 discretizes the normalized, unpadded
+state) and zero-padded. The
 tactile map stays in raw sensor units: the contact detector needs absolute values.
 """
 
@@ -85,11 +87,13 @@ def make_observation(
     tokenizer: PromptTokenizer,
     state_normalizer: Normalizer,
     contact: torch.Tensor | None = None,
+    environment_normalizer: Normalizer | None = None,
 ) -> Observation:
     """Build the validated `Observation` of a raw batch (see the module docstring).
 
     batch: `keys.PROMPT` list[str] (B), `keys.STATE` (B, S), `keys.TACTILE` (B, 15, 8)
-    (optional in tactile mode "none"), camera images uint8 (B, H, W, 3).
+    (optional in tactile mode "none"), camera images uint8 (B, H, W, 3), and
+    `keys.ENVIRONMENT_STATE` (B, E) when `environment_normalizer` is given.
     contact: optional (B,) bool that overrides the contact detector.
     """
     device = state_normalizer.offset.device
@@ -107,9 +111,17 @@ def make_observation(
         )
     check_finite(keys.STATE, state)
     state = state_normalizer.normalize(state)  # (B, S)
-    ids, prompt_mask = tokenizer.tokenize(
-        prompts, state.detach().cpu().numpy(), config.max_prompt_len
-    )
+    if environment_normalizer is not None:
+        pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
+        if pose.shape != (batch_size, environment_normalizer.dim):
+            raise ValueError(
+                f"{keys.ENVIRONMENT_STATE}: expected shape ({batch_size}, "
+                f"{environment_normalizer.dim}), got {tuple(pose.shape)}"
+            )
+        check_finite(keys.ENVIRONMENT_STATE, pose)
+        state = torch.cat([state, environment_normalizer.normalize(pose)], dim=-1)  # (B, S + E)
+    prompt_state = state.detach().cpu().numpy() if config.state_input == "prompt" else None
+    ids, prompt_mask = tokenizer.tokenize(prompts, prompt_state, config.max_prompt_len)
 
     if keys.TACTILE in batch:
         tactile = as_tensor(batch, keys.TACTILE, device)

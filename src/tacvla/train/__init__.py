@@ -40,6 +40,7 @@ def load_training_data(
         action_horizon=action_horizon or spec.action_horizon,
         n_obs_steps=spec.n_obs_steps,
         include_point_cloud=spec.point_cloud,
+        include_environment_state=spec.environment_state,
     )
     return dataset, collate, dataset.stats
 

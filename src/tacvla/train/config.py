@@ -42,6 +42,9 @@ class TrainConfig:
     precision: Literal["auto", "fp32", "bf16"] = "auto"
     """auto: bf16 autocast on a GPU that supports it, fp32 otherwise."""
     save_every: int = 500
+    export_every: int | None = None
+    """Also export the policy every this many steps to `policy_step<N>/` (learning curves:
+    each snapshot evaluates like the final `policy/`); None: only the final export."""
     log_every: int = 10
     seed: int = 0
     resume: bool = False

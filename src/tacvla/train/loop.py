@@ -8,6 +8,7 @@ match an uninterrupted run bit for bit.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -204,6 +205,11 @@ def _run(
                 )
             if state.step % config.save_every == 0 or state.step == last_step:
                 _save(checkpoint, model, run_config, optimizer, ema, state, context)
+            snapshot = config.export_every and state.step % config.export_every == 0
+            if snapshot and state.step < config.steps and context.is_main:
+                _export(
+                    copy.deepcopy(model), ema, config, method, output / snapshot_dir(state.step)
+                )
             if state.step >= last_step:
                 break
             tick = time.perf_counter()  # samples/s counts data + compute, not logging or saving
@@ -216,16 +222,28 @@ def _run(
     if state.step >= config.steps:
         policy_dir = output / POLICY_DIR
         if context.is_main:
-            if ema is not None:
-                ema.copy_to(model)  # the checkpoint keeps the raw weights; export the average
-            if config.lora:
-                from tacvla.model.lora import merge_lora
-
-                merge_lora(model)  # the export loads into a plain model, adapters folded in
-            method.export(model, policy_dir)
+            _export(model, ema, config, method, policy_dir)
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)
     return TrainResult(output, state.step, loss_value, policy_dir)
+
+
+def snapshot_dir(step: int) -> str:
+    """The folder of the policy exported at `step` by `TrainConfig.export_every`."""
+    return f"{POLICY_DIR}_step{step:06d}"
+
+
+def _export(
+    model: torch.nn.Module, ema: WeightEMA | None, config: TrainConfig, method: Method, out: Path
+) -> None:
+    # Changes `model` in place: pass a copy for a snapshot taken while training goes on.
+    if ema is not None:
+        ema.copy_to(model)  # the checkpoint keeps the raw weights; export the average
+    if config.lora:
+        from tacvla.model.lora import merge_lora
+
+        merge_lora(model)  # the export loads into a plain model, adapters folded in
+    method.export(model, out)
 
 
 def _build(config: TrainConfig, method: Method, stats: Mapping[str, Any]) -> Any:

@@ -1,0 +1,256 @@
+"""Training recipes compared on validation rollouts: the diagnosis ladder and learning curves.
+
+    python benchmarks/recipes.py train privileged_mlp pixels_state_token --tasks tight_shaft
+    python benchmarks/recipes.py eval privileged_mlp pixels_state_token --follow
+    python benchmarks/recipes.py report --out results/diagnosis privileged_mlp ...
+
+A recipe is a method, model overrides and a training budget, trained per task on the
+benchmark's demonstrations (`cache/benchmark/full/data/<task>`, demo seeds from 0), with a
+policy snapshot every `--export-every` steps. Every snapshot is rolled out on `--episodes`
+validation seeds from `seeds.SELECTION_SEED_START` (2,000,000): disjoint from the
+demonstrations, the held-out demonstrations and the evaluation seeds, so choosing a recipe
+here never looks at the benchmark's evaluation. Both stages resume (training from its
+checkpoint, rollouts per episode); `eval --follow` waits for snapshots as training writes
+them, so the two stages can run side by side on the two cores.
+
+`report` writes `results.md` (success per snapshot and task, k/N with 95% Wilson intervals),
+`learning_curves.png` and `summary.json` (commit and command) to `--out`.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from tacvla.data.seeds import SELECTION_SEED_START
+from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
+from tacvla.evaluate.report import read_records
+from tacvla.evaluate.runner import EPISODES_FILE
+from tacvla.evaluate.wilson import wilson_interval
+from tacvla.provenance import git_commit
+
+# The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
+# experts decide contact with; the model's defaults (20 / 3) are for real pads.
+SIM_CONTACT = ("tactile.contact_threshold=5.0", "tactile.contact_min_count=2")
+TINY = ("max_state_dim=32", *SIM_CONTACT)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    method: str
+    overrides: tuple[str, ...] = ()
+    note: str = ""
+    steps: int = 3000
+    batch_size: int = 32
+    lr: float | None = None  # None: the method's own
+    train_args: tuple[str, ...] = field(default_factory=tuple)  # further `tacvla train` flags
+
+
+RECIPES: dict[str, Recipe] = {
+    "privileged_mlp": Recipe(
+        "privileged_mlp", note="object pose + state + tactile, MLP: the data's upper bound"
+    ),
+    "privileged_tacvla": Recipe(
+        "tacvla_privileged",
+        (*TINY, "state_input=token"),
+        "TacVLA tiny from pixels, plus the object pose in its state token",
+        lr=3e-4,
+    ),
+    "pixels_state_prompt": Recipe(
+        "tacvla",
+        TINY,
+        "TacVLA tiny from pixels, state as digits in the prompt (pi0.5's input)",
+        lr=3e-4,
+    ),
+    "pixels_state_token": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token"),
+        "TacVLA tiny from pixels, state as one projected token",
+        lr=3e-4,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Args:
+    stage: tyro.conf.Positional[str]
+    """train, eval or report."""
+    recipes: tyro.conf.Positional[tuple[str, ...]]
+    tasks: tuple[str, ...] = ("tight_shaft", "in_box")
+    episodes: int = 10
+    export_every: int = 1000
+    data_dir: str = "cache/benchmark/full/data"
+    cache_dir: str = "cache/recipes"
+    out: str = "results/learning"
+    follow: bool = False
+    """eval: keep waiting for snapshots until every recipe's training has finished."""
+    threads: int = 1
+
+
+def run_dir(args: Args, recipe: str, task: str) -> Path:
+    return Path(args.cache_dir) / recipe / task
+
+
+def train(args: Args) -> None:
+    from tacvla.train import TrainConfig, train_on_datasets
+
+    for name in args.recipes:
+        recipe = RECIPES[name]
+        for task in args.tasks:
+            out = run_dir(args, name, task)
+            if (out / "policy").is_dir():
+                continue
+            print(f"== train {name} on {task}", flush=True)
+            config = TrainConfig(
+                method=recipe.method,
+                model_override=recipe.overrides,
+                datasets=(str(Path(args.data_dir) / task),),
+                output_dir=str(out),
+                steps=recipe.steps,
+                batch_size=recipe.batch_size,
+                lr=recipe.lr,
+                save_every=500,
+                export_every=args.export_every,
+                resume=True,
+            )
+            started = time.perf_counter()
+            train_on_datasets(config)
+            (out / "train_seconds.json").write_text(
+                json.dumps({"seconds": time.perf_counter() - started, "commit": git_commit()})
+            )
+
+
+def _snapshots(out: Path) -> list[tuple[int, Path]]:
+    """(step, policy folder) of every exported snapshot, the final policy included."""
+    found = []
+    for path in out.glob("policy*"):
+        match = re.fullmatch(r"policy_step(\d+)", path.name)
+        if match and (path / "method.json").is_file():
+            found.append((int(match.group(1)), path))
+    final = out / "policy"
+    if (final / "method.json").is_file():
+        steps = json.loads((out / "checkpoints/last/trainer.json").read_text())["step"]
+        found.append((int(steps), final))
+    return sorted(found)
+
+
+def evaluate_snapshots(args: Args) -> None:
+    import torch
+
+    torch.set_num_threads(args.threads)
+    seeds = eval_seeds(args.episodes, SELECTION_SEED_START)
+    while True:
+        pending = False
+        for name in args.recipes:
+            for task in args.tasks:
+                out = run_dir(args, name, task)
+                for step, policy in _snapshots(out):
+                    target = out / f"eval_step{step:06d}"
+                    if len(read_records(target / EPISODES_FILE)) >= len(seeds):
+                        continue
+                    print(f"== eval {name} on {task} at step {step}", flush=True)
+                    plan = EvalPlan(cells=((task, "nominal"),), seeds=seeds, method_label=name)
+                    evaluate(PolicySource(checkpoint=str(policy)), plan, target)
+                pending |= not (out / "policy").is_dir()
+        if not (args.follow and pending):
+            return
+        time.sleep(30)
+
+
+def report(args: Args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, curves = [], {}
+    for name in args.recipes:
+        for task in args.tasks:
+            run = run_dir(args, name, task)
+            points = []
+            for step, _ in _snapshots(run):
+                records = read_records(run / f"eval_step{step:06d}" / EPISODES_FILE)
+                if not records:
+                    continue
+                k, n = sum(r.success for r in records), len(records)
+                low, high = wilson_interval(k, n)
+                points.append({"step": step, "successes": k, "episodes": n})
+                rows.append(
+                    f"| {name} | {task} | {step} | {k}/{n} {100 * k / n:.0f}% "
+                    f"[{100 * low:.0f}, {100 * high:.0f}] |"
+                )
+            seconds = run / "train_seconds.json"
+            curves[(name, task)] = {
+                "points": points,
+                "train_seconds": json.loads(seconds.read_text()) if seconds.is_file() else None,
+            }
+    command = "python benchmarks/recipes.py " + shlex.join(sys.argv[1:])
+    commit = git_commit()
+    lines = [
+        f"# Recipes on validation rollouts (`{out.name}`)",
+        "",
+        f"Command: `{command}`. Commit `{commit}`. Per task: 50 demonstrations (seeds 0-49), "
+        f"rollouts on {args.episodes} validation seeds from {SELECTION_SEED_START:,} "
+        "(never the evaluation seeds). Cells: k/N, rate, [95% Wilson interval].",
+        "",
+        "| recipe | what it is | method | overrides | steps | batch |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in args.recipes:
+        r = RECIPES[name]
+        lines.append(
+            f"| {name} | {r.note} | {r.method} | {' '.join(r.overrides) or '-'} | {r.steps} "
+            f"| {r.batch_size} |"
+        )
+    lines += ["", "| recipe | task | step | success |", "|---|---|---|---|", *rows, ""]
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    summary = {
+        "command": command,
+        "commit": commit,
+        "recipes": {n: RECIPES[n].__dict__ for n in args.recipes},
+        "curves": {f"{n}/{t}": v for (n, t), v in curves.items()},
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=list) + "\n")
+    figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks), 3.6))
+    axes = [axes] if len(args.tasks) == 1 else list(axes)
+    for axis, task in zip(axes, args.tasks, strict=True):
+        for name in args.recipes:
+            points = curves[(name, task)]["points"]
+            if points:
+                axis.plot(
+                    [p["step"] for p in points],
+                    [100 * p["successes"] / p["episodes"] for p in points],
+                    marker="o",
+                    label=name,
+                )
+        axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")
+        axis.set_ylim(-5, 105)
+        axis.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(out / "learning_curves.png", dpi=120)
+    print((out / "results.md").read_text())
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    unknown = sorted(set(args.recipes) - set(RECIPES))
+    if unknown:
+        raise SystemExit(f"unknown recipes {unknown}; known: {sorted(RECIPES)}")
+    stages = {"train": train, "eval": evaluate_snapshots, "report": report}
+    if args.stage not in stages:
+        raise SystemExit(f"unknown stage {args.stage!r}; expected one of {sorted(stages)}")
+    stages[args.stage](args)
+
+
+if __name__ == "__main__":
+    main()

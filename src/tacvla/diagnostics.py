@@ -1,0 +1,148 @@
+"""Diagnostic policies: the top rung of `results/diagnosis/`, never benchmarked.
+
+`PrivilegedMLP` regresses the action chunk from what no deployed policy has: the object's
+pose read from the simulator (`keys.ENVIRONMENT_STATE`), beside the robot state and the
+tactile map. With the same demonstrations, chunk length and broker as the benchmarked
+methods, its success rate is the upper bound of the data and of the action interface: if
+it fails, the demonstrations, the action representation or the chunk execution are at
+fault, not perception.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tacvla import keys
+from tacvla.checkpoint import load_checkpoint, save_checkpoint
+from tacvla.interface import InferResult
+from tacvla.model.normalize import Normalizer
+from tacvla.model.preprocess import as_tensor
+
+
+@dataclass(frozen=True)
+class PrivilegedMLPConfig:
+    action_horizon: int = 10
+    hidden_dim: int = 512
+    depth: int = 3  # hidden layers
+
+
+class PrivilegedMLP(nn.Module):
+    """MLP: (state, object pose, tactile map), all normalized -> (H, A) action chunk; an
+    MSE on normalized actions over the chunk steps inside the episode."""
+
+    def __init__(self, config: PrivilegedMLPConfig, stats: Mapping[str, Any]) -> None:
+        super().__init__()
+        self.config = config
+        self.stats = {
+            k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()
+        }
+        self.normalizers = nn.ModuleDict(
+            {
+                "state": Normalizer(keys.STATE, stats, "quantile"),
+                "pose": Normalizer(keys.ENVIRONMENT_STATE, stats, "quantile"),
+                "tactile": Normalizer(keys.TACTILE, stats, "quantile", reduce=True),
+                "action": Normalizer(keys.ACTION, stats, "quantile"),
+            }
+        )
+        self.action_dim = self.normalizers["action"].dim
+        inputs = self.normalizers["state"].dim + self.normalizers["pose"].dim
+        inputs += int(np.prod(keys.TACTILE_SHAPE))
+        layers: list[nn.Module] = []
+        for _ in range(config.depth):
+            layers += [nn.Linear(inputs, config.hidden_dim), nn.LayerNorm(config.hidden_dim)]
+            layers.append(nn.GELU())
+            inputs = config.hidden_dim
+        layers.append(nn.Linear(inputs, config.action_horizon * self.action_dim))
+        self.net = nn.Sequential(*layers)
+
+    def _predict(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Normalized (B, H, A) chunk."""
+        device = self.net[0].weight.device
+        parts = [
+            self.normalizers[name].normalize(as_tensor(batch, key, device).float())
+            for name, key in (("state", keys.STATE), ("pose", keys.ENVIRONMENT_STATE))
+        ]
+        tactile = self.normalizers["tactile"].normalize(as_tensor(batch, keys.TACTILE, device))
+        features = torch.cat([*parts, tactile.flatten(1).float()], dim=-1)  # (B, S + E + 120)
+        return self.net(features).unflatten(-1, (self.config.action_horizon, self.action_dim))
+
+    def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        device = self.net[0].weight.device
+        target = self.normalizers["action"].normalize(as_tensor(batch, keys.ACTION, device))
+        valid = torch.ones(target.shape[:2], dtype=torch.bool, device=device)  # (B, H)
+        if keys.ACTION_IS_PAD in batch:
+            valid = ~as_tensor(batch, keys.ACTION_IS_PAD, device).bool()
+        error = ((self._predict(batch) - target) ** 2).mean(dim=-1)  # (B, H)
+        return (error * valid).sum() / valid.sum().clamp_min(1)
+
+    @torch.no_grad()
+    def sample_actions(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        return self.normalizers["action"].unnormalize(self._predict(batch))
+
+
+class PrivilegedChunkPolicy:
+    """`PrivilegedMLP` behind `interface.ChunkPolicy` (one raw frame in, one chunk out)."""
+
+    def __init__(self, model: PrivilegedMLP) -> None:
+        self.model = model.eval()
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        spec = {
+            keys.STATE: {"shape": [self.model.normalizers["state"].dim], "dtype": "float32"},
+            keys.ENVIRONMENT_STATE: {
+                "shape": [self.model.normalizers["pose"].dim],
+                "dtype": "float32",
+            },
+            keys.TACTILE: {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"},
+        }
+        return {
+            "action_horizon": self.model.config.action_horizon,
+            "action_dim": self.model.action_dim,
+            "observation_spec": spec,
+            "method": "privileged_mlp",
+        }
+
+    def reset(self) -> None:
+        """Stateless."""
+
+    def infer(self, observation: Mapping[str, Any]) -> InferResult:
+        batch = {
+            key: np.asarray(observation[key])[None]
+            for key in (keys.STATE, keys.ENVIRONMENT_STATE, keys.TACTILE)
+            if key in observation
+        }
+        chunk = self.model.sample_actions(batch)[0]  # (H, A)
+        return {
+            "actions": chunk.cpu().numpy().astype(np.float32),
+            "contact": False,
+            "tactile_activity": 0.0,
+        }
+
+
+def build_privileged_mlp(
+    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+) -> PrivilegedMLP:
+    """`config_name` must be "default" (the only config); overrides set config fields."""
+    if config_name != "default":
+        raise ValueError(f"privileged_mlp has one config, 'default'; got {config_name!r}")
+    return PrivilegedMLP(PrivilegedMLPConfig(**dict(overrides)), stats)
+
+
+def save_privileged_mlp(model: PrivilegedMLP, directory: Path) -> Path:
+    payload = {"config": asdict(model.config), "stats": model.stats}
+    return save_checkpoint(directory, model.state_dict(), payload)
+
+
+def load_privileged_mlp(directory: Path) -> PrivilegedMLP:
+    tensors, payload = load_checkpoint(directory)
+    model = PrivilegedMLP(PrivilegedMLPConfig(**payload["config"]), payload["stats"])
+    model.load_state_dict(tensors, strict=True)
+    return model.eval()

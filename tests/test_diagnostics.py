@@ -1,0 +1,82 @@
+"""The diagnostic path end to end on the real simulator: a recorded episode carries the
+object's pose, a privileged policy trains on it with policy snapshots, and evaluation gives
+the policy an environment that observes the pose."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("tacvla.sim")  # sets MUJOCO_GL before mujoco loads
+
+from tacvla import keys
+from tacvla.data.collect import CollectConfig, collect
+from tacvla.data.dataset import ChunkDataset
+from tacvla.evaluate import EvalPlan, PolicySource, evaluate
+from tacvla.evaluate.runner import EnvNeeds
+from tacvla.methods import load_exported
+from tacvla.train import TrainConfig, train_on_datasets
+from tacvla.train.loop import snapshot_dir
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    root = tmp_path_factory.mktemp("diag") / "tight_shaft"
+    collect(CollectConfig(task="tight_shaft", episodes=1, out=root, image_size=32))
+    return root
+
+
+def test_recorded_pose_is_a_sample_key_on_request(recorded):
+    plain = ChunkDataset(recorded, action_horizon=4)
+    assert keys.ENVIRONMENT_STATE not in plain[0]
+    data = ChunkDataset(recorded, action_horizon=4, include_environment_state=True)
+    first, later = data[0][keys.ENVIRONMENT_STATE], data[len(data) - 1][keys.ENVIRONMENT_STATE]
+    assert first.shape == (9,) and first.dtype == torch.float32
+    # the expert carried the object from its mount into the bowl: the pose moved
+    assert float(torch.linalg.norm(later[:3] - first[:3])) > 0.05
+
+
+def test_privileged_policy_trains_with_snapshots_and_evaluates_with_the_pose(recorded, tmp_path):
+    out = tmp_path / "train"
+    config = TrainConfig(
+        method="privileged_mlp",
+        datasets=(str(recorded),),
+        output_dir=str(out),
+        steps=4,
+        batch_size=8,
+        warmup_steps=1,
+        export_every=2,
+        model_override=("hidden_dim=32", "depth=1"),
+    )
+    train_on_datasets(config)
+    _, snapshot = load_exported(out / snapshot_dir(2))
+    _, final = load_exported(out / "policy")
+    first = snapshot.net[0].weight
+    assert not torch.equal(first, final.net[0].weight)  # taken mid-run, not a copy of the end
+    source = PolicySource(checkpoint=str(out / "policy"))
+    assert source.open()[3] == EnvNeeds(environment_state=True)
+    plan = EvalPlan(cells=(("tight_shaft", "nominal"),), seeds=(2_000_000,), max_steps=3,
+                    image_size=32)  # fmt: skip
+    (record,) = evaluate(source, plan, tmp_path / "eval")
+    assert record.steps == 3 and not record.success
+    episode = json.loads((tmp_path / "eval" / "episodes.jsonl").read_text())
+    assert episode["method"] == "privileged_mlp"
+
+
+def test_privileged_chunk_policy_reads_the_pose(recorded, tmp_path):
+    from tacvla.diagnostics import PrivilegedChunkPolicy, build_privileged_mlp
+
+    data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
+    torch.manual_seed(0)
+    policy = PrivilegedChunkPolicy(build_privileged_mlp("default", data.stats, {}))
+    item = data[0]
+    frame = {k: item[k].numpy() for k in (keys.STATE, keys.TACTILE, keys.ENVIRONMENT_STATE)}
+    chunk = policy.infer(frame)["actions"]
+    assert chunk.shape == (10, 7) and np.isfinite(chunk).all()
+    moved = {**frame, keys.ENVIRONMENT_STATE: frame[keys.ENVIRONMENT_STATE] + 0.05}
+    assert np.abs(policy.infer(moved)["actions"] - chunk).max() > 1e-4
+    with pytest.raises(ValueError, match="environment_state"):
+        policy.infer({k: v for k, v in frame.items() if k != keys.ENVIRONMENT_STATE})
