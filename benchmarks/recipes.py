@@ -24,7 +24,7 @@ import re
 import shlex
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
@@ -50,7 +50,7 @@ class Recipe:
     steps: int = 3000
     batch_size: int = 32
     lr: float | None = None  # None: the method's own
-    train_args: tuple[str, ...] = field(default_factory=tuple)  # further `tacvla train` flags
+    model_config: str | None = None  # None: the method's default
 
 
 RECIPES: dict[str, Recipe] = {
@@ -73,6 +73,13 @@ RECIPES: dict[str, Recipe] = {
         "tacvla",
         (*TINY, "state_input=token"),
         "TacVLA tiny from pixels, state as one projected token",
+        lr=3e-4,
+    ),
+    "effnet_state_token": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token"),
+        "TacVLA tiny, frozen ImageNet EfficientNet-Lite0 tower (cached), state token",
+        model_config="tiny-effnet",
         lr=3e-4,
     ),
 }
@@ -110,6 +117,7 @@ def train(args: Args) -> None:
             print(f"== train {name} on {task}", flush=True)
             config = TrainConfig(
                 method=recipe.method,
+                model_config=recipe.model_config,
                 model_override=recipe.overrides,
                 datasets=(str(Path(args.data_dir) / task),),
                 output_dir=str(out),
@@ -202,13 +210,14 @@ def report(args: Args) -> None:
         f"rollouts on {args.episodes} validation seeds from {SELECTION_SEED_START:,} "
         "(never the evaluation seeds). Cells: k/N, rate, [95% Wilson interval].",
         "",
-        "| recipe | what it is | method | overrides | steps | batch |",
-        "|---|---|---|---|---|---|",
+        "| recipe | what it is | method | model config | overrides | steps | batch |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in args.recipes:
         r = RECIPES[name]
         lines.append(
-            f"| {name} | {r.note} | {r.method} | {' '.join(r.overrides) or '-'} | {r.steps} "
+            f"| {name} | {r.note} | {r.method} | {r.model_config or 'tiny'} "
+            f"| {' '.join(r.overrides) or '-'} | {r.steps} "
             f"| {r.batch_size} |"
         )
     lines += ["", "| recipe | task | step | success |", "|---|---|---|---|", *rows, ""]

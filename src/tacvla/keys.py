@@ -17,6 +17,12 @@ def image_key(camera: str) -> str:
     return f"observation.images.{camera}"
 
 
+def image_feature_key(camera: str) -> str:
+    """`observation.image_features.<camera>`: (h, w, C) float cells of a frozen vision tower,
+    computed once per recorded frame (`tacvla.data.features`) in place of the image."""
+    return f"observation.image_features.{camera}"
+
+
 FRONT_IMAGE = image_key(FRONT_CAMERA)
 WRIST_IMAGE = image_key(WRIST_CAMERA)
 IMAGE_KEYS: tuple[str, ...] = tuple(image_key(c) for c in CAMERAS)

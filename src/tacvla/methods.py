@@ -64,6 +64,17 @@ class Method:
     execute_steps: int  # k of the H predicted actions run open-loop before re-planning
     supports_lora: bool = False
     fixed_overrides: Mapping[str, Any] = field(default_factory=dict)
+    # (config name, overrides) -> what the data loader caches per frame in place of images
+    # (a frozen vision tower's cells), or None; None here: the method always reads images.
+    frame_encoder: Callable[[str, Mapping[str, Any]], Any] | None = None
+
+    def data_frame_encoder(
+        self, config_name: str | None = None, overrides: Mapping[str, Any] | None = None
+    ) -> Any:
+        """The `tacvla.data.features.FrameEncoder` of this method's model config, or None."""
+        if self.frame_encoder is None:
+            return None
+        return self.frame_encoder(config_name or self.default_config, dict(overrides or {}))
 
     def build_model(
         self,
@@ -142,6 +153,13 @@ def _build_tacvla(
     return build_policy_model(config_name, stats, **overrides)
 
 
+def _tacvla_frame_encoder(config_name: str, overrides: Mapping[str, Any]) -> Any:
+    from tacvla.model import get_config
+    from tacvla.model.build import apply_overrides, frame_encoder
+
+    return frame_encoder(apply_overrides(get_config(config_name), overrides))
+
+
 def _save_tacvla(model: Any, directory: Path) -> Any:
     from tacvla.model import save_pretrained
 
@@ -188,6 +206,7 @@ for _name, _label, _mode, _text in (
             execute_steps=5,
             supports_lora=True,
             fixed_overrides={"tactile_mode": _mode},
+            frame_encoder=_tacvla_frame_encoder,
         )
     )
 
@@ -327,5 +346,6 @@ register(
         execute_steps=5,
         supports_lora=True,
         fixed_overrides={"tactile_mode": "gated", "privileged_state": True},
+        frame_encoder=_tacvla_frame_encoder,
     )
 )

@@ -82,3 +82,26 @@ def test_collate_stacks_tensors_and_keeps_prompts(synthetic_dataset):
 def test_missing_feature_is_named(synthetic_dataset):
     with pytest.raises(KeyError, match=r"observation\.images\.side"):
         ChunkDataset(synthetic_dataset, action_horizon=2, cameras=["side"])
+
+
+def test_frame_encoder_features_replace_images_and_are_cached_once(synthetic_dataset):
+    from tacvla.data.features import FrameEncoder
+
+    calls = []
+
+    def encode(frames):  # (n, 32, 32, 3) -> (n, 2, 2, 3): block means, a stand-in tower
+        calls.append(len(frames))
+        return frames.reshape(len(frames), 2, 16, 2, 16, 3).mean(axis=(2, 4))
+
+    encoder = FrameEncoder("block-means", encode)
+    data = ChunkDataset(synthetic_dataset, action_horizon=2, frame_encoder=encoder)
+    item = data[4]
+    assert keys.FRONT_IMAGE not in item and keys.image_feature_key("front") in item
+    cells = item[keys.image_feature_key("front")]
+    assert cells.shape == (2, 2, 3) and cells.dtype == torch.float16
+    grey = 40 + 5 * 4  # synthetic_frame's front grey level for episode 0, frame 4
+    assert abs(float(cells.float().mean()) - grey) < 3  # lossy video keeps flat grey
+    first = sum(calls)
+    assert first == 2 * 16  # both cameras, every frame, once
+    ChunkDataset(synthetic_dataset, action_horizon=2, frame_encoder=encoder)
+    assert sum(calls) == first  # the second dataset reads the cache

@@ -10,6 +10,8 @@ normalizes inside, from `ChunkDataset.stats`. Each item:
     observation.point_cloud   float32 (N, 3)         or (T, N, 3)   (include_point_cloud only)
     observation.environment_state  float32 (E,)      or (T, E)  (include_environment_state
                                                       only: privileged, for diagnosis)
+    observation.image_features.<cam>  float16 (h, w, C)  in place of the camera's image
+                                                      with a `frame_encoder` (frozen tower)
     action                    float32 (H, A)         frames t .. t+H-1
     action_is_pad             bool    (H,)           True past the episode's last frame
     prompt                    str
@@ -30,6 +32,7 @@ import numpy as np
 import torch
 
 from tacvla import keys
+from tacvla.data.features import FrameEncoder, cached_features
 from tacvla.data.lerobot_v3 import LeRobotV3Dataset
 from tacvla.data.stats import Stats, aggregate_stats, compute_stats
 
@@ -64,6 +67,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         include_point_cloud: bool = False,
         episodes: Sequence[int] | None = None,
         include_environment_state: bool = False,
+        frame_encoder: FrameEncoder | None = None,
     ):
         if action_horizon < 1 or n_obs_steps < 1:
             raise ValueError(
@@ -74,11 +78,19 @@ class ChunkDataset(torch.utils.data.Dataset):
             raise ValueError("ChunkDataset needs at least one dataset root")
         self.action_horizon, self.n_obs_steps = action_horizon, n_obs_steps
         self.image_keys = [keys.image_key(camera) for camera in cameras]
-        self.observation_keys = [*self.image_keys, keys.STATE, keys.TACTILE]
+        # The recorded features a sample is made of (each must be in every dataset)...
+        self.recorded_keys = [*self.image_keys, keys.STATE, keys.TACTILE]
         if include_point_cloud:
-            self.observation_keys.append(keys.POINT_CLOUD)
+            self.recorded_keys.append(keys.POINT_CLOUD)
         if include_environment_state:
-            self.observation_keys.append(keys.ENVIRONMENT_STATE)
+            self.recorded_keys.append(keys.ENVIRONMENT_STATE)
+        # ...and the keys it yields: with a frozen tower, each camera's cached cells.
+        self.frame_encoder = frame_encoder
+        self._camera_keys = {
+            image: keys.image_feature_key(camera) if frame_encoder else image
+            for camera, image in zip(cameras, self.image_keys, strict=True)
+        }
+        self.observation_keys = [self._camera_keys.get(k, k) for k in self.recorded_keys]
         self.datasets = [LeRobotV3Dataset(root) for root in roots]
         self.shapes = self._check_shapes()
         self._sources = [self._load(dataset, episodes) for dataset in self.datasets]
@@ -90,7 +102,7 @@ class ChunkDataset(torch.utils.data.Dataset):
     def _check_shapes(self) -> dict[str, tuple[int, ...]]:
         shapes: dict[str, tuple[int, ...]] = {}
         for dataset in self.datasets:
-            for key in [*self.observation_keys, keys.ACTION]:
+            for key in [*self.recorded_keys, keys.ACTION]:
                 if key not in dataset.features:
                     raise KeyError(
                         f"{dataset.root} has no feature {key!r}; it has {sorted(dataset.features)}"
@@ -105,12 +117,16 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def _load(self, dataset: LeRobotV3Dataset, episodes: Sequence[int] | None) -> _Source:
         frames = dataset.frames()
+        cameras = set(self._camera_keys.values())
         arrays = {
             key: frames[key] for key in [*self.observation_keys, keys.ACTION]
-            if key not in self.image_keys
+            if key not in cameras
         }  # fmt: skip
-        for key in self.image_keys:
-            arrays[key] = dataset.video(key)
+        for image, key in self._camera_keys.items():
+            if self.frame_encoder is None:
+                arrays[key] = dataset.video(image)
+            else:
+                arrays[key] = cached_features(dataset, image, self.frame_encoder)
         num_frames = dataset.num_frames
         episode_start = np.empty(num_frames, np.int64)
         episode_stop = np.empty(num_frames, np.int64)

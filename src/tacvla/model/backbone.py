@@ -124,21 +124,58 @@ class VisionTower(nn.Module):
         return self.vision_model(pixel_values=pixels).last_hidden_state
 
 
+class FrozenCNNTower(nn.Module):
+    """ImageNet-pretrained EfficientNet-Lite0, frozen (its batch norms stay in eval mode), read
+    at its stride-16 map, plus a learned position embedding per cell: a stand-in for
+    pi0.5's pretrained SigLIP where no SigLIP weights can be had (`VisionConfig.encoder`).
+    `features` is what `tacvla.data.features` caches per recorded frame."""
+
+    def __init__(self, vision: VisionConfig) -> None:
+        super().__init__()
+        from tacvla.model.efficientnet_lite import load_efficientnet_lite0
+
+        self.cnn = load_efficientnet_lite0().requires_grad_(False)
+        self.stride = vision.patch_size
+        self.position_embedding = nn.Parameter(torch.zeros(vision.tokens_per_image, vision.width))
+        nn.init.normal_(self.position_embedding, std=0.02)
+
+    def train(self, mode: bool = True) -> FrozenCNNTower:
+        super().train(mode)
+        self.cnn.eval()  # frozen: batch norm keeps the ImageNet running statistics
+        return self
+
+    @torch.no_grad()
+    def features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, R, R) in [-1, 1] -> (B, R/16, R/16, C) channels-last cells."""
+        return self.cnn.features(pixels, self.stride).permute(0, 2, 3, 1)
+
+    def from_features(self, cells: torch.Tensor) -> torch.Tensor:
+        """(B, h, w, C) cached cells -> (B, h * w, C) tokens with their positions."""
+        return cells.flatten(1, 2).to(self.position_embedding.dtype) + self.position_embedding
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.from_features(self.features(pixels))
+
+
 class PaliGemmaModel(nn.Module):
     """Vision tower + projector + language model."""
 
     def __init__(self, vision: VisionConfig, language: GemmaConfig, vocab_size: int) -> None:
         super().__init__()
-        vision_config = transformers.SiglipVisionConfig(
-            hidden_size=vision.width,
-            intermediate_size=vision.mlp_dim,
-            num_hidden_layers=vision.depth,
-            num_attention_heads=vision.num_heads,
-            image_size=vision.image_size,
-            patch_size=vision.patch_size,
-            vision_use_head=False,  # PaliGemma reads the patch tokens, not a pooled vector
-        )
-        self.vision_tower = VisionTower(vision_config)
+        self.vision_tower: nn.Module
+        if vision.encoder == "efficientnet_lite0":
+            self.vision_tower = FrozenCNNTower(vision)
+        else:
+            vision_config = transformers.SiglipVisionConfig(
+                hidden_size=vision.width,
+                intermediate_size=vision.mlp_dim,
+                num_hidden_layers=vision.depth,
+                num_attention_heads=vision.num_heads,
+                image_size=vision.image_size,
+                patch_size=vision.patch_size,
+                vision_use_head=False,  # PaliGemma reads the patch tokens, not a pooled vector
+            )
+            self.vision_tower = VisionTower(vision_config)
         self.multi_modal_projector = Projector(vision.width, language.width)
         self.language_model = LanguageModel(language, vocab_size)
 
@@ -146,6 +183,15 @@ class PaliGemmaModel(nn.Module):
         """(B, 3, R, R) in [-1, 1] -> (B, N, D) image tokens (not scaled, as in PaliGemma)."""
         patches = self.vision_tower(pixels)  # (B, N, Dv)
         return self.multi_modal_projector.linear(patches)
+
+    def embed_image_features(self, cells: torch.Tensor) -> torch.Tensor:
+        """(B, h, w, C) cached frozen-tower cells -> (B, N, D) image tokens, equal to
+        `embed_image` of the frame they were computed from."""
+        if not isinstance(self.vision_tower, FrozenCNNTower):
+            raise ValueError(
+                "cached image features need a frozen vision tower (efficientnet_lite0)"
+            )
+        return self.multi_modal_projector.linear(self.vision_tower.from_features(cells))
 
 
 class PaliGemma(nn.Module):

@@ -12,13 +12,19 @@ import dataclasses
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
 
 from tacvla.checkpoint import load_checkpoint, save_checkpoint
 from tacvla.model import configs
 from tacvla.model.configs import ModelConfig, get_config
 from tacvla.model.normalize import Stats
 from tacvla.model.policy import TacVLAPolicyModel
+
+if TYPE_CHECKING:  # the data package needs pyarrow, which the model extra does not install
+    from tacvla.data.features import FrameEncoder
 
 FORMAT = "tacvla-policy-v1"
 
@@ -46,6 +52,25 @@ def build_policy_model(
     """A freshly initialized model for `config` (a name from `configs.CONFIGS` or a config)."""
     base = get_config(config) if isinstance(config, str) else config
     return TacVLAPolicyModel(apply_overrides(base, overrides), stats)
+
+
+def frame_encoder(config: ModelConfig) -> FrameEncoder | None:
+    """What `tacvla.data.features` caches per recorded frame for a config whose vision tower
+    is frozen (the tower's cells after the model's own resizing), or None (SigLIP trains)."""
+    if config.vision.encoder != "efficientnet_lite0":
+        return None
+    from tacvla.data.features import FrameEncoder
+    from tacvla.model.backbone import FrozenCNNTower
+    from tacvla.model.preprocess import resize_with_pad
+
+    tower = FrozenCNNTower(config.vision).eval()
+    resolution = config.vision.image_size
+
+    def encode(frames: np.ndarray) -> np.ndarray:
+        pixels = resize_with_pad(torch.from_numpy(np.ascontiguousarray(frames)), resolution)
+        return tower.features(pixels).numpy()  # (n, h, w, C)
+
+    return FrameEncoder(f"efficientnet_lite0-{resolution}px", encode)
 
 
 def config_to_dict(config: ModelConfig) -> dict[str, Any]:

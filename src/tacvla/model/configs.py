@@ -6,6 +6,8 @@ and a reduced-width copy for tests (`ModelConfig.reduced()`). Registry: `CONFIGS
 by `get_config(name)`.
 
 - `tiny`: trains on two CPU cores in minutes (64 px images, patch 16, width 128, 2 layers).
+- `tiny-effnet`: `tiny` with an ImageNet-pretrained, frozen EfficientNet-Lite0 as its vision
+  tower (96 px, stride 16); its features are cached once per recorded frame.
 - `gemma3-270m`: the language backbone has Gemma 3 270M's dimensions (real weights load from
   the PyPI GGUF package); SigLIP vision and the action expert start from scratch.
 - `pi05`: pi0.5's full dimensions (SigLIP So400m/14 at 224 px, Gemma 2B, Gemma 300M expert),
@@ -25,6 +27,7 @@ GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
 StateInput = Literal["prompt", "token"]
+VisionEncoder = Literal["siglip", "efficientnet_lite0"]
 
 # The projections LoRA wraps in both transformers (REFERENCE section 2).
 LORA_PROJECTIONS: tuple[str, ...] = (
@@ -44,11 +47,19 @@ HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_ou
 TACTILE_PREFIX = "tactile_encoder"
 STATE_PROJECTION = "state_proj"  # the state token's projection (state_input "token")
 GATE_PREFIX = "gate"  # the contact gate; it has parameters in mode "graded" only
+CNN_STRIDE, CNN_CHANNELS = 16, 112  # EfficientNet-Lite0's stride-16 map
 
 
 @dataclass(frozen=True)
 class VisionConfig:
-    """SigLIP vision tower. Tokens per image = (image_size // patch_size) ** 2."""
+    """The vision tower. Tokens per image = (image_size // patch_size) ** 2.
+
+    `encoder="siglip"`: SigLIP (pi0.5's), trained or loaded with the rest. For
+    `"efficientnet_lite0"` the tower is ImageNet-pretrained EfficientNet-Lite0, frozen, read at
+    its stride-16 map (`patch_size` must be 16, `width` its 112 channels; depth, MLP and heads
+    are unused), plus a learned position embedding per cell; its features can be computed
+    once per recorded frame (`tacvla.data.features`), so training never runs it.
+    """
 
     width: int
     depth: int
@@ -56,6 +67,7 @@ class VisionConfig:
     num_heads: int
     image_size: int
     patch_size: int
+    encoder: VisionEncoder = "siglip"
 
     @property
     def tokens_per_image(self) -> int:
@@ -161,6 +173,15 @@ class ModelConfig:
                 f"{mismatched} must match; got language {[getattr(lm, f) for f in mismatched]} "
                 f"vs expert {[getattr(ex, f) for f in mismatched]}"
             )
+        if self.vision.encoder == "efficientnet_lite0" and (
+            self.vision.patch_size,
+            self.vision.width,
+        ) != (CNN_STRIDE, CNN_CHANNELS):
+            raise ValueError(
+                f"config {self.name!r}: the efficientnet_lite0 tower is read at stride "
+                f"{CNN_STRIDE} with {CNN_CHANNELS} channels: set vision.patch_size="
+                f"{CNN_STRIDE} and vision.width={CNN_CHANNELS}"
+            )
         rows, cols = self.tactile.token_grid
         if rows * cols != self.tactile.num_tokens:
             raise ValueError(
@@ -207,7 +228,9 @@ class ModelConfig:
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
         if self.state_input == "token":
             modules += (STATE_PROJECTION,)
-        if not self.vision_pretrained:
+        if self.vision.encoder == "efficientnet_lite0":  # the CNN stays frozen
+            modules += (f"{BACKBONE_PREFIX}.vision_tower.position_embedding", VISION_PREFIXES[1])
+        elif not self.vision_pretrained:
             modules += VISION_PREFIXES
         if not self.language_pretrained:
             modules += (LANGUAGE_PREFIX,)
@@ -228,6 +251,8 @@ class ModelConfig:
         vision = dataclasses.replace(
             self.vision, width=32, depth=1, mlp_dim=64, num_heads=2, image_size=32, patch_size=16
         )
+        if self.vision.encoder == "efficientnet_lite0":  # the pretrained CNN has one size
+            vision = dataclasses.replace(self.vision, image_size=32)
 
         def shrink(g: GemmaConfig, width: int) -> GemmaConfig:
             heads = min(g.num_heads, 4)
@@ -277,6 +302,21 @@ def _tiny() -> ModelConfig:
         action_horizon=10,
         max_action_dim=16,
     )
+
+
+def _tiny_effnet() -> ModelConfig:
+    # `tiny` with a pretrained, frozen EfficientNet-Lite0 reading the 96 px frames the
+    # simulator records (6 x 6 cells per camera), features cached once per frame.
+    vision = VisionConfig(
+        width=CNN_CHANNELS,
+        depth=0,
+        mlp_dim=0,
+        num_heads=1,
+        image_size=96,
+        patch_size=CNN_STRIDE,
+        encoder="efficientnet_lite0",
+    )
+    return _tiny().replace(name="tiny-effnet", vision=vision)
 
 
 def _gemma3_270m() -> ModelConfig:
@@ -331,7 +371,9 @@ def _pi05() -> ModelConfig:
     )
 
 
-CONFIGS: dict[str, ModelConfig] = {c.name: c for c in (_tiny(), _gemma3_270m(), _pi05())}
+CONFIGS: dict[str, ModelConfig] = {
+    c.name: c for c in (_tiny(), _tiny_effnet(), _gemma3_270m(), _pi05())
+}
 
 
 def get_config(name: str) -> ModelConfig:

@@ -18,7 +18,7 @@ Actions are (B, H, A) tensors beside the observation, not inside it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -56,6 +56,8 @@ class Observation:
     state: torch.Tensor
     tactile: torch.Tensor
     contact: torch.Tensor | None = None
+    # Cameras given as cached frozen-tower cells (B, h, w, C) instead of images.
+    image_features: dict[str, torch.Tensor] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check("prompt_tokens", self.prompt_tokens, (None, None), torch.int64)
@@ -69,11 +71,15 @@ class Observation:
         check_finite(keys.TACTILE, self.tactile)
         if self.contact is not None:
             _check("contact", self.contact, (batch,), torch.bool)
-        if set(self.images) != set(self.image_masks):
+        if set(self.images) | set(self.image_features) != set(self.image_masks):
             raise ValueError(
-                f"image_masks: expected the cameras of images {sorted(self.images)}, "
-                f"got {sorted(self.image_masks)}"
+                f"image_masks: expected the cameras of images {sorted(self.images)} and "
+                f"image features {sorted(self.image_features)}, got {sorted(self.image_masks)}"
             )
+        for cam, cells in self.image_features.items():
+            name = keys.image_feature_key(cam)
+            _check(name, cells, (batch, None, None, None), torch.float32)
+            check_finite(name, cells)
         for cam, image in self.images.items():
             name = keys.image_key(cam)
             _check(name, image, (batch, 3, None, None), torch.float32)
@@ -87,6 +93,8 @@ class Observation:
     def require_cameras(self, cameras: tuple[str, ...], resolution: int) -> None:
         """Raise ValueError if a camera the model expects is missing or has the wrong size."""
         for cam in cameras:
+            if cam in self.image_features:
+                continue  # cells of the frozen tower; their shape is the tower's to check
             if cam not in self.images:
                 raise ValueError(
                     f"{keys.image_key(cam)}: missing camera; expected cameras {list(cameras)}, "
@@ -109,4 +117,5 @@ class Observation:
             state=self.state.to(device),
             tactile=self.tactile.to(device),
             contact=None if self.contact is None else self.contact.to(device),
+            image_features={c: x.to(device) for c, x in self.image_features.items()},
         )

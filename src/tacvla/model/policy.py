@@ -177,7 +177,10 @@ class TacVLAPolicyModel(nn.Module):
         model = self.paligemma_with_expert.paligemma.model
         tokens, attendable, structural = [], [], []
         for cam in self.config.cameras:
-            image_tokens = model.embed_image(observation.images[cam])  # (B, N, D)
+            if cam in observation.image_features:  # cached cells of the frozen tower
+                image_tokens = model.embed_image_features(observation.image_features[cam])
+            else:
+                image_tokens = model.embed_image(observation.images[cam])  # (B, N, D)
             valid = observation.image_masks[cam][:, None].expand(-1, image_tokens.shape[1])
             tokens.append(image_tokens)
             attendable.append(valid)

@@ -56,11 +56,16 @@ def pad_last(x: torch.Tensor, size: int) -> torch.Tensor:
 
 def prepare_images(
     batch: Mapping[str, Any], config: ModelConfig, batch_size: int, device: torch.device
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """Each configured camera -> ((B, 3, R, R) image, (B,) mask)."""
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Each configured camera -> ((B, 3, R, R) image, (B,) mask), or its cached frozen-tower
+    cells (B, h, w, C) where the batch carries `keys.image_feature_key(cam)` instead."""
     resolution = config.vision.image_size
-    images, masks = {}, {}
+    images, masks, features = {}, {}, {}
     for cam in config.cameras:
+        if keys.image_feature_key(cam) in batch:
+            features[cam] = as_tensor(batch, keys.image_feature_key(cam), device).float()
+            masks[cam] = torch.ones(batch_size, dtype=torch.bool, device=device)
+            continue
         key = keys.image_key(cam)
         if key not in batch:
             images[cam] = torch.zeros(batch_size, 3, resolution, resolution, device=device)
@@ -78,7 +83,7 @@ def prepare_images(
             )
         images[cam] = resize_with_pad(raw, resolution)
         masks[cam] = torch.ones(batch_size, dtype=torch.bool, device=device)
-    return images, masks
+    return images, masks, features
 
 
 def make_observation(
@@ -133,7 +138,7 @@ def make_observation(
             f"needs a {keys.TACTILE_SHAPE} map per sample); got keys {sorted(batch)}"
         )
 
-    images, image_masks = prepare_images(batch, config, batch_size, device)
+    images, image_masks, image_features = prepare_images(batch, config, batch_size, device)
     observation = Observation(
         images=images,
         image_masks=image_masks,
@@ -142,6 +147,7 @@ def make_observation(
         state=pad_last(state, config.max_state_dim),
         tactile=tactile,
         contact=contact,
+        image_features=image_features,
     )
     observation.require_cameras(config.cameras, config.vision.image_size)
     return observation

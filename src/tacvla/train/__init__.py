@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import tyro
@@ -24,9 +24,14 @@ __all__ = ["TrainConfig", "TrainResult", "load_training_data", "main", "train", 
 
 
 def load_training_data(
-    method: Method, roots: Sequence[str], action_horizon: int | None = None
+    method: Method,
+    roots: Sequence[str],
+    action_horizon: int | None = None,
+    model_config: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> tuple[Any, Any, Any]:
-    """(dataset, collate_fn, stats) over `roots`, shaped by the method's data needs.
+    """(dataset, collate_fn, stats) over `roots`, shaped by the method's data needs (and, for
+    a model config with a frozen vision tower, its cached cells in place of images).
 
     Statistics come from each dataset's `meta/stats.json` (computed where it is missing),
     merged across datasets by frame count (`ChunkDataset.stats`)."""
@@ -41,6 +46,7 @@ def load_training_data(
         n_obs_steps=spec.n_obs_steps,
         include_point_cloud=spec.point_cloud,
         include_environment_state=spec.environment_state,
+        frame_encoder=method.data_frame_encoder(model_config, overrides),
     )
     return dataset, collate, dataset.stats
 
@@ -48,8 +54,11 @@ def load_training_data(
 def train_on_datasets(config: TrainConfig) -> TrainResult:
     """Read `config.datasets` and run the training loop on them."""
     method = get_method(config.method)
-    horizon = config.parsed_overrides().get("action_horizon")  # a changed H changes the data
-    dataset, collate_fn, stats = load_training_data(method, config.datasets, horizon)
+    overrides = config.parsed_overrides()
+    horizon = overrides.get("action_horizon")  # a changed H changes the data
+    dataset, collate_fn, stats = load_training_data(
+        method, config.datasets, horizon, config.model_config, overrides
+    )
     return train(config, dataset, collate_fn, stats, method)
 
 
