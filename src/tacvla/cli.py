@@ -1,11 +1,17 @@
 """The `tacvla` command. Thin on purpose: each subcommand lives beside the code it drives
 and is imported only when called, so `tacvla serve` never imports MuJoCo and
-`tacvla sim` never imports transformers."""
+`tacvla sim` never imports transformers.
+
+Expected failures (a damaged checkpoint, a bad config or dataset, a missing file, a full
+disk) end as one line on stderr and exit status 1; `--debug` (anywhere on the command line)
+shows the traceback instead. Any other exception is a bug and keeps its traceback."""
 
 from __future__ import annotations
 
 import importlib
 import sys
+
+from tacvla.interface import NonFiniteActionError
 
 # name -> ("module:function", one-line help). Each function takes argv (list[str]).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -23,12 +29,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     lines = ["usage: tacvla <command> [options]", "", "commands:"]
     lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "`tacvla <command> --help` describes each one."]
+    lines += ["", "`tacvla <command> --help` describes each one; --debug shows tracebacks."]
     return "\n".join(lines)
+
+
+# What a user can act on: OSError (missing file, permissions, no space), ValueError (bad
+# input; CheckpointError and ConfigError included), a model that produced NaN actions.
+EXPECTED_ERRORS = (OSError, ValueError, NonFiniteActionError)
 
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [arg for arg in argv if arg != "--debug"]
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return
@@ -38,7 +51,14 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     module_name, function_name = COMMANDS[name][0].split(":")
     command = getattr(importlib.import_module(module_name), function_name)
-    command(rest)
+    try:
+        command(rest)
+    except EXPECTED_ERRORS as exc:
+        if debug:
+            raise
+        message = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"tacvla {name}: {message} (--debug shows the traceback)", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

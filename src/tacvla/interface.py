@@ -14,10 +14,12 @@ The flow: simulator | robot | dataset -> observation dict -> ChunkPolicy.infer -
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NotRequired, Protocol, TypedDict, runtime_checkable
+from typing import TYPE_CHECKING, Any, NotRequired, Protocol, TypedDict, runtime_checkable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # only annotations need torch: `tacvla` and the server start without it
+    import torch
 
 
 class InferResult(TypedDict):
@@ -27,6 +29,23 @@ class InferResult(TypedDict):
     contact: bool  # the contact flag the gate saw (False for methods without a gate)
     tactile_activity: float  # number of taxels above the contact threshold
     gate: NotRequired[float]  # TacVLA's gate weight g in [0, 1] (0 / 1 unless graded)
+
+
+class NonFiniteActionError(RuntimeError):
+    """The model, not the observation, produced NaN or infinite actions (a damaged checkpoint
+    or statistics, or a diverged training run)."""
+
+
+def check_finite_actions(actions: np.ndarray) -> np.ndarray:
+    """`actions` unchanged if every value is finite, else `NonFiniteActionError`: a robot
+    must never receive a NaN target (every caller of `ChunkPolicy.infer` checks)."""
+    finite = np.isfinite(actions)
+    if not finite.all():
+        raise NonFiniteActionError(
+            f"the model produced non-finite actions ({int((~finite).sum())} of {finite.size} "
+            "values NaN or inf); the checkpoint, its statistics or the training run is damaged"
+        )
+    return actions
 
 
 @runtime_checkable

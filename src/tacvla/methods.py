@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from tacvla.checkpoint import CheckpointError, add_file, read_json
 from tacvla.interface import ChunkPolicy, PolicyModel
 
 METHOD_FILE = "method.json"  # written beside an exported policy so `tacvla eval` can load it
@@ -82,7 +83,7 @@ class Method:
         """Save `model` for evaluation and serving, tagged with this method's name."""
         directory = Path(directory)
         self.save(_unwrap(model), directory)
-        (directory / METHOD_FILE).write_text(json.dumps({"method": self.name}, indent=2))
+        add_file(directory, METHOD_FILE, json.dumps({"method": self.name}, indent=2))
         return directory
 
 
@@ -115,7 +116,11 @@ def load_exported(directory: str | Path) -> tuple[Method, PolicyModel]:
         raise FileNotFoundError(
             f"{str(directory)!r} has no {METHOD_FILE}; pass a policy exported by `tacvla train`"
         )
-    method = get_method(json.loads(tag.read_text())["method"])
+    tagged = read_json(tag)
+    name = tagged.get("method") if isinstance(tagged, dict) else None
+    if name not in _REGISTRY:
+        raise CheckpointError(f"{tag}: method {name!r} is not one of {sorted(_REGISTRY)}")
+    method = _REGISTRY[name]
     model = method.load(directory)
     if isinstance(model, torch.nn.Module):
         model.eval()

@@ -5,7 +5,7 @@ import torch
 from baseline_fakes import METHODS, build_tiny, fake_batch
 
 from tacvla.baselines import load_baseline, save_baseline
-from tacvla.checkpoint import CONFIG_FILE
+from tacvla.checkpoint import CONFIG_FILE, MANIFEST_FILE
 
 
 def _sample(model, batch):
@@ -30,5 +30,6 @@ def test_unknown_method_is_refused(tmp_path):
     payload = json.loads((directory / CONFIG_FILE).read_text())
     payload["method"] = "act"
     (directory / CONFIG_FILE).write_text(json.dumps(payload))
+    (directory / MANIFEST_FILE).unlink()  # as if written before manifests: no hash refuses it
     with pytest.raises(ValueError, match="'act'"):
         load_baseline(directory)

@@ -7,10 +7,11 @@ Every config is a frozen dataclass; the method configs (`DiffusionPolicyConfig`,
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
+
+from tacvla.config_fields import NON_NEGATIVE
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ class TrainingDefaults:
     learning_rate: float = 1e-4
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
-    warmup_steps: int = 500
+    warmup_steps: int = field(default=500, metadata=NON_NEGATIVE)
     batch_size: int = 64
     # diffusion_policy's EMAModel: decay = 1 - (1 + step) ** -power, capped at max_decay.
     ema_power: float = 0.75
@@ -66,26 +67,6 @@ class TrainingDefaults:
 
 
 Config = TypeVar("Config")
-
-
-def config_from_dict(cls: type[Config], values: Mapping[str, Any]) -> Config:
-    """Rebuild a (nested) frozen config dataclass from `dataclasses.asdict` output that went
-    through JSON (lists back to tuples, dicts back to dataclasses). Unknown fields raise."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__} has no fields {unknown}")
-    kwargs: dict[str, Any] = {}
-    for name, value in values.items():
-        hint = hints[name]
-        if dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
-            kwargs[name] = config_from_dict(hint, value)  # type: ignore[arg-type]
-        elif isinstance(value, list):
-            kwargs[name] = tuple(value)
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
 
 
 def resolve_config(

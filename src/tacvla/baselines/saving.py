@@ -11,11 +11,17 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
-from tacvla.baselines.config import config_from_dict
 from tacvla.baselines.diffusion_policy import DiffusionPolicyConfig, build_diffusion_policy
 from tacvla.baselines.dp3 import DP3Config, build_dp3
 from tacvla.baselines.policy import DiffusionBaseline
-from tacvla.checkpoint import load_checkpoint, save_checkpoint
+from tacvla.checkpoint import (
+    CONFIG_FILE,
+    CheckpointError,
+    check_finite_stats,
+    load_checkpoint,
+    save_checkpoint,
+)
+from tacvla.config_fields import config_from_dict
 
 # method name -> (config class, builder)
 _METHODS: dict[str, tuple[type, Callable[..., DiffusionBaseline]]] = {
@@ -35,12 +41,13 @@ def save_baseline(model: DiffusionBaseline, directory: str | Path) -> Path:
 def load_baseline(directory: str | Path) -> DiffusionBaseline:
     """Rebuild a model written by `save_baseline`, in eval mode."""
     tensors, payload = load_checkpoint(directory)
-    method = payload.get("method")
+    source = Path(directory) / CONFIG_FILE
+    method = payload.get("method") if isinstance(payload, dict) else None
     if method not in _METHODS:
-        raise ValueError(
-            f"{str(directory)!r} holds method {method!r}, not one of {sorted(_METHODS)}"
-        )
+        raise CheckpointError(f"{source} holds method {method!r}, not one of {sorted(_METHODS)}")
     config_class, build = _METHODS[method]
-    model = build(config_from_dict(config_class, payload["config"]), payload["stats"])
+    config = config_from_dict(config_class, payload.get("config"), f"{source}: config")
+    check_finite_stats(payload.get("stats"), source)
+    model = build(config, payload["stats"])
     model.load_state_dict(tensors, strict=True)
     return model.eval()

@@ -116,6 +116,12 @@ def main(argv: list[str] | None = None) -> None:
     cells = cells_from_records(records)
     report = write_report(cells, output, list(dict.fromkeys(c.method for c in cells)))
     print(report.read_text())
+    failed = [r for r in records if r.failure is not None]
+    if failed:  # counted as failures above; said here so they are not read as policy skill
+        print(
+            f"warning: {len(failed)} of {len(records)} episodes ended early: {failed[0].failure}",
+            file=sys.stderr,
+        )
 
 
 def _open_loop_main(args: EvalArgs) -> None:

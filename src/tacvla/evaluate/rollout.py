@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from tacvla import keys
-from tacvla.interface import ChunkPolicy
+from tacvla.interface import ChunkPolicy, NonFiniteActionError
 from tacvla.serve.broker import ActionChunkBroker, BrokerStep
 from tacvla.sim.tactile_pad import contact_flag
 
@@ -29,6 +29,9 @@ class EpisodeRecord:
     first_contact_step: int | None  # first step the pad touches (see `run_episode`)
     gate_open_steps: int  # steps the policy's gate reported contact (0 without a gate)
     wall_s: float
+    # Why the episode ended early as a failure, e.g. the model produced non-finite actions;
+    # None for an episode that ran to success or its time limit (and for older records).
+    failure: str | None = None
 
     @property
     def cell(self) -> tuple[str, str, str]:
@@ -48,19 +51,21 @@ def run_episode(
     on_step: FrameHook | None = None,
 ) -> dict[str, Any]:
     """Roll out one episode from `env.reset(seed=seed)`; returns the record's episode fields
-    (seed, success, steps, first_contact_step, gate_open_steps, wall_s).
+    (seed, success, steps, first_contact_step, gate_open_steps, wall_s, failure).
 
     Executes `execute_steps` actions of every chunk, then re-plans. Frames between re-plans go
     to `policy.observe` when the policy keeps an observation history (the diffusion
     baselines), so the history holds consecutive frames as in training. The first contact
     is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
     the paper's taxel-count rule on the tactile frame. `on_step(obs, step)` sees every
-    observation with the action chosen for it (rollout videos)."""
+    observation with the action chosen for it (rollout videos). A chunk with NaN or inf
+    actions ends the episode as a failure, with the reason in `failure`."""
     start = time.perf_counter()
     broker = ActionChunkBroker(policy, execute_steps)
     broker.reset()
     obs, info = env.reset(seed=seed)
     success, steps, first_contact, gate_open = bool(info.get("success", False)), 0, None, 0
+    failure = None
     while not success and (max_steps is None or steps < max_steps):
         observation = {**obs, keys.PROMPT: prompt}
         touching = (
@@ -70,7 +75,11 @@ def run_episode(
         )
         if first_contact is None and touching:
             first_contact = steps
-        step = broker.step(observation)
+        try:
+            step = broker.step(observation)
+        except NonFiniteActionError as exc:  # never sent to the env; the episode fails
+            failure = str(exc)
+            break
         if step["chunk_step"] > 0 and hasattr(policy, "observe"):
             policy.observe(observation)
         gate_open += step["contact"]
@@ -88,4 +97,5 @@ def run_episode(
         "first_contact_step": first_contact,
         "gate_open_steps": int(gate_open),
         "wall_s": time.perf_counter() - start,
+        "failure": failure,
     }

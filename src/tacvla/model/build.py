@@ -9,13 +9,18 @@ the config and the normalization statistics, so a checkpoint rebuilds on its own
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tacvla.checkpoint import load_checkpoint, save_checkpoint
-from tacvla.model import configs
+from tacvla.checkpoint import (
+    CONFIG_FILE,
+    CheckpointError,
+    check_finite_stats,
+    load_checkpoint,
+    save_checkpoint,
+)
+from tacvla.config_fields import config_from_dict
 from tacvla.model.configs import ModelConfig, get_config
 from tacvla.model.normalize import Stats
 from tacvla.model.policy import TacVLAPolicyModel
@@ -52,24 +57,6 @@ def config_to_dict(config: ModelConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
 
-def config_from_dict(data: Mapping[str, Any]) -> ModelConfig:
-    """Inverse of `config_to_dict` (JSON turns tuples into lists; they are restored)."""
-    hints = typing.get_type_hints(ModelConfig, vars(configs))
-    nested = {"vision": configs.VisionConfig, "language": configs.GemmaConfig,
-              "expert": configs.GemmaConfig, "tactile": configs.TactileConfig}  # fmt: skip
-    values: dict[str, Any] = {}
-    for name, value in data.items():
-        if name in nested:
-            inner_cls = nested[name]
-            inner = {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
-            values[name] = inner_cls(**inner)
-        elif isinstance(value, list) and "tuple" in str(hints.get(name)):
-            values[name] = tuple(value)
-        else:
-            values[name] = value
-    return ModelConfig(**values)
-
-
 def save_pretrained(model: TacVLAPolicyModel, directory: str | Path) -> Path:
     """Write `model` (weights, normalization buffers, config, stats) to `directory`."""
     meta = {"format": FORMAT, "config": config_to_dict(model.config), "stats": model.stats}
@@ -77,12 +64,16 @@ def save_pretrained(model: TacVLAPolicyModel, directory: str | Path) -> Path:
 
 
 def load_pretrained(directory: str | Path, device: str = "cpu") -> TacVLAPolicyModel:
-    """Rebuild the model saved by `save_pretrained` (strict: every tensor must match)."""
+    """Rebuild the model saved by `save_pretrained` (strict: every tensor must match). The
+    files are verified, the config checked field by field and the statistics checked finite
+    first (`CheckpointError` / `ConfigError` name the file)."""
     tensors, meta = load_checkpoint(directory)
-    if meta.get("format") != FORMAT:
-        raise ValueError(
-            f"{str(directory)!r}: expected a {FORMAT} checkpoint, got format {meta.get('format')!r}"
-        )
-    model = TacVLAPolicyModel(config_from_dict(meta["config"]), meta["stats"])
+    source = Path(directory) / CONFIG_FILE
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise CheckpointError(f"{source}: expected a {FORMAT} checkpoint, got format {found!r}")
+    config = config_from_dict(ModelConfig, meta.get("config"), f"{source}: config")
+    check_finite_stats(meta.get("stats"), source)
+    model = TacVLAPolicyModel(config, meta["stats"])
     model.load_state_dict(tensors, strict=True)
     return model.to(device).eval()

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from tacvla import keys
+from tacvla.config_fields import NON_NEGATIVE
 
 TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
@@ -109,7 +110,7 @@ class TactileConfig:
     # `tactile.contact_threshold=5.0 tactile.contact_min_count=2`, which opens on a 2 x 2
     # patch at ~0.26 N where 20 / 3 needs ~0.68 N.
     contact_threshold: float = 20.0
-    contact_min_count: int = 3
+    contact_min_count: int = field(default=3, metadata=NON_NEGATIVE)
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 from tacvla import keys
-from tacvla.interface import ChunkPolicy, InferResult
+from tacvla.interface import ChunkPolicy, InferResult, check_finite_actions
 
 
 class BrokerStep(TypedDict):
@@ -32,6 +32,9 @@ class ActionChunkBroker:
     Args:
         policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
         execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
+
+    A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
+    actions is handed out.
     """
 
     def __init__(self, policy: ChunkPolicy, execute_steps: int) -> None:
@@ -47,7 +50,7 @@ class ActionChunkBroker:
         is inferred."""
         if self._chunk is None:
             chunk = self.policy.infer(observation)
-            actions = np.asarray(chunk["actions"])  # (H, A)
+            actions = check_finite_actions(np.asarray(chunk["actions"]))  # (H, A)
             if actions.ndim != 2 or actions.shape[0] < self.execute_steps:
                 raise ValueError(
                     f"policy returned {keys.ACTION} chunk of shape {list(actions.shape)}; "

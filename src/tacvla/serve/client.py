@@ -14,8 +14,13 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from tacvla.interface import InferResult
-from tacvla.serve.protocol import INTERNAL_ERROR, OBSERVATION_ERROR, validate_observation
+from tacvla.interface import InferResult, NonFiniteActionError
+from tacvla.serve.protocol import (
+    INTERNAL_ERROR,
+    MODEL_OUTPUT_ERROR,
+    OBSERVATION_ERROR,
+    validate_observation,
+)
 
 
 def parse_url(url: str) -> str:
@@ -31,7 +36,8 @@ class RemotePolicy:
 
     Connects in the constructor (as openpi-client does) and reads the server's metadata.
     `infer` raises ValueError for a request the server rejected (the connection stays
-    usable) and RuntimeError for a server-side failure.
+    usable), `NonFiniteActionError` when the served model produced NaN or inf actions, and
+    RuntimeError for another server-side failure.
     """
 
     def __init__(self, url: str, api_key: str | None = None) -> None:
@@ -56,6 +62,8 @@ class RemotePolicy:
             message = str(exc).split("\n", 1)[-1]
             if message.startswith(f"{OBSERVATION_ERROR}:"):
                 raise ValueError(message) from None
+            if message.startswith(f"{MODEL_OUTPUT_ERROR}:"):
+                raise NonFiniteActionError(f"policy server {self.url}: {message}") from None
             if message.startswith(f"{INTERNAL_ERROR}:"):
                 raise RuntimeError(f"policy server {self.url} failed: {message}") from None
             raise

@@ -32,6 +32,7 @@ _NDARRAY, _NPGENERIC = "__ndarray__", "__npgeneric__"
 # Prefixes of the error text frames the server sends (the client raises on any text frame).
 OBSERVATION_ERROR = "ObservationError"  # the request was wrong; fix it and send again
 INTERNAL_ERROR = "InternalError"  # the policy failed; the server logged the traceback
+MODEL_OUTPUT_ERROR = "ModelOutputError"  # the model produced non-finite actions
 
 
 class ProtocolError(ValueError):

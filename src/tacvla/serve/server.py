@@ -13,10 +13,12 @@ The unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy` con
 
 Errors, a deliberate difference from openpi: openpi's server sends a traceback as a text
 frame and closes. We send a text frame too (openpi-client turns any text frame into a
-`RuntimeError` carrying it), prefixed `ObservationError:` for a bad request or
-`InternalError:` for a policy failure, and keep the connection open: the client may fix
-its observation and send again. Messages above `max_message_bytes` close that connection
-(WebSocket code 1009). Other clients never notice any of this.
+`RuntimeError` carrying it), prefixed `ObservationError:` for a bad request,
+`ModelOutputError:` when the model produced NaN or inf actions (the checkpoint is at fault,
+not the request) or `InternalError:` for another policy failure, and keep the connection
+open: the client may fix its observation and send again. Messages above
+`max_message_bytes` close that connection (WebSocket code 1009). Other clients never notice
+any of this.
 
 Concurrency: every connection shares one policy; inference runs in a single worker thread,
 so requests are serialized (one model, one accelerator: batching would only pay off with
@@ -47,9 +49,10 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from tacvla.interface import ChunkPolicy
+from tacvla.interface import ChunkPolicy, NonFiniteActionError, check_finite_actions
 from tacvla.serve.protocol import (
     INTERNAL_ERROR,
+    MODEL_OUTPUT_ERROR,
     OBSERVATION_ERROR,
     ProtocolError,
     pack,
@@ -170,7 +173,7 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         try:
             result, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
-            actions = np.asarray(result["actions"], dtype=np.float32)  # (H, A)
+            actions = check_finite_actions(np.asarray(result["actions"], dtype=np.float32))
             if actions.ndim != 2 or actions.shape[1] != self._metadata["action_dim"]:
                 raise RuntimeError(
                     f"policy returned actions of shape {list(actions.shape)}; its metadata "
@@ -183,6 +186,9 @@ class PolicyServer:
             }
             if "gate" in result:  # the graded gate's weight on touch, for robot UIs
                 reply["gate"] = float(result["gate"])
+        except NonFiniteActionError as exc:  # the model's fault, not the client's
+            log.error("%s", exc)
+            return f"{MODEL_OUTPUT_ERROR}: {exc}"
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return f"{OBSERVATION_ERROR}: {exc}"
         except Exception as exc:
