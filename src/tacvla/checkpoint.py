@@ -135,7 +135,7 @@ def verify_checkpoint(directory: str | Path) -> bool:
         if size != expected["bytes"]:
             raise CheckpointError(
                 f"{path}: {size} bytes, {MANIFEST_FILE} says {expected['bytes']} "
-                "(truncated or replaced); restore the checkpoint or train again"
+                "(truncated or changed since the save); restore the checkpoint or train again"
             )
         if _sha256(path) != expected["sha256"]:
             raise CheckpointError(
