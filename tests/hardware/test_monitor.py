@@ -8,7 +8,7 @@ from tacvla import keys
 from tacvla.hardware import cli
 from tacvla.hardware.calibration import CalibrationConfig, TactileCalibrator
 from tacvla.hardware.fake_device import FakeTactileDevice
-from tacvla.hardware.monitor import _PALETTE, render_pad, run_monitor
+from tacvla.hardware.monitor import _PALETTE, load_recording, render_pad, run_monitor
 from tacvla.hardware.tactile_serial import TactileSerialReader
 
 pytestmark = pytest.mark.timeout(30)
@@ -27,7 +27,7 @@ def test_render_pad_draws_every_taxel_on_an_absolute_scale():
 
 
 def test_monitor_records_calibrated_frames_with_contact(tmp_path):
-    record = tmp_path / "pad.npz"
+    record = tmp_path / "pad.arrows"
     device = FakeTactileDevice(fps=200).start()
     try:
         with TactileSerialReader(device.path) as reader:
@@ -36,11 +36,11 @@ def test_monitor_records_calibrated_frames_with_contact(tmp_path):
             out = io.StringIO()
             run_monitor(reader, calibrator, max_frames=5, record=record, out=out)
             device.press(150.0, (7, 4))
-            run_monitor(reader, calibrator, max_frames=5, record=tmp_path / "p2.npz", out=out)
+            run_monitor(reader, calibrator, max_frames=5, record=tmp_path / "p2.arrows", out=out)
     finally:
         device.disappear()
     assert "\x1b[1;31mCONTACT" in out.getvalue()
-    released, pressed = np.load(record), np.load(tmp_path / "p2.npz")
+    released, pressed = load_recording(record), load_recording(tmp_path / "p2.arrows")
     assert released[keys.TACTILE].shape == (5, 15, 8) and released["raw"].dtype == np.uint8
     assert not released["contact"].any() and pressed["contact"].all()
     assert pressed[keys.TACTILE].max() > 100  # absolute counts, not normalized to 1
@@ -50,10 +50,10 @@ def test_monitor_records_calibrated_frames_with_contact(tmp_path):
 def test_cli_simulate_then_monitor(tmp_path, capsys):
     device = FakeTactileDevice(fps=200).start()
     try:
-        record = tmp_path / "cli.npz"
+        record = tmp_path / "cli.arrows"
         args = ["--port", device.path, "--frames", "3", "--no-render", "--record", str(record)]
         cli.main(["monitor", *args, "--calibration.baseline-frames", "5"])
-        assert np.load(record)[keys.TACTILE].shape == (3, 15, 8)
+        assert load_recording(record)[keys.TACTILE].shape == (3, 15, 8)
     finally:
         device.disappear()
     cli.main(["simulate", "--duration", "0.2"])
@@ -69,13 +69,13 @@ def test_cli_monitor_applies_a_taxel_map_file(tmp_path):
     device.baseline[0, :] = 90.0  # device row 0 is hot from the start...
     try:
         device.start()
-        record = tmp_path / "mapped.npz"
+        record = tmp_path / "mapped.arrows"
         args = ["--port", device.path, "--frames", "2", "--no-render", "--record", str(record)]
         args += ["--taxel-map", str(tmp_path / "map.npy"), "--calibration.baseline-frames", "2"]
         cli.main(["monitor", *args])
     finally:
         device.disappear()
-    raw = np.load(record)["raw"]
+    raw = load_recording(record)["raw"]
     assert (raw[:, 14, :] == 90).all() and (raw[:, :14, :] == 20).all()  # ...pad row 14
 
 

@@ -1,12 +1,13 @@
 """`tacvla tactile`: watch, record or simulate a serial tactile array.
 
-tacvla tactile monitor --port /dev/ttyUSB0 [--baud 2000000] [--record out.npz]
+tacvla tactile monitor --port /dev/ttyUSB0 [--baud 2000000] [--record out.arrows]
 tacvla tactile simulate --pty        # prints a /dev/pts/N path to monitor
 """
 
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
 import time
 from pathlib import Path
@@ -39,7 +40,8 @@ class Monitor:
     taxel_map: Path | None = None
     """.npy of pad-shaped flat device indices (-1: unwired), overriding the layout's map"""
     record: Path | None = None
-    """write the calibrated frames to this .npz on exit"""
+    """stream the calibrated frames to this .arrows file (read it with
+    `tacvla.hardware.monitor.load_recording`; a kill loses at most the last second)"""
     frames: int | None = None
     """stop after this many calibrated frames"""
     duration: float | None = None
@@ -70,8 +72,13 @@ def _layout(args: Monitor) -> PadLayout:
     return dataclasses.replace(layout, taxel_map=tuple(map(tuple, index.tolist())))
 
 
+def _stop_on_sigterm(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # run_monitor's way out: the recording is flushed and closed
+
+
 def monitor(args: Monitor) -> None:
     calibrator = TactileCalibrator(args.calibration)
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
     with TactileSerialReader(args.port, args.baud, _layout(args)) as reader:
         run_monitor(
             reader,
