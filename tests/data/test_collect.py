@@ -1,13 +1,15 @@
 """`tacvla collect` against a small fake simulator with the real one's API."""
 
+import errno
+import subprocess
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from tacvla import keys
-from tacvla.data.collect import SEED_COLUMN, CollectConfig, collect
-from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+from tacvla.data.collect import SEED_COLUMN, CollectConfig, collect, disk_full_message
+from tacvla.data.lerobot_v3 import DECODE_CACHE_DIR, LeRobotV3Dataset
 from tacvla.data.seeds import EVAL_SEED_START
 
 PROMPT = "Disassemble the object from the shaft and place it in the bowl."
@@ -114,3 +116,79 @@ def test_collects_one_real_episode(tmp_path):
     report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))
     assert report.total_episodes == 1
     assert LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.FRONT_IMAGE].shape[1:] == (96, 96, 3)
+
+
+# --- a full disk (issue 11): one line, nothing half-written, a rerun with space finishes ----
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 192 KiB tmpfs (a few fake episodes fit), grown by calling it with a size in KiB."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    tried = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=192k", "tmpfs", str(mount)], capture_output=True
+    )
+    if tried.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {tried.stderr.decode().strip()}")
+
+    def grow(kib: int) -> None:
+        subprocess.run(["mount", "-o", f"remount,size={kib}k", str(mount)], check=True)
+
+    yield mount, grow
+    subprocess.run(["umount", "--lazy", str(mount)], check=True)  # a reader may hold a file
+
+
+def _assert_full_disk_handled(out, error, episodes_wanted):
+    assert error.errno == errno.ENOSPC and error.filename
+    message = disk_full_message(out, error)
+    saved = LeRobotV3Dataset(out).num_episodes  # readable after the failure
+    assert 0 < saved < episodes_wanted
+    assert f"while writing {error.filename}; {saved} episodes are saved" in message
+    assert "\n" not in message
+    assert not list(out.rglob("*.partial"))  # the failed write gave its space back
+    assert not (out / DECODE_CACHE_DIR).exists()  # statistics write no decode cache
+
+
+def test_full_disk_on_a_real_small_filesystem(small_disk):
+    mount, grow = small_disk
+    out = mount / "ds"
+    with pytest.raises(OSError) as caught:
+        collect(_config(out, 40), sim=FAKE_SIM)
+    _assert_full_disk_handled(out, caught.value, 40)
+    grow(16 * 1024)
+    assert collect(_config(out, 40), sim=FAKE_SIM).total_episodes == 40
+    assert LeRobotV3Dataset(out).stats is not None
+
+
+def test_full_disk_simulated_mid_episode(tmp_path, monkeypatch):
+    # Where no tmpfs can be mounted: the fourth video write fails as a full disk would.
+    from tacvla.data import lerobot_v3
+
+    calls = {"n": 0}
+    real_encode = lerobot_v3.encode_video
+
+    def encode_until_full(frames, path, *args):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            path.write_bytes(b"half a video")  # what a write leaves before ENOSPC
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_encode(frames, path, *args)
+
+    monkeypatch.setattr(lerobot_v3, "encode_video", encode_until_full)
+    out = tmp_path / "ds"
+    with pytest.raises(OSError) as caught:
+        collect(_config(out, 5), sim=FAKE_SIM)
+    _assert_full_disk_handled(out, caught.value, 5)
+    assert caught.value.filename.endswith(".mp4")
+    monkeypatch.setattr(lerobot_v3, "encode_video", real_encode)
+    assert collect(_config(out, 5), sim=FAKE_SIM).total_episodes == 5
+
+
+def test_stale_partial_files_are_removed_on_resume(tmp_path):
+    out = tmp_path / "ds"
+    collect(_config(out, 2), sim=FAKE_SIM)
+    for stale in (out / "meta/info.json.partial", out / "data/chunk-000/file-009.parquet.partial"):
+        stale.write_bytes(b"left by a kill")
+    collect(_config(out, 3), sim=FAKE_SIM)
+    assert not list(out.rglob("*.partial"))

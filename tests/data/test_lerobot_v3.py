@@ -69,10 +69,10 @@ def test_metadata_follows_lerobot_v3(synthetic_dataset):
 def test_resume_appends_with_continuing_indices(tmp_path):
     root = tmp_path / "ds"
     write_synthetic(root, [4, 2], tasks=["a"])
-    LeRobotV3Dataset(root).video(keys.FRONT_IMAGE)  # builds the decode cache for 2 episodes
+    LeRobotV3Dataset(root).video(keys.FRONT_IMAGE, cache=True)  # the cache for 2 episodes
     write_synthetic(root, [3], tasks=["b", "a"], first_episode=2)  # episode 2 -> task "b"
     dataset = LeRobotV3Dataset(root)
-    assert len(dataset.video(keys.FRONT_IMAGE)) == 9
+    assert len(dataset.video(keys.FRONT_IMAGE, cache=True)) == 9
     assert len(list((root / ".tacvla_cache").glob(f"{keys.FRONT_IMAGE}-*"))) == 1
     assert dataset.num_episodes == 3 and dataset.tasks == ["a", "b"]
     assert dataset.episodes[2]["dataset_from_index"] == 6

@@ -12,6 +12,7 @@ records the same dataset as an uninterrupted one.
 
 from __future__ import annotations
 
+import errno
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,9 +182,31 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     )
 
 
+def disk_full_message(out: Path, error: OSError) -> str:
+    """The one line a full disk ends `tacvla collect` with; it reads the dataset back, so
+    the episode count is what a rerun will find."""
+    mount = out.resolve()
+    while not mount.is_mount():
+        mount = mount.parent
+    try:
+        saved = LeRobotV3Dataset(out).num_episodes
+        state = f"{saved} episodes are saved and the dataset is readable"
+    except (OSError, ValueError, KeyError) as exc:  # not expected: every write is atomic
+        state = f"the dataset cannot be read back ({exc})"
+    return (
+        f"no space left on the device mounted at {mount} while writing {error.filename}; "
+        f"{state}. Free space and rerun the same command to continue."
+    )
+
+
 def main(argv: list[str]) -> None:
     config = tyro.cli(CollectConfig, args=argv)
-    report = collect(config)
+    try:
+        report = collect(config)
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+        raise SystemExit(f"tacvla collect: {disk_full_message(config.out, exc)}") from None
     print(
         f"{config.task}: saved {report.saved} episodes, dropped {report.failed} failed attempts, "
         f"{report.total_episodes} in {config.out}; {report.seconds_per_episode:.2f} s per "

@@ -104,7 +104,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         if keys.POINT_CLOUD in self.observation_keys:
             arrays[keys.POINT_CLOUD] = frames[keys.POINT_CLOUD]
         for key in self.image_keys:
-            arrays[key] = dataset.video(key)
+            arrays[key] = dataset.video(key, cache=True)  # memory-mapped: samples are lookups
         num_frames = dataset.num_frames
         episode_start = np.empty(num_frames, np.int64)
         episode_stop = np.empty(num_frames, np.int64)

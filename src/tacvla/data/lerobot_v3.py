@@ -58,10 +58,21 @@ _TMP_SUFFIX = ".partial"
 
 
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary sibling and rename, so readers never see a partial file."""
+    """Write through a temporary sibling and rename, so readers never see a partial file.
+    A failed write removes its temporary (on a full disk that gives the space back) and an
+    `OSError` without a file name gets `path` (a full disk names the file it could not write)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + _TMP_SUFFIX)
-    write(tmp)
+    try:
+        write(tmp)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename is None:
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
 
 
@@ -216,28 +227,32 @@ class LeRobotV3Dataset:
         selected = np.concatenate(rows) if rows else np.zeros(0, np.int64)
         return {key: values[selected] for key, values in columns.items()}
 
-    def video(self, key: str) -> np.ndarray:
+    def video(self, key: str, cache: bool = False) -> np.ndarray:
         """Decoded frames of video feature `key` for all episodes: (N, H, W, 3) uint8.
 
-        Decoded once into `<root>/.tacvla_cache/` and memory-mapped afterwards, since
-        seeking in mp4 files per training sample would be far too slow."""
+        With `cache`, decoded once into `<root>/.tacvla_cache/` and memory-mapped afterwards
+        (training asks for it: seeking in mp4 files per sample would be far too slow); without,
+        decoded into memory and nothing is written into the dataset folder."""
         if key not in self.video_keys:
             raise KeyError(f"{key!r} is not a video feature of {self.root}: {self.video_keys}")
         height, width, channels = self.features[key]["shape"]
         name = f"{key}-{self.num_episodes}ep-{self.num_frames}frames.npy"
-        cache = self.root / DECODE_CACHE_DIR / name
-        if not cache.exists():
+        cache_file = self.root / DECODE_CACHE_DIR / name
+        if not cache or not cache_file.exists():
             frames = np.empty((self.num_frames, height, width, channels), np.uint8)
             for i in tqdm(range(self.num_episodes), desc=f"decoding {key}", leave=False):
                 start, stop = self.episode_range(i)
-                frames[start:stop] = self._decode_episode(key, i)
-            _write_atomic(cache, lambda tmp: _save_npy(tmp, frames))
-            for stale in cache.parent.glob(f"{key}-*ep-*frames.npy"):  # from before a resume
-                if stale != cache:
+                frames[start:stop] = self.episode_video(key, i)
+            if not cache:
+                return frames
+            _write_atomic(cache_file, lambda tmp: _save_npy(tmp, frames))
+            for stale in cache_file.parent.glob(f"{key}-*ep-*frames.npy"):  # before a resume
+                if stale != cache_file:
                     stale.unlink()
-        return np.load(cache, mmap_mode="r")
+        return np.load(cache_file, mmap_mode="r")
 
-    def _decode_episode(self, key: str, episode_index: int) -> np.ndarray:
+    def episode_video(self, key: str, episode_index: int) -> np.ndarray:
+        """Decoded frames of video feature `key` for one episode: (T, H, W, 3) uint8."""
         ep = self.episodes[episode_index]
         path = self.root / self.info["video_path"].format(
             video_key=key,
@@ -264,7 +279,7 @@ class LeRobotV3Dataset:
         start, stop = self.episode_range(episode_index)
         data: dict[str, Any] = {key: v[start:stop] for key, v in self.frames().items()}
         for key in self.video_keys:
-            data[key] = np.asarray(self.video(key)[start:stop])
+            data[key] = self.episode_video(key, episode_index)
         data["task"] = self.tasks[int(data["task_index"][0])]
         return data
 
@@ -361,6 +376,8 @@ class LeRobotV3Writer:
 
     def _remove_orphans(self, existing: LeRobotV3Dataset) -> None:
         """Delete files a crash left behind: temporaries, and files no episode row names."""
+        for stale in self.root.rglob(f"*{_TMP_SUFFIX}"):
+            stale.unlink()
         referenced = set()
         for ep in existing.episodes:
             referenced.add(self._path(DATA_PATH, ep, "data"))

@@ -89,12 +89,13 @@ def compute_stats(dataset: LeRobotV3Dataset) -> Stats:
         key: feature_stats(values, dataset.features[key]) for key, values in frames.items()
     }
     for key in dataset.video_keys:
-        video = dataset.video(key)  # (N, H, W, 3), memory-mapped from the decode cache
-        ranges = [dataset.episode_range(i) for i in range(dataset.num_episodes)]
-        step = [max(1, (stop - start) // MAX_IMAGE_FRAMES) for start, stop in ranges]
-        sampled = np.concatenate(
-            [video[start:stop:s] for (start, stop), s in zip(ranges, step, strict=True)]
-        )
+        # One episode decoded at a time: memory stays bounded and no decode cache is written
+        # into the dataset (a full disk must not fail the statistics step).
+        sampled_parts = []
+        for i in range(dataset.num_episodes):
+            frames = dataset.episode_video(key, i)  # (T, H, W, 3)
+            sampled_parts.append(frames[:: max(1, len(frames) // MAX_IMAGE_FRAMES)])
+        sampled = np.concatenate(sampled_parts)
         stats[key] = feature_stats(sampled, dataset.features[key])
         stats[key]["count"] = np.array([dataset.num_frames])
     return stats
