@@ -20,6 +20,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
+from tacvla.checkpoint import recover_interrupted_save
 from tacvla.methods import Method, get_method
 from tacvla.train.config import TrainConfig, learning_rate
 from tacvla.train.distributed import (
@@ -84,7 +85,8 @@ def _run(
 ) -> TrainResult:
     output = Path(config.output_dir)
     checkpoint = output / CHECKPOINT_DIR
-    resuming = config.resume and checkpoint.is_dir()
+    # A kill between save_checkpoint's two renames parks the last checkpoint aside: undo it.
+    resuming = config.resume and recover_interrupted_save(checkpoint)
     # Models get the statistics as plain JSON values (lists), the form they are stored in,
     # so a fresh run and a resumed one (which reads them back) build identical models.
     if resuming:

@@ -3,6 +3,7 @@ drawn from it at the end."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
@@ -26,10 +27,15 @@ class MetricsLog:
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """Every record in a metrics JSONL file (empty when the file does not exist)."""
+    """Every record in a metrics JSONL file (empty when the file does not exist); a last
+    line torn by a kill is skipped."""
     if not path.is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lines = [line for line in path.read_text().splitlines() if line.strip()]
+    records = [json.loads(line) for line in lines[:-1]]
+    with contextlib.suppress(json.JSONDecodeError):
+        records += [json.loads(line) for line in lines[-1:]]
+    return records
 
 
 def plot_loss_curve(metrics_path: Path, png_path: Path, title: str) -> Path:
