@@ -74,6 +74,27 @@ def test_a_flood_without_newlines_stays_bounded():
     assert len(parsed) == 2 and parser.dropped == {"overlong line": 1}
 
 
+def test_a_good_frame_survives_a_long_partial_line_in_the_same_read():
+    # issue 11: the overlong tail of one read used to spoil the frame the read completed
+    frame, after = _frames(2)
+    parser = FrameParser(SHAPE)
+    parsed = parser.feed(_wire([frame]) + b"9" * (parser.max_line_bytes + 1))
+    assert len(parsed) == 1 and np.array_equal(parsed[0], frame)
+    assert parser.feed(b"\r\n\r\n" + _wire([after]))[0].tolist() == after.tolist()
+    assert parser.dropped == {"overlong line": 1}  # the flood's own frame, counted once
+
+
+def test_a_spliced_frame_is_a_documented_limit():
+    # a lost blank line: the first 10 rows of one frame, the last 5 of the next
+    first, second = _frames(2)
+    wire = b"".join(FakeTactileDevice.encode(f) for f in (first, second))
+    lines = wire.split(b"\n")
+    spliced = b"\n".join(lines[:10] + lines[16 + 10 :]) + b"\n"
+    parsed = FrameParser(SHAPE).feed(spliced)
+    expected = np.concatenate([first[:10], second[10:]])
+    assert len(parsed) == 1 and np.array_equal(parsed[0], expected)  # accepted, as documented
+
+
 @settings(max_examples=100, deadline=None)
 @given(st.lists(st.integers(0, 5000), max_size=20), st.integers(0, 2**16))
 def test_any_chunking_of_the_stream_gives_the_same_frames(cuts, seed):

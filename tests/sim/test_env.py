@@ -97,6 +97,9 @@ def test_invalid_actions(env_cache):
             env.step(np.array(bad))
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(6))
+    for unreal in (np.full(7, 0.1 + 2j), np.array(["0.1"] * 7), np.array([None] * 7)):
+        with pytest.raises(ValueError, match="real numbers"):  # issue 11: complex was cast
+            env.step(unreal)
     np.testing.assert_array_equal(env.data.qpos, state)  # nothing was simulated
 
 

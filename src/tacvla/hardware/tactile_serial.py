@@ -15,6 +15,13 @@ tokens, values above 255, short or long rows, too few or too many rows (a frame 
 the middle is one of those), lines longer than any valid row. `PadLayout` then maps the
 device grid onto the pad (15 x 8 by default) with an optional taxel remapping.
 
+Known limit: the format has no frame counter or checksum, so a lost blank line between the
+first k rows of one frame and the last `rows - k` rows of the next yields one frame of the
+right size, spliced from two instants, and it is accepted and not counted. A row-to-row
+discontinuity test could flag some; it is not used because its false-alarm rate on real
+presses (whose edges are discontinuities too) has not been measured on recorded pad data.
+The next frame is whole again. Firmware that numbered its frames would end this.
+
 A device that disappears (unplugged, `EIO` on the port): the reader closes the port and tries
 to reopen the same path for `reconnect_timeout_s`; if it comes back the partial frame is
 dropped and reading continues, otherwise `TactileDeviceError` says what happened.
@@ -122,13 +129,15 @@ class FrameParser:
         frames = []
         *lines, rest = self._buffer.split(b"\n")
         self._buffer = bytearray(rest)
-        if len(self._buffer) > self.max_line_bytes:  # a flood without newlines
-            self._buffer.clear()
-            self._problem = self._problem or "overlong line"
         for line in lines:
             frame = self._line(bytes(line))
             if frame is not None:
                 frames.append(frame)
+        # The partial line comes after every complete one: it can spoil only the frame it
+        # starts or continues, never one the complete lines just finished.
+        if len(self._buffer) > self.max_line_bytes:  # a flood without newlines
+            self._buffer.clear()
+            self._problem = self._problem or "overlong line"
         return frames
 
     def _line(self, line: bytes) -> np.ndarray | None:

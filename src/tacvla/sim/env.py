@@ -168,7 +168,10 @@ class TacVLAEnv(gym.Env):
     def advance(self, action) -> None:
         """One control step of physics (validate, clip, track, perturb) without rendering
         an observation: what `step` does first; benchmarks time it alone."""
-        action = np.asarray(action, dtype=np.float64)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "biuf":  # a complex action would be cast, dropping its imag
+            raise ValueError(f"action: expected real numbers, got dtype {raw.dtype}")
+        action = raw.astype(np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action: expected shape ({ACTION_DIM},), got {action.shape}")
         if not np.all(np.isfinite(action)):
