@@ -213,3 +213,55 @@ def test_a_port_in_use_is_reported(server, policy):
 def test_cli_without_a_policy_source_explains_itself():
     with pytest.raises(SystemExit, match="--checkpoint"):
         main([])
+
+
+# --- hostile handshakes (issue 11) --------------------------------------------------------
+
+
+def _handshake(port: int, *headers: str) -> bytes:
+    import socket
+
+    request = (
+        "GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+        + "".join(f"{h}\r\n" for h in headers)
+        + "\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(request.encode())
+        return sock.recv(4096)
+
+
+def test_two_authorization_headers_are_refused_not_a_500(policy, caplog):
+    with serve_in_background(policy, api_key="k3y") as background:
+        port = background.server.port
+        reply = _handshake(port, "Authorization: Api-Key k3y", "Authorization: Api-Key k3y")
+        assert reply.startswith(b"HTTP/1.1 400")
+        assert _handshake(port, "Authorization: Api-Key k3y").startswith(b"HTTP/1.1 101")
+        assert _handshake(port, "Authorization: Api-Key \xff").startswith(b"HTTP/1.1 401")
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_refused_handshakes_are_logged_once_per_interval(policy, caplog):
+    with (
+        caplog.at_level(logging.WARNING, logger="tacvla.serve.server"),
+        serve_in_background(policy, api_key="k3y") as background,
+    ):
+        for _ in range(50):
+            reply = _handshake(background.server.port, "Authorization: x")
+            assert reply.startswith(b"HTTP/1.1 401")
+    refusals = [r for r in caplog.records if "refused" in r.getMessage()]
+    assert len(refusals) == 1
+
+
+def test_api_key_file_and_environment(tmp_path, monkeypatch):
+    from tacvla.serve.protocol import resolve_api_key
+
+    (tmp_path / "key").write_text("s3cret\n")
+    monkeypatch.setenv("TACVLA_API_KEY", "from-env")
+    assert resolve_api_key(None, tmp_path / "key") == "s3cret"
+    assert resolve_api_key("given", tmp_path / "key") == "given"
+    assert resolve_api_key(None, None) == "from-env"
+    (tmp_path / "empty").write_text("")
+    with pytest.raises(ValueError, match="holds no key"):
+        resolve_api_key(None, tmp_path / "empty")

@@ -49,6 +49,9 @@ class EvalArgs:
     remote: str | None = None
     """ws://HOST:PORT of a running `tacvla serve` instead of a folder."""
     api_key: str | None = None
+    """key for --remote; visible in `ps`: prefer --api-key-file or TACVLA_API_KEY"""
+    api_key_file: str | None = None
+    """file whose first line is the key for --remote"""
     tasks: tuple[str, ...] = ALL_TASKS
     conditions: tuple[str, ...] = ("nominal",)
     """Any of nominal, block_camera, human_disturbance, dim_light."""
@@ -100,7 +103,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.open_loop:
         _open_loop_main(args)
         return
-    source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=args.api_key)
+    from tacvla.serve.protocol import resolve_api_key
+
+    api_key = resolve_api_key(args.api_key, args.api_key_file)
+    source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=api_key)
     plan = EvalPlan(
         tasks=args.tasks,
         conditions=args.conditions,

@@ -15,7 +15,9 @@ accepts any size, e.g. images a policy resizes itself) before the policy sees it
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -33,6 +35,23 @@ _NDARRAY, _NPGENERIC = "__ndarray__", "__npgeneric__"
 OBSERVATION_ERROR = "ObservationError"  # the request was wrong; fix it and send again
 INTERNAL_ERROR = "InternalError"  # the policy failed; the server logged the traceback
 MODEL_OUTPUT_ERROR = "ModelOutputError"  # the model produced non-finite actions
+
+
+API_KEY_ENV = "TACVLA_API_KEY"
+
+
+def resolve_api_key(api_key: str | None, api_key_file: str | Path | None) -> str | None:
+    """The key from `--api-key`, else `--api-key-file` (its first line), else the
+    `TACVLA_API_KEY` environment variable; None when none is given. The file and the
+    variable keep the key out of `ps` and shell history; `--api-key` does not."""
+    if api_key:
+        return api_key
+    if api_key_file is not None:
+        lines = Path(api_key_file).read_text().splitlines()
+        if not lines or not lines[0].strip():
+            raise ValueError(f"--api-key-file {api_key_file}: the file holds no key")
+        return lines[0].strip()
+    return os.environ.get(API_KEY_ENV) or None
 
 
 class ProtocolError(ValueError):

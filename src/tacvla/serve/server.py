@@ -33,7 +33,7 @@ import concurrent.futures
 import dataclasses
 import hmac
 import logging
-import os
+import math
 import threading
 import time
 import traceback
@@ -56,14 +56,15 @@ from tacvla.serve.protocol import (
     OBSERVATION_ERROR,
     ProtocolError,
     pack,
+    resolve_api_key,
     unpack,
     validate_observation,
 )
 
 log = logging.getLogger(__name__)
 
-API_KEY_ENV = "TACVLA_API_KEY"
 REQUIRED_METADATA = ("action_horizon", "action_dim", "prompt", "observation_spec")
+REFUSAL_LOG_INTERVAL_S = 60.0  # refused handshakes: one line, then a count per interval
 
 
 class PolicyServer:
@@ -98,6 +99,8 @@ class PolicyServer:
         self._max_message_bytes = max_message_bytes
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._server: Server | None = None
+        self._refusals_logged_at = -math.inf
+        self._refusals_unlogged = 0
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -144,11 +147,32 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         if self._api_key is not None:
-            sent = request.headers.get("Authorization", "").encode()
-            if not hmac.compare_digest(sent, f"Api-Key {self._api_key}".encode()):
-                log.warning("refused %s: missing or wrong API key", connection.remote_address)
+            sent = request.headers.get_all("Authorization")
+            if len(sent) > 1:
+                self._log_refusal(connection, "several Authorization headers")
+                return connection.respond(HTTPStatus.BAD_REQUEST, "send one Authorization header\n")
+            # Header values arrive as surrogate-escaped str: encode them back byte for byte.
+            given = sent[0].encode("utf-8", "surrogateescape") if sent else b""
+            if not hmac.compare_digest(given, f"Api-Key {self._api_key}".encode()):
+                self._log_refusal(connection, "missing or wrong API key")
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         return None
+
+    def _log_refusal(self, connection: ServerConnection, reason: str) -> None:
+        """At most one warning per `REFUSAL_LOG_INTERVAL_S`, then how many were not logged:
+        a client retrying a wrong key must not flood the log."""
+        now = time.monotonic()
+        if now - self._refusals_logged_at < REFUSAL_LOG_INTERVAL_S:
+            self._refusals_unlogged += 1
+            return
+        if self._refusals_unlogged:
+            log.warning(
+                "refused %d more handshakes in the last %.0f s",
+                self._refusals_unlogged,
+                now - self._refusals_logged_at,
+            )
+        self._refusals_logged_at, self._refusals_unlogged = now, 0
+        log.warning("refused %s: %s", connection.remote_address, reason)
 
     async def _handle(self, connection: ServerConnection) -> None:
         log.info("client %s connected", connection.remote_address)
@@ -282,7 +306,9 @@ class ServeArgs:
     """interface to bind; 0.0.0.0 exposes the policy to the network"""
     port: int = 8000
     api_key: str | None = None
-    """required client key (default: the TACVLA_API_KEY environment variable)"""
+    """required client key; visible in `ps`: prefer --api-key-file or TACVLA_API_KEY"""
+    api_key_file: Path | None = None
+    """file whose first line is the required client key"""
     max_message_mib: float = 8.0
     """largest request accepted, in MiB"""
     device: str = "cpu"
@@ -304,7 +330,7 @@ def _load_policy(args: ServeArgs) -> ChunkPolicy:
 def main(argv: list[str]) -> None:
     args = tyro.cli(ServeArgs, args=argv, prog="tacvla serve")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    api_key = args.api_key or os.environ.get(API_KEY_ENV) or None
+    api_key = resolve_api_key(args.api_key, args.api_key_file)
     if api_key is None and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("binding %s without an API key: anyone on the network can connect", args.host)
     policy = _load_policy(args)
