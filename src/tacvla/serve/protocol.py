@@ -14,6 +14,7 @@ accepts any size, e.g. images a policy resizes itself) before the policy sees it
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 from collections.abc import Mapping
@@ -38,6 +39,10 @@ MODEL_OUTPUT_ERROR = "ModelOutputError"  # the model produced non-finite actions
 
 
 API_KEY_ENV = "TACVLA_API_KEY"
+# Task prompts are ~100 characters and every model reads at most a few hundred tokens, so a
+# longer prompt is a mistake or an attack; checking costs nothing, tokenizing 7 MiB a second.
+MAX_PROMPT_CHARS = 2000
+MAX_ERROR_CHARS = 500  # error text frames name keys and sizes, never echo the request
 
 
 def resolve_api_key(api_key: str | None, api_key_file: str | Path | None) -> str | None:
@@ -177,9 +182,11 @@ def validate_observation(
         if key == keys.PROMPT:
             continue
         if key not in observation:
+            # A few key names and the count: a map with a million keys gets a short reply.
+            shown = [str(name)[:40] for name in itertools.islice(observation, 10)]
             raise ProtocolError(
                 f"missing key {key!r} (expected shape {list(entry['shape'])}, dtype "
-                f"{entry['dtype']}); got keys {sorted(map(str, observation))}"
+                f"{entry['dtype']}); got {len(observation)} keys, among them {shown}"
             )
         value = observation[key]
         if not isinstance(value, np.ndarray):
@@ -207,5 +214,10 @@ def validate_observation(
     if prompt is not None:
         if not isinstance(prompt, str):
             raise ProtocolError(f"{keys.PROMPT!r}: expected str, got {type(prompt).__name__}")
+        if len(prompt) > MAX_PROMPT_CHARS:  # refused before the tokenizer spends time on it
+            raise ProtocolError(
+                f"{keys.PROMPT!r}: expected at most {MAX_PROMPT_CHARS} characters, "
+                f"got {len(prompt)}"
+            )
         clean[keys.PROMPT] = prompt
     return clean

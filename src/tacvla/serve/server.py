@@ -52,6 +52,7 @@ from websockets.http11 import Request, Response
 from tacvla.interface import ChunkPolicy, NonFiniteActionError, check_finite_actions
 from tacvla.serve.protocol import (
     INTERNAL_ERROR,
+    MAX_ERROR_CHARS,
     MODEL_OUTPUT_ERROR,
     OBSERVATION_ERROR,
     ProtocolError,
@@ -192,7 +193,7 @@ class PolicyServer:
                 unpack(message), self._metadata["observation_spec"], self._metadata["prompt"]
             )
         except ProtocolError as exc:
-            return f"{OBSERVATION_ERROR}: {exc}"
+            return _error_text(OBSERVATION_ERROR, exc)
         assert self._executor is not None
         loop = asyncio.get_running_loop()
         try:
@@ -214,7 +215,7 @@ class PolicyServer:
             log.error("%s", exc)
             return f"{MODEL_OUTPUT_ERROR}: {exc}"
         except ValueError as exc:  # the ChunkPolicy contract for bad input
-            return f"{OBSERVATION_ERROR}: {exc}"
+            return _error_text(OBSERVATION_ERROR, exc)
         except Exception as exc:
             log.exception("inference failed")
             return f"{INTERNAL_ERROR}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}"
@@ -226,6 +227,14 @@ class PolicyServer:
         start = time.perf_counter()
         result = self._policy.infer(observation)
         return result, (time.perf_counter() - start) * 1e3
+
+
+def _error_text(prefix: str, error: Exception) -> str:
+    """`prefix: message`, cut to `MAX_ERROR_CHARS`: a message may quote a huge request."""
+    text = f"{prefix}: {error}"
+    if len(text) <= MAX_ERROR_CHARS:
+        return text
+    return f"{text[: MAX_ERROR_CHARS - 30]}... ({len(text)} characters, cut)"
 
 
 class BackgroundServer:
