@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from tacvla.baselines.diffusion_policy import DiffusionPolicyConfig, build_diffusion_policy
 from tacvla.baselines.dp3 import DP3Config, build_dp3
@@ -46,7 +47,7 @@ def load_baseline(directory: str | Path) -> DiffusionBaseline:
     if method not in _METHODS:
         raise CheckpointError(f"{source} holds method {method!r}, not one of {sorted(_METHODS)}")
     config_class, build = _METHODS[method]
-    config = config_from_dict(config_class, payload.get("config"), f"{source}: config")
+    config: Any = config_from_dict(config_class, payload.get("config"), f"{source}: config")
     check_finite_stats(payload.get("stats"), source)
     model = build(config, payload["stats"])
     model.load_state_dict(tensors, strict=True)

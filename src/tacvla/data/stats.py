@@ -93,8 +93,8 @@ def compute_stats(dataset: LeRobotV3Dataset) -> Stats:
         # into the dataset (a full disk must not fail the statistics step).
         sampled_parts = []
         for i in range(dataset.num_episodes):
-            frames = dataset.episode_video(key, i)  # (T, H, W, 3)
-            sampled_parts.append(frames[:: max(1, len(frames) // MAX_IMAGE_FRAMES)])
+            episode = dataset.episode_video(key, i)  # (T, H, W, 3)
+            sampled_parts.append(episode[:: max(1, len(episode) // MAX_IMAGE_FRAMES)])
         sampled = np.concatenate(sampled_parts)
         stats[key] = feature_stats(sampled, dataset.features[key])
         stats[key]["count"] = np.array([dataset.num_frames])
