@@ -43,7 +43,10 @@ def test_parameter_names_follow_pi05_base(name):
     assert f"{EXPERT}.layers.0.input_layernorm.weight" not in names  # adaRMS has no scale
     prefix = "paligemma_with_expert.paligemma.model"
     assert f"{prefix}.multi_modal_projector.linear.weight" in names
-    assert f"{prefix}.vision_tower.vision_model.embeddings.patch_embedding.weight" in names
+    if get_config(name).vision.encoder == "siglip":
+        assert f"{prefix}.vision_tower.vision_model.embeddings.patch_embedding.weight" in names
+    else:  # the frozen pretrained CNN, under the package's own names
+        assert f"{prefix}.vision_tower.cnn._conv_stem.weight" in names
     assert f"{prefix}.language_model.embed_tokens.weight" in names
     for head in ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out"):
         assert f"{head}.weight" in names

@@ -47,7 +47,7 @@ def test_tower_is_frozen_and_keeps_its_batch_norm_statistics(effnet_model, make_
     loss = effnet_model.compute_loss(make_batch(effnet_model))
     loss.backward()
     torch.testing.assert_close(tower.cnn._bn0.running_mean, stats)
-    assert tower.position_embedding.grad is not None
+    assert tower.position_embedding.weight.grad is not None
     config = effnet_model.config
     trained = config.fully_trained_modules
     assert any(p.endswith("vision_tower.position_embedding") for p in trained)

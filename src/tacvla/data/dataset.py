@@ -124,7 +124,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         }  # fmt: skip
         for image, key in self._camera_keys.items():
             if self.frame_encoder is None:
-                arrays[key] = dataset.video(image)
+                arrays[key] = dataset.video(image, cache=True)  # memory-mapped: lookups
             else:
                 arrays[key] = cached_features(dataset, image, self.frame_encoder)
         num_frames = dataset.num_frames

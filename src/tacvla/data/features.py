@@ -40,7 +40,7 @@ def cached_features(dataset: LeRobotV3Dataset, key: str, encoder: FrameEncoder) 
     name = f"features-{encoder.name}-{camera}-{dataset.num_frames}frames.npy"
     path = dataset.root / DECODE_CACHE_DIR / name
     if not path.exists():
-        frames = dataset.video(key)  # (N, H, W, 3) uint8
+        frames = dataset.video(key, cache=True)  # (N, H, W, 3) uint8, memory-mapped
         parts = [
             np.asarray(encoder.encode(frames[start : start + BATCH_FRAMES]), dtype=np.float16)
             for start in tqdm(

@@ -136,8 +136,9 @@ class FrozenCNNTower(nn.Module):
 
         self.cnn = load_efficientnet_lite0().requires_grad_(False)
         self.stride = vision.patch_size
-        self.position_embedding = nn.Parameter(torch.zeros(vision.tokens_per_image, vision.width))
-        nn.init.normal_(self.position_embedding, std=0.02)
+        # a module (not a bare parameter), so LoRA's fully-trained prefixes can name it
+        self.position_embedding = nn.Embedding(vision.tokens_per_image, vision.width)
+        nn.init.normal_(self.position_embedding.weight, std=0.02)
 
     def train(self, mode: bool = True) -> FrozenCNNTower:
         super().train(mode)
@@ -151,7 +152,8 @@ class FrozenCNNTower(nn.Module):
 
     def from_features(self, cells: torch.Tensor) -> torch.Tensor:
         """(B, h, w, C) cached cells -> (B, h * w, C) tokens with their positions."""
-        return cells.flatten(1, 2).to(self.position_embedding.dtype) + self.position_embedding
+        positions = self.position_embedding.weight  # (h * w, C)
+        return cells.flatten(1, 2).to(positions.dtype) + positions
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.from_features(self.features(pixels))

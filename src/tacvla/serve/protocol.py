@@ -14,8 +14,11 @@ accepts any size, e.g. images a policy resizes itself) before the policy sees it
 
 from __future__ import annotations
 
+import itertools
 import math
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -32,6 +35,28 @@ _NDARRAY, _NPGENERIC = "__ndarray__", "__npgeneric__"
 # Prefixes of the error text frames the server sends (the client raises on any text frame).
 OBSERVATION_ERROR = "ObservationError"  # the request was wrong; fix it and send again
 INTERNAL_ERROR = "InternalError"  # the policy failed; the server logged the traceback
+MODEL_OUTPUT_ERROR = "ModelOutputError"  # the model produced non-finite actions
+
+
+API_KEY_ENV = "TACVLA_API_KEY"
+# Task prompts are ~100 characters and every model reads at most a few hundred tokens, so a
+# longer prompt is a mistake or an attack; checking costs nothing, tokenizing 7 MiB a second.
+MAX_PROMPT_CHARS = 2000
+MAX_ERROR_CHARS = 500  # error text frames name keys and sizes, never echo the request
+
+
+def resolve_api_key(api_key: str | None, api_key_file: str | Path | None) -> str | None:
+    """The key from `--api-key`, else `--api-key-file` (its first line), else the
+    `TACVLA_API_KEY` environment variable; None when none is given. The file and the
+    variable keep the key out of `ps` and shell history; `--api-key` does not."""
+    if api_key:
+        return api_key
+    if api_key_file is not None:
+        lines = Path(api_key_file).read_text().splitlines()
+        if not lines or not lines[0].strip():
+            raise ValueError(f"--api-key-file {api_key_file}: the file holds no key")
+        return lines[0].strip()
+    return os.environ.get(API_KEY_ENV) or None
 
 
 class ProtocolError(ValueError):
@@ -157,9 +182,11 @@ def validate_observation(
         if key == keys.PROMPT:
             continue
         if key not in observation:
+            # A few key names and the count: a map with a million keys gets a short reply.
+            shown = [str(name)[:40] for name in itertools.islice(observation, 10)]
             raise ProtocolError(
                 f"missing key {key!r} (expected shape {list(entry['shape'])}, dtype "
-                f"{entry['dtype']}); got keys {sorted(map(str, observation))}"
+                f"{entry['dtype']}); got {len(observation)} keys, among them {shown}"
             )
         value = observation[key]
         if not isinstance(value, np.ndarray):
@@ -187,5 +214,10 @@ def validate_observation(
     if prompt is not None:
         if not isinstance(prompt, str):
             raise ProtocolError(f"{keys.PROMPT!r}: expected str, got {type(prompt).__name__}")
+        if len(prompt) > MAX_PROMPT_CHARS:  # refused before the tokenizer spends time on it
+            raise ProtocolError(
+                f"{keys.PROMPT!r}: expected at most {MAX_PROMPT_CHARS} characters, "
+                f"got {len(prompt)}"
+            )
         clean[keys.PROMPT] = prompt
     return clean

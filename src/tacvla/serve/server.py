@@ -13,10 +13,12 @@ The unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy` con
 
 Errors, a deliberate difference from openpi: openpi's server sends a traceback as a text
 frame and closes. We send a text frame too (openpi-client turns any text frame into a
-`RuntimeError` carrying it), prefixed `ObservationError:` for a bad request or
-`InternalError:` for a policy failure, and keep the connection open: the client may fix
-its observation and send again. Messages above `max_message_bytes` close that connection
-(WebSocket code 1009). Other clients never notice any of this.
+`RuntimeError` carrying it), prefixed `ObservationError:` for a bad request,
+`ModelOutputError:` when the model produced NaN or inf actions (the checkpoint is at fault,
+not the request) or `InternalError:` for another policy failure, and keep the connection
+open: the client may fix its observation and send again. Messages above
+`max_message_bytes` close that connection (WebSocket code 1009). Other clients never notice
+any of this.
 
 Concurrency: every connection shares one policy; inference runs in a single worker thread,
 so requests are serialized (one model, one accelerator: batching would only pay off with
@@ -31,7 +33,7 @@ import concurrent.futures
 import dataclasses
 import hmac
 import logging
-import os
+import math
 import threading
 import time
 import traceback
@@ -47,20 +49,23 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from tacvla.interface import ChunkPolicy
+from tacvla.interface import ChunkPolicy, NonFiniteActionError, check_finite_actions
 from tacvla.serve.protocol import (
     INTERNAL_ERROR,
+    MAX_ERROR_CHARS,
+    MODEL_OUTPUT_ERROR,
     OBSERVATION_ERROR,
     ProtocolError,
     pack,
+    resolve_api_key,
     unpack,
     validate_observation,
 )
 
 log = logging.getLogger(__name__)
 
-API_KEY_ENV = "TACVLA_API_KEY"
 REQUIRED_METADATA = ("action_horizon", "action_dim", "prompt", "observation_spec")
+REFUSAL_LOG_INTERVAL_S = 60.0  # refused handshakes: one line, then a count per interval
 
 
 class PolicyServer:
@@ -95,6 +100,8 @@ class PolicyServer:
         self._max_message_bytes = max_message_bytes
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._server: Server | None = None
+        self._refusals_logged_at = -math.inf
+        self._refusals_unlogged = 0
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -141,11 +148,32 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         if self._api_key is not None:
-            sent = request.headers.get("Authorization", "").encode()
-            if not hmac.compare_digest(sent, f"Api-Key {self._api_key}".encode()):
-                log.warning("refused %s: missing or wrong API key", connection.remote_address)
+            sent = request.headers.get_all("Authorization")
+            if len(sent) > 1:
+                self._log_refusal(connection, "several Authorization headers")
+                return connection.respond(HTTPStatus.BAD_REQUEST, "send one Authorization header\n")
+            # Header values arrive as surrogate-escaped str: encode them back byte for byte.
+            given = sent[0].encode("utf-8", "surrogateescape") if sent else b""
+            if not hmac.compare_digest(given, f"Api-Key {self._api_key}".encode()):
+                self._log_refusal(connection, "missing or wrong API key")
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         return None
+
+    def _log_refusal(self, connection: ServerConnection, reason: str) -> None:
+        """At most one warning per `REFUSAL_LOG_INTERVAL_S`, then how many were not logged:
+        a client retrying a wrong key must not flood the log."""
+        now = time.monotonic()
+        if now - self._refusals_logged_at < REFUSAL_LOG_INTERVAL_S:
+            self._refusals_unlogged += 1
+            return
+        if self._refusals_unlogged:
+            log.warning(
+                "refused %d more handshakes in the last %.0f s",
+                self._refusals_unlogged,
+                now - self._refusals_logged_at,
+            )
+        self._refusals_logged_at, self._refusals_unlogged = now, 0
+        log.warning("refused %s: %s", connection.remote_address, reason)
 
     async def _handle(self, connection: ServerConnection) -> None:
         log.info("client %s connected", connection.remote_address)
@@ -165,12 +193,12 @@ class PolicyServer:
                 unpack(message), self._metadata["observation_spec"], self._metadata["prompt"]
             )
         except ProtocolError as exc:
-            return f"{OBSERVATION_ERROR}: {exc}"
+            return _error_text(OBSERVATION_ERROR, exc)
         assert self._executor is not None
         loop = asyncio.get_running_loop()
         try:
             result, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
-            actions = np.asarray(result["actions"], dtype=np.float32)  # (H, A)
+            actions = check_finite_actions(np.asarray(result["actions"], dtype=np.float32))
             if actions.ndim != 2 or actions.shape[1] != self._metadata["action_dim"]:
                 raise RuntimeError(
                     f"policy returned actions of shape {list(actions.shape)}; its metadata "
@@ -183,8 +211,11 @@ class PolicyServer:
             }
             if "gate" in result:  # the graded gate's weight on touch, for robot UIs
                 reply["gate"] = float(result["gate"])
+        except NonFiniteActionError as exc:  # the model's fault, not the client's
+            log.error("%s", exc)
+            return f"{MODEL_OUTPUT_ERROR}: {exc}"
         except ValueError as exc:  # the ChunkPolicy contract for bad input
-            return f"{OBSERVATION_ERROR}: {exc}"
+            return _error_text(OBSERVATION_ERROR, exc)
         except Exception as exc:
             log.exception("inference failed")
             return f"{INTERNAL_ERROR}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}"
@@ -196,6 +227,14 @@ class PolicyServer:
         start = time.perf_counter()
         result = self._policy.infer(observation)
         return result, (time.perf_counter() - start) * 1e3
+
+
+def _error_text(prefix: str, error: Exception) -> str:
+    """`prefix: message`, cut to `MAX_ERROR_CHARS`: a message may quote a huge request."""
+    text = f"{prefix}: {error}"
+    if len(text) <= MAX_ERROR_CHARS:
+        return text
+    return f"{text[: MAX_ERROR_CHARS - 30]}... ({len(text)} characters, cut)"
 
 
 class BackgroundServer:
@@ -276,7 +315,9 @@ class ServeArgs:
     """interface to bind; 0.0.0.0 exposes the policy to the network"""
     port: int = 8000
     api_key: str | None = None
-    """required client key (default: the TACVLA_API_KEY environment variable)"""
+    """required client key; visible in `ps`: prefer --api-key-file or TACVLA_API_KEY"""
+    api_key_file: Path | None = None
+    """file whose first line is the required client key"""
     max_message_mib: float = 8.0
     """largest request accepted, in MiB"""
     device: str = "cpu"
@@ -298,7 +339,7 @@ def _load_policy(args: ServeArgs) -> ChunkPolicy:
 def main(argv: list[str]) -> None:
     args = tyro.cli(ServeArgs, args=argv, prog="tacvla serve")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    api_key = args.api_key or os.environ.get(API_KEY_ENV) or None
+    api_key = resolve_api_key(args.api_key, args.api_key_file)
     if api_key is None and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("binding %s without an API key: anyone on the network can connect", args.host)
     policy = _load_policy(args)
