@@ -9,9 +9,14 @@ import torch
 from tacvla.model import load_pretrained, save_pretrained
 
 
-@pytest.mark.parametrize("mode", ["gated", "none"])
-def test_round_trip_reproduces_actions(tmp_path, make_model, make_batch, mode):
-    model = make_model(tactile_mode=mode, **{"tactile.contact_threshold": 33.0})
+@pytest.mark.parametrize(
+    ("config", "mode", "state_input"),
+    [("tiny", "gated", "prompt"), ("tiny", "none", "prompt"), ("tiny-effnet", "gated", "token")],
+)
+def test_round_trip_reproduces_actions(tmp_path, make_model, make_batch, config, mode, state_input):
+    model = make_model(
+        config, tactile_mode=mode, state_input=state_input, **{"tactile.contact_threshold": 33.0}
+    )
     save_pretrained(model, tmp_path / "ckpt")
     loaded = load_pretrained(tmp_path / "ckpt")
     assert loaded.config == model.config

@@ -63,8 +63,8 @@ class VisionConfig:
     """
 
     width: int
-    depth: int
-    mlp_dim: int
+    depth: int = field(metadata=NON_NEGATIVE)  # 0 for the frozen CNN (no SigLIP layers)
+    mlp_dim: int = field(metadata=NON_NEGATIVE)
     num_heads: int
     image_size: int
     patch_size: int
