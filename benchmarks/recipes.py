@@ -40,6 +40,10 @@ from tacvla.provenance import git_commit
 # experts decide contact with; the model's defaults (20 / 3) are for real pads.
 SIM_CONTACT = ("tactile.contact_threshold=5.0", "tactile.contact_min_count=2")
 TINY = ("max_state_dim=32", *SIM_CONTACT)
+# A wider path from the prefix to the actions: 4 KV heads instead of 1 (tiny's 32-wide value
+# channel per layer), and the action expert as wide as the backbone (128, not 64).
+WIDE = ("language.num_kv_heads=4", "expert.num_kv_heads=4", "expert.width=128",
+        "expert.mlp_dim=384")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,7 @@ class Recipe:
     steps: int = 3000
     batch_size: int = 32
     lr: float | None = None  # None: the method's own
+    ema_decay: float | None = None  # None: the method's own (none for the TacVLA family)
     model_config: str | None = None  # None: the method's default
 
 
@@ -62,6 +67,14 @@ RECIPES: dict[str, Recipe] = {
         (*TINY, "state_input=token"),
         "TacVLA tiny from pixels, plus the object pose in its state token",
         lr=3e-4,
+    ),
+    "privileged_wide_ema": Recipe(
+        "tacvla_privileged",
+        (*TINY, "state_input=token", *WIDE),
+        "privileged_tacvla with 4 KV heads (not 1) and the action expert as wide as the "
+        "backbone, and openpi's EMA of the weights (0.99)",
+        lr=3e-4,
+        ema_decay=0.99,
     ),
     "pixels_state_prompt": Recipe(
         "tacvla",
@@ -81,6 +94,15 @@ RECIPES: dict[str, Recipe] = {
         "TacVLA tiny, frozen ImageNet EfficientNet-Lite0 tower (cached), state token",
         model_config="tiny-effnet",
         lr=3e-4,
+    ),
+    "effnet_wide_ema": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token", "expert.width=128", "expert.mlp_dim=384"),
+        "effnet_state_token with the action expert as wide as the backbone and openpi's "
+        "EMA of the weights (0.99)",
+        model_config="tiny-effnet",
+        lr=3e-4,
+        ema_decay=0.99,
     ),
 }
 
@@ -124,6 +146,7 @@ def train(args: Args) -> None:
                 steps=recipe.steps,
                 batch_size=recipe.batch_size,
                 lr=recipe.lr,
+                ema_decay=recipe.ema_decay,
                 save_every=500,
                 export_every=args.export_every,
                 resume=True,
@@ -210,15 +233,15 @@ def report(args: Args) -> None:
         f"rollouts on {args.episodes} validation seeds from {SELECTION_SEED_START:,} "
         "(never the evaluation seeds). Cells: k/N, rate, [95% Wilson interval].",
         "",
-        "| recipe | what it is | method | model config | overrides | steps | batch |",
-        "|---|---|---|---|---|---|---|",
+        "| recipe | what it is | method | model config | overrides | steps | batch | EMA |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name in args.recipes:
         r = RECIPES[name]
         lines.append(
             f"| {name} | {r.note} | {r.method} | {r.model_config or 'tiny'} "
             f"| {' '.join(r.overrides) or '-'} | {r.steps} "
-            f"| {r.batch_size} |"
+            f"| {r.batch_size} | {r.ema_decay or '-'} |"
         )
     lines += ["", "| recipe | task | step | success |", "|---|---|---|---|", *rows, ""]
     (out / "results.md").write_text("\n".join(lines) + "\n")

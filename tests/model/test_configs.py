@@ -108,3 +108,14 @@ def test_full_size_parameter_count_on_meta_device(name):
     # pi0.5 is about 3.3 B parameters (SigLIP 0.4 B + Gemma 2B + expert 0.3 B + embeddings).
     low, high = {"pi05": (3.0e9, 3.7e9), "gemma3-270m": (0.3e9, 0.6e9)}[name]
     assert low < count < high, count
+
+
+def test_overrides_that_must_agree_change_together():
+    from tacvla.model.build import apply_overrides
+
+    both = {"language.num_kv_heads": 4, "expert.num_kv_heads": 4, "expert.width": 96}
+    config = apply_overrides(get_config("tiny"), both)
+    assert (config.language.num_kv_heads, config.expert.num_kv_heads) == (4, 4)
+    assert config.expert.width == 96 and config.language.width == 128
+    with pytest.raises(ValueError, match="num_kv_heads"):
+        apply_overrides(get_config("tiny"), {"expert.num_kv_heads": 4})

@@ -36,19 +36,22 @@ FORMAT = "tacvla-policy-v1"
 
 def apply_overrides(config: ModelConfig, overrides: Mapping[str, Any]) -> ModelConfig:
     """`config` with `overrides` applied; nested fields by dotted name
-    (`{"tactile_mode": "none", "tactile.contact_threshold": 30.0}`)."""
+    (`{"tactile_mode": "none", "tactile.contact_threshold": 30.0}`). All of them are applied
+    at once, so fields that must agree (the backbone's and the expert's KV heads) can change
+    together."""
+    changes: dict[str, Any] = {}
     for name, value in overrides.items():
         head, _, rest = name.partition(".")
         if not hasattr(config, head):
             fields = [f.name for f in dataclasses.fields(config)]
             raise ValueError(f"override {name!r}: ModelConfig has no field {head!r}; got {fields}")
         if rest:
-            inner = getattr(config, head)
+            inner = changes.get(head, getattr(config, head))
             if not dataclasses.is_dataclass(inner) or not hasattr(inner, rest):
                 raise ValueError(f"override {name!r}: {head} has no field {rest!r}")
             value = dataclasses.replace(inner, **{rest: value})  # type: ignore[type-var]
-        config = config.replace(**{head: value})
-    return config
+        changes[head] = value
+    return config.replace(**changes)
 
 
 def build_policy_model(
