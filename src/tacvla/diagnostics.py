@@ -43,16 +43,12 @@ class PrivilegedMLP(nn.Module):
         self.stats = {
             k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()
         }
-        self.normalizers = nn.ModuleDict(
-            {
-                "state": Normalizer(keys.STATE, stats, "quantile"),
-                "pose": Normalizer(keys.ENVIRONMENT_STATE, stats, "quantile"),
-                "tactile": Normalizer(keys.TACTILE, stats, "quantile", reduce=True),
-                "action": Normalizer(keys.ACTION, stats, "quantile"),
-            }
-        )
-        self.action_dim = self.normalizers["action"].dim
-        inputs = self.normalizers["state"].dim + self.normalizers["pose"].dim
+        self.state_normalizer = Normalizer(keys.STATE, stats, "quantile")
+        self.pose_normalizer = Normalizer(keys.ENVIRONMENT_STATE, stats, "quantile")
+        self.tactile_normalizer = Normalizer(keys.TACTILE, stats, "quantile", reduce=True)
+        self.action_normalizer = Normalizer(keys.ACTION, stats, "quantile")
+        self.action_dim = self.action_normalizer.dim
+        inputs = self.state_normalizer.dim + self.pose_normalizer.dim
         inputs += int(np.prod(keys.TACTILE_SHAPE))
         layers: list[nn.Module] = []
         for _ in range(config.depth):
@@ -62,20 +58,24 @@ class PrivilegedMLP(nn.Module):
         layers.append(nn.Linear(inputs, config.action_horizon * self.action_dim))
         self.net = nn.Sequential(*layers)
 
+    @property
+    def device(self) -> torch.device:
+        return self.action_normalizer.offset.device
+
     def _predict(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Normalized (B, H, A) chunk."""
-        device = self.net[0].weight.device
-        parts = [
-            self.normalizers[name].normalize(as_tensor(batch, key, device).float())
-            for name, key in (("state", keys.STATE), ("pose", keys.ENVIRONMENT_STATE))
-        ]
-        tactile = self.normalizers["tactile"].normalize(as_tensor(batch, keys.TACTILE, device))
-        features = torch.cat([*parts, tactile.flatten(1).float()], dim=-1)  # (B, S + E + 120)
+        device = self.device
+        state = self.state_normalizer.normalize(as_tensor(batch, keys.STATE, device).float())
+        pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
+        tactile = self.tactile_normalizer.normalize(as_tensor(batch, keys.TACTILE, device))
+        features = torch.cat(
+            [state, self.pose_normalizer.normalize(pose), tactile.flatten(1).float()], dim=-1
+        )  # (B, S + E + 120)
         return self.net(features).unflatten(-1, (self.config.action_horizon, self.action_dim))
 
     def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        device = self.net[0].weight.device
-        target = self.normalizers["action"].normalize(as_tensor(batch, keys.ACTION, device))
+        device = self.device
+        target = self.action_normalizer.normalize(as_tensor(batch, keys.ACTION, device))
         valid = torch.ones(target.shape[:2], dtype=torch.bool, device=device)  # (B, H)
         if keys.ACTION_IS_PAD in batch:
             valid = ~as_tensor(batch, keys.ACTION_IS_PAD, device).bool()
@@ -84,7 +84,7 @@ class PrivilegedMLP(nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        return self.normalizers["action"].unnormalize(self._predict(batch))
+        return self.action_normalizer.unnormalize(self._predict(batch))
 
 
 class PrivilegedChunkPolicy:
@@ -96,11 +96,8 @@ class PrivilegedChunkPolicy:
     @property
     def metadata(self) -> dict[str, Any]:
         spec = {
-            keys.STATE: {"shape": [self.model.normalizers["state"].dim], "dtype": "float32"},
-            keys.ENVIRONMENT_STATE: {
-                "shape": [self.model.normalizers["pose"].dim],
-                "dtype": "float32",
-            },
+            keys.STATE: {"shape": [self.model.state_normalizer.dim], "dtype": "float32"},
+            keys.ENVIRONMENT_STATE: {"shape": [self.model.pose_normalizer.dim], "dtype": "float32"},
             keys.TACTILE: {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"},
         }
         return {

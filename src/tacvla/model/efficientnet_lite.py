@@ -86,7 +86,9 @@ class EfficientNetLite0(nn.Module):
 
     def feature_channels(self, stride: int) -> int:
         """Channels of the `features(..., stride)` map."""
-        return self._blocks[self._last_block(stride)]._bn2.num_features
+        block = self._blocks[self._last_block(stride)]
+        assert isinstance(block, _MBConv)
+        return block._bn2.num_features
 
     def _last_block(self, stride: int) -> int:
         deepest = [i for i, s in enumerate(self.block_strides) if s == stride]

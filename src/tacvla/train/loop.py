@@ -236,7 +236,7 @@ def snapshot_dir(step: int) -> str:
 
 
 def _export(
-    model: torch.nn.Module, ema: WeightEMA | None, config: TrainConfig, method: Method, out: Path
+    model: Any, ema: WeightEMA | None, config: TrainConfig, method: Method, out: Path
 ) -> None:
     # Changes `model` in place: pass a copy for a snapshot taken while training goes on.
     if ema is not None:
