@@ -68,6 +68,7 @@ def test_infer_result_and_metadata(method):
     assert meta["action_dim"] == ACTION_DIM and meta["prompt"] == frame[keys.PROMPT]
     assert set(meta["observation_spec"]) == set(policy.model.frame_spec())
     assert meta["observation_spec"][keys.TACTILE] == {"shape": [15, 8], "dtype": "float32"}
+    assert meta["contact_rule"] == policy.model.config.tactile.contact_rule.as_dict()
 
 
 def test_reset_makes_an_episode_reproducible():

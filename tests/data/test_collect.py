@@ -1,13 +1,15 @@
 """`tacvla collect` against a small fake simulator with the real one's API."""
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from tacvla import keys
-from tacvla.data.collect import SEED_COLUMN, CollectConfig, collect
-from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+from tacvla.contact_rule import ContactRule
+from tacvla.data.collect import SEED_COLUMN, CollectConfig, collect, recorded_contact_rule
+from tacvla.data.lerobot_v3 import INFO_PATH, LeRobotV3Dataset
 from tacvla.data.seeds import EVAL_SEED_START
 
 PROMPT = "Disassemble the object from the shaft and place it in the bowl."
@@ -17,6 +19,7 @@ class FakeEnv:
     """Episodes of 3-5 steps; the expert fails on seeds with seed % 4 == 2."""
 
     action_space = SimpleNamespace(shape=(7,))
+    contact_rule = ContactRule(7.0, 1)  # a pad of its own: collect records whatever it has
 
     def __init__(self, image_size, point_cloud):
         self.image_size, self.point_cloud = image_size, point_cloud
@@ -95,6 +98,24 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path):
     for key, values in whole.frames().items():
         np.testing.assert_array_equal(values, resumed.frames()[key], err_msg=key)
     assert collect(_config(tmp_path / "resumed", 5, point_cloud=True), sim=FAKE_SIM).saved == 0
+
+
+def test_the_pads_contact_rule_is_recorded_in_info_json(tmp_path):
+    collect(_config(tmp_path / "ds", 1), sim=FAKE_SIM)
+    info = json.loads((tmp_path / "ds" / INFO_PATH).read_text())
+    assert info["tacvla"] == {"contact_rule": {"threshold": 7.0, "min_count": 1}}
+    assert recorded_contact_rule(info) == FakeEnv.contact_rule
+    # a dataset recorded before the rule was written gets it when resumed ...
+    del info["tacvla"]
+    (tmp_path / "ds" / INFO_PATH).write_text(json.dumps(info))
+    assert recorded_contact_rule(info) is None
+    collect(_config(tmp_path / "ds", 2), sim=FAKE_SIM)
+    assert recorded_contact_rule(LeRobotV3Dataset(tmp_path / "ds").info) == FakeEnv.contact_rule
+    # ... but one recorded with another pad's rule is not extended
+    info["tacvla"] = {"contact_rule": {"threshold": 20.0, "min_count": 3}}
+    (tmp_path / "ds" / INFO_PATH).write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="record into another folder"):
+        collect(_config(tmp_path / "ds", 3), sim=FAKE_SIM)
 
 
 def test_seeds_stay_below_the_evaluation_range(tmp_path):

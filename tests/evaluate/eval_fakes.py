@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import SIM_PAD
 from tacvla.methods import DataSpec, Method, OptimizerDefaults, register
 
 HORIZON, ACTION_DIM, STEP = 4, 7, 0.1
@@ -14,6 +15,8 @@ TIME_LIMIT = 30
 class ReachEnv:
     """x starts at 0 and moves by action[0]; the pad touches when x > 0.55; success at the
     seed's goal. Even seeds put the goal at 1.0 (reached at step 10), odd ones out of reach."""
+
+    contact_rule = SIM_PAD
 
     def reset(self, seed: int):
         self.x, self.t = 0.0, 0
@@ -61,6 +64,7 @@ class ScriptedPolicy:
             "action_dim": ACTION_DIM,
             "prompt": "reach",
             "observation_spec": spec,
+            "contact_rule": SIM_PAD.as_dict(),
         }
 
     def infer(self, observation):
@@ -68,8 +72,9 @@ class ScriptedPolicy:
         ScriptedPolicy.infer_calls += 1
         actions = np.zeros((HORIZON, ACTION_DIM), np.float32)
         actions[:, 0] = STEP
-        active = float(np.count_nonzero(observation[keys.TACTILE] > 5.0))
-        return {"actions": actions, "contact": active > 2, "tactile_activity": active}
+        tactile = observation[keys.TACTILE]
+        contact, active = bool(SIM_PAD.contact(tactile)), float(SIM_PAD.activity(tactile))
+        return {"actions": actions, "contact": contact, "tactile_activity": active}
 
     def reset(self):
         pass

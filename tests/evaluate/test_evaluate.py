@@ -1,9 +1,11 @@
 import json
+import logging
 from dataclasses import replace
 
 import pytest
 from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_env
 
+from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
 
@@ -62,6 +64,21 @@ def test_evaluation_resumes_per_episode(tmp_path, exported):
     ]
     assert 0 < ScriptedPolicy.infer_calls <= 2 * 10  # only the two lost episodes reran
     assert len(read_records(path)) == 12
+
+
+class RobotPadReachEnv(ReachEnv):
+    contact_rule = VITAC_PAD
+
+
+def test_a_policy_trained_on_another_pads_rule_is_reported(tmp_path, exported, caplog):
+    plan = _plan(tasks=("tight_shaft",), seeds=(100,))
+    with caplog.at_level(logging.WARNING, logger="tacvla.contact_rule"):
+        evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "same")
+        assert not caplog.records  # the scripted policy gates as the reach env's pad
+        robot_pad = replace(plan, env_factory=lambda *args: (RobotPadReachEnv(), "reach"))
+        evaluate(PolicySource(checkpoint=exported), robot_pad, tmp_path / "other")
+    assert [r.getMessage().split(":")[0] for r in caplog.records] == ["eval tight_shaft"] * 2
+    assert "above 5" in caplog.text and "above 20" in caplog.text
 
 
 def test_parallel_workers_give_the_same_records(tmp_path, exported):

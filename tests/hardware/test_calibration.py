@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from tacvla.contact_rule import VITAC_PAD, ContactRule
 from tacvla.hardware.calibration import CalibrationConfig, TactileCalibrator
 
 SHAPE = (15, 8)
@@ -36,9 +37,7 @@ def test_values_are_clipped_absolute_counts_above_baseline_and_noise_floor():
 
 
 def test_contact_flag_uses_threshold_and_count():
-    config = CalibrationConfig(
-        baseline_frames=1, noise_floor=0, contact_threshold=20, contact_min_count=3
-    )
+    config = CalibrationConfig(baseline_frames=1, noise_floor=0, contact_rule=ContactRule(20, 3))
     calibrator = _calibrated(config, level=10.0)
     raw = np.full(SHAPE, 10, np.uint8)
     raw[0, :3] = 40  # three taxels above threshold: not more than min_count
@@ -49,17 +48,12 @@ def test_contact_flag_uses_threshold_and_count():
     assert frame is not None and (frame.activity, frame.contact) == (4, True)
 
 
-def test_contact_rule_and_defaults_match_the_model_detector():
+def test_real_pad_rule_is_the_default_and_the_model_detector_agrees():
     torch = pytest.importorskip("torch")
     tactile = pytest.importorskip("tacvla.model.tactile")
-    configs = pytest.importorskip("tacvla.model.configs")
-    model_defaults = configs.TactileConfig()
     config = CalibrationConfig(baseline_frames=1, noise_floor=0.0, drift_rate=0.0)
-    assert (config.contact_threshold, config.contact_min_count) == (
-        model_defaults.contact_threshold,
-        model_defaults.contact_min_count,
-    )
-    detector = tactile.ContactDetector(config.contact_threshold, config.contact_min_count)
+    assert config.contact_rule == VITAC_PAD
+    detector = tactile.ContactDetector(config.contact_rule)  # the torch form of the rule
     calibrator = _calibrated(config, level=0.0)
     rng = np.random.default_rng(1)
     for _ in range(50):

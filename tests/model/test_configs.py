@@ -86,7 +86,7 @@ def test_overrides_reach_nested_fields():
     model = build_policy_model(
         get_config("tiny").reduced(), fake_stats(), **{"tactile.contact_threshold": 42.0}
     )
-    assert model.contact_detector.threshold == 42.0
+    assert model.contact_detector.rule.threshold == 42.0
     with pytest.raises(ValueError, match="no field 'nope'"):
         build_policy_model("tiny", fake_stats(), nope=1)
 

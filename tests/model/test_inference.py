@@ -28,6 +28,7 @@ def test_infer_returns_an_unnormalized_chunk(make_model, make_batch):
     assert meta["action_horizon"] == model.config.action_horizon
     assert meta["action_dim"] == model.action_dim
     assert meta["observation_spec"][keys.TACTILE]["shape"] == [15, 8]
+    assert meta["contact_rule"] == model.config.tactile.contact_rule.as_dict()
     for touching in (False, True):
         frame = _frame(make_batch, model, touching)
         result = policy.infer(frame)

@@ -6,13 +6,14 @@ import pytest
 import torch
 
 from tacvla import keys
+from tacvla.contact_rule import ContactRule
 from tacvla.model.fakes import fake_stats
 from tacvla.model.normalize import Normalizer
 from tacvla.model.tactile import ContactDebouncer, ContactDetector, TactileEncoder, sincos_2d
 
 
 def test_contact_needs_more_than_min_count_taxels_above_threshold():
-    detector = ContactDetector(threshold=20.0, min_count=3)
+    detector = ContactDetector(ContactRule(threshold=20.0, min_count=3))
     maps = torch.zeros(3, *keys.TACTILE_SHAPE)
     maps[0].view(-1)[:3] = 25.0  # exactly min_count taxels: not contact
     maps[1].view(-1)[:4] = 25.0  # one more: contact

@@ -7,7 +7,6 @@ from conftest import run_until
 
 from tacvla import keys
 from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env, make_expert
-from tacvla.sim.tactile_pad import contact_flag
 
 ALL_TASKS = sorted(TASKS)
 
@@ -62,17 +61,18 @@ def test_stable_at_rest(env_cache, task):
         obs, *_ = env.step(np.zeros(7))
     assert np.linalg.norm(env.ee_pos() - ee) < 0.005
     assert np.linalg.norm(env.task.object_pos(env.data) - obj) < 0.002
-    assert not contact_flag(obs[keys.TACTILE])
+    assert not env.contact_rule.contact(obs[keys.TACTILE])
 
 
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_touch_reads_on_grasp_only(env_cache, task):
     env, expert = env_cache(task)
     obs = run_until(env, expert, "descend")
-    assert not contact_flag(obs[keys.TACTILE])
+    assert not env.contact_rule.contact(obs[keys.TACTILE])
     assert not env.pad_touches()
     obs = run_until(env, expert, "lift")
-    assert contact_flag(obs[keys.TACTILE]) and env.pad_touches() and env.object_in_hand()
+    assert env.contact_rule.contact(obs[keys.TACTILE])
+    assert env.pad_touches() and env.object_in_hand()
 
 
 @pytest.mark.parametrize("task", ALL_TASKS)

@@ -3,13 +3,12 @@ import pytest
 from conftest import run_until
 
 from tacvla import keys
+from tacvla.contact_rule import SIM_PAD
 from tacvla.sim import scene
 from tacvla.sim.tactile_pad import (
     ADC_MAX,
-    DEFAULT_CONTACT_THRESHOLD,
     SensorConfig,
     TactilePad,
-    contact_flag,
     spread_force,
     taxel_centres,
 )
@@ -55,15 +54,15 @@ def test_free_space_reads_zero(env_cache):
     obs, _ = env.reset(seed=1)
     for _ in range(5):
         obs, *_ = env.step(np.zeros(7))
-        assert not contact_flag(obs[keys.TACTILE])
-        assert obs[keys.TACTILE].max() < DEFAULT_CONTACT_THRESHOLD
+        assert not SIM_PAD.contact(obs[keys.TACTILE])
+        assert obs[keys.TACTILE].max() < SIM_PAD.threshold
 
 
 def test_grasp_force_matches_mujoco_and_the_finger_servo(env_cache):
     env, expert = env_cache("tight_shaft")
     obs = run_until(env, expert, "extract")
-    assert contact_flag(obs[keys.TACTILE])
-    assert np.count_nonzero(obs[keys.TACTILE] > DEFAULT_CONTACT_THRESHOLD) >= 6
+    assert SIM_PAD.contact(obs[keys.TACTILE])
+    assert np.count_nonzero(obs[keys.TACTILE] > SIM_PAD.threshold) >= 6
     total = env.pad.force_map(env.data).sum()
     # MuJoCo's own contact normal forces on the pad geom
     wrench, expected = np.zeros(6), 0.0
@@ -93,5 +92,5 @@ def test_dead_taxels_and_drift_faults(env_cache):
     drifting.reset(np.random.default_rng(0))
     env.reset(seed=0)
     frames = [drifting.read(env.data) for _ in range(60)]
-    assert frames[0].max() < DEFAULT_CONTACT_THRESHOLD
-    assert contact_flag(frames[-1])  # an uncorrected drift eventually fakes contact
+    assert frames[0].max() < SIM_PAD.threshold
+    assert SIM_PAD.contact(frames[-1])  # an uncorrected drift eventually fakes contact

@@ -18,11 +18,8 @@ import torch
 
 from tacvla import keys
 from tacvla.baselines.policy import DiffusionBaseline, checked_tensor
+from tacvla.contact_rule import METADATA_KEY
 from tacvla.interface import InferResult
-
-# Taxels above this raw count are "active" (for display only; the baselines have no gate).
-# The same default as TacVLA's `contact_threshold`.
-ACTIVITY_THRESHOLD = 20.0
 
 
 class DiffusionChunkPolicy:
@@ -39,13 +36,13 @@ class DiffusionChunkPolicy:
         model: DiffusionBaseline,
         execute_steps: int = 8,
         seed: int = 0,
-        activity_threshold: float = ACTIVITY_THRESHOLD,
     ) -> None:
         if not 1 <= execute_steps <= model.horizon:
             raise ValueError(f"execute_steps must be in [1, {model.horizon}], got {execute_steps}")
         self.model = model.eval()
         self.execute_steps, self.seed = execute_steps, seed
-        self.activity_threshold = activity_threshold
+        # No gate: the training data's rule only counts the activity reported per chunk.
+        self.contact_rule = model.config.tactile.contact_rule
         self._device = next(model.parameters()).device
         self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=model.n_obs_steps)
         self._generator = torch.Generator(device=self._device)
@@ -66,6 +63,7 @@ class DiffusionChunkPolicy:
             "prompt": self._prompt,
             "method": self.model.config.method,
             "observation_spec": spec,  # -1: any size (images are resized inside)
+            METADATA_KEY: self.contact_rule.as_dict(),
         }
 
     def reset(self) -> None:
@@ -95,7 +93,7 @@ class DiffusionChunkPolicy:
         return {
             "actions": chunk.cpu().numpy().astype(np.float32),
             "contact": False,
-            "tactile_activity": float((tactile > self.activity_threshold).sum()),
+            "tactile_activity": float(self.contact_rule.activity(tactile)),
         }
 
 

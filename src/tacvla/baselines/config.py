@@ -12,6 +12,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
+from tacvla.contact_rule import VITAC_PAD, ContactRule
+
 
 @dataclass(frozen=True)
 class UnetConfig:
@@ -48,6 +50,15 @@ class TactileConfig:
     # Normalization range used when the dataset stats have no tactile entry: the sensor's
     # calibrated 0-255 count scale.
     default_range: tuple[float, float] = (0.0, 255.0)
+    # The training data's contact rule (`tacvla.contact_rule`), set by training as for
+    # TacVLA and under the same names. The baselines have no gate: it only counts the
+    # `tactile_activity` they report, and publishes the rule beside their policy.
+    contact_threshold: float = VITAC_PAD.threshold
+    contact_min_count: int = VITAC_PAD.min_count
+
+    @property
+    def contact_rule(self) -> ContactRule:
+        return ContactRule(self.contact_threshold, self.contact_min_count)
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,14 @@ Attempt k runs seed `seed_start + k` (demonstration seeds stay below
 `seeds.EVAL_SEED_START`). Episodes where the expert fails are dropped and counted. Each saved
 episode's seed is kept in its episode row (`tacvla/seed`), so re-running with the same
 `--out` continues from the seed after the last saved one: an interrupted and resumed run
-records the same dataset as an uninterrupted one.
+records the same dataset as an uninterrupted one. `meta/info.json` records the pad's contact
+rule (`"tacvla": {"contact_rule": ...}`), which training reads into the model.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -23,11 +25,25 @@ import tyro
 from tqdm import tqdm
 
 from tacvla import keys
+from tacvla.contact_rule import ContactRule
 from tacvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from tacvla.data.seeds import DEMO_SEED_START, check_demo_seed
 
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
 ROBOT_TYPE = "panda"
+INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
+
+
+def contact_rule_info(rule: ContactRule) -> dict[str, Any]:
+    """The info.json entry that records the pad's contact rule with a dataset."""
+    return {INFO_KEY: {"contact_rule": rule.as_dict()}}
+
+
+def recorded_contact_rule(info: Mapping[str, Any]) -> ContactRule | None:
+    """The contact rule a dataset's info.json records; None for datasets recorded without
+    one (before `tacvla collect` wrote it, or by another recorder)."""
+    values = info.get(INFO_KEY, {}).get("contact_rule")
+    return None if values is None else ContactRule.from_dict(values)
 
 
 @dataclass(frozen=True)
@@ -140,7 +156,9 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     feature_keys = [key for key in features if key != keys.ACTION]
     saved = failed = 0
     started = time.perf_counter()
-    with LeRobotV3Writer(config.out, keys.FPS, features, robot_type=ROBOT_TYPE) as writer:
+    with LeRobotV3Writer(
+        config.out, keys.FPS, features, ROBOT_TYPE, extra_info=contact_rule_info(env.contact_rule)
+    ) as writer:
         progress = tqdm(
             total=config.episodes, initial=min(writer.num_episodes, config.episodes),
             desc=f"collect {config.task}", unit="episode",

@@ -285,11 +285,22 @@ def _check_features(features: Mapping[str, Mapping[str, Any]]) -> dict[str, dict
     return checked
 
 
+def _checked_extra_info(extra_info: Mapping[str, Any]) -> dict[str, Any]:
+    # Extra top-level keys of info.json (LeRobot's readers ignore unknown ones) must not
+    # shadow the format's own.
+    reserved = {"codebase_version", "fps", "features", "total_episodes", "total_frames"}
+    clash = sorted(set(extra_info) & reserved)
+    if clash:
+        raise ValueError(f"extra_info must not set the format's own keys {clash}")
+    return dict(extra_info)
+
+
 class LeRobotV3Writer:
     """Records episodes into a LeRobot v3.0 folder; reopening an existing folder appends.
 
     `features`: key -> {"dtype": "video" | numpy dtype name, "shape": [...], "names": ...};
-    the bookkeeping columns (timestamp, frame_index, ...) are added here. Use as a context
+    the bookkeeping columns (timestamp, frame_index, ...) are added here. `extra_info` adds
+    namespaced top-level keys to `meta/info.json` (e.g. `{"tacvla": {...}}`). Use as a context
     manager, or call `finalize()` at the end to replace the running stats by exact ones.
     """
 
@@ -300,6 +311,7 @@ class LeRobotV3Writer:
         features: Mapping[str, Mapping[str, Any]],
         robot_type: str | None = None,
         video: VideoEncoding | None = None,
+        extra_info: Mapping[str, Any] | None = None,
     ):
         self.root = Path(root)
         self.video_encoding = video or VideoEncoding()
@@ -310,6 +322,7 @@ class LeRobotV3Writer:
         self._episode_stats: list[Stats] = []
         if (self.root / INFO_PATH).exists():
             self._resume(fps, user_features)
+            self._merge_extra_info(dict(extra_info or {}))
         else:
             self.info: dict[str, Any] = {
                 "codebase_version": CODEBASE_VERSION,
@@ -325,6 +338,7 @@ class LeRobotV3Writer:
                 "data_path": DATA_PATH,
                 "video_path": VIDEO_PATH if self._video_keys else None,
                 "features": {**user_features, **DEFAULT_FEATURES},
+                **_checked_extra_info(extra_info or {}),
             }
             self.tasks: list[str] = []
             _write_json(self.root / INFO_PATH, self.info)
@@ -358,6 +372,19 @@ class LeRobotV3Writer:
             existing.num_frames,
         ):  # a crash between the episode row and info.json
             self._update_totals(existing.num_frames)
+
+    def _merge_extra_info(self, extra_info: dict[str, Any]) -> None:
+        # A dataset recorded before a key existed gets it; one that holds another value was
+        # recorded under other conditions and must not be extended.
+        for key, value in _checked_extra_info(extra_info).items():
+            if key in self.info and self.info[key] != value:
+                raise ValueError(
+                    f"{self.root}: {INFO_PATH} has {key}={self.info[key]!r}, the writer was "
+                    f"given {value!r}; record into another folder"
+                )
+        if any(key not in self.info for key in extra_info):
+            self.info.update(extra_info)
+            _write_json(self.root / INFO_PATH, self.info)
 
     def _remove_orphans(self, existing: LeRobotV3Dataset) -> None:
         """Delete files a crash left behind: temporaries, and files no episode row names."""

@@ -13,7 +13,6 @@ import numpy as np
 from tacvla import keys
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.broker import ActionChunkBroker, BrokerStep
-from tacvla.sim.tactile_pad import contact_flag
 
 
 @dataclass(frozen=True)
@@ -54,7 +53,7 @@ def run_episode(
     to `policy.observe` when the policy keeps an observation history (the diffusion
     baselines), so the history holds consecutive frames as in training. The first contact
     is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
-    the paper's taxel-count rule on the tactile frame. `on_step(obs, step)` sees every
+    the env's pad rule (`env.contact_rule`) on the tactile frame. `on_step(obs, step)` sees every
     observation with the action chosen for it (rollout videos)."""
     start = time.perf_counter()
     broker = ActionChunkBroker(policy, execute_steps)
@@ -66,7 +65,7 @@ def run_episode(
         touching = (
             info["contact_true"]
             if "contact_true" in info
-            else contact_flag(np.asarray(obs[keys.TACTILE]))
+            else bool(env.contact_rule.contact(np.asarray(obs[keys.TACTILE])))
         )
         if first_contact is None and touching:
             first_contact = steps

@@ -18,6 +18,7 @@ import torch
 from tqdm import tqdm
 
 from tacvla import keys
+from tacvla.contact_rule import check_pad_rule, metadata_rule
 from tacvla.evaluate.report import append_record, read_records
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
@@ -147,6 +148,8 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
         envs[(task, condition)] = plan.env_factory(
             task, condition, plan.image_size, _WORKER["point_cloud"]
         )
+        policy_rule = metadata_rule(_WORKER["policy"].metadata)
+        check_pad_rule(policy_rule, envs[(task, condition)][0].contact_rule, f"eval {task}")
     env, prompt = envs[(task, condition)]
     video = _video_recorder(plan, task, condition, seed)
     fields = run_episode(

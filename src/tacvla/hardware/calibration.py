@@ -12,9 +12,8 @@ value = clip(raw - baseline - noise_floor, 0, max_value), with
 
 There is deliberately no per-frame max normalization: the contact gate thresholds absolute
 counts, and normalizing each frame by its maximum would make noise look like a press.
-The contact flag uses the rule and the defaults of the model's `ContactDetector`
-(`tacvla.model.tactile`), restated here in numpy because importing the model package pulls
-in transformers (seconds of start-up for a serial monitor); a test pins the two together.
+The contact flag is `tacvla.contact_rule`'s rule with the real pad's values (`VITAC_PAD`)
+unless configured otherwise; a policy trained on this pad's recordings gates with the same.
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import VITAC_PAD, ContactRule
 
 
 @dataclass(frozen=True)
@@ -36,9 +36,7 @@ class CalibrationConfig:
     drift_rate: float = 0.01  # EMA rate per frame while out of contact; 0 disables tracking
     dead_taxels: tuple[tuple[int, int], ...] = ()  # (row, col) pad taxels known to be broken
     stuck_value: int = 255  # taxels whose baseline median reaches this are marked dead
-    # = tacvla.model.configs.TactileConfig's defaults (pinned by a test)
-    contact_threshold: float = 20.0
-    contact_min_count: int = 3
+    contact_rule: ContactRule = VITAC_PAD
     pad_shape: tuple[int, int] = keys.TACTILE_SHAPE
 
     def __post_init__(self) -> None:
@@ -98,9 +96,8 @@ class TactileCalibrator:
             self._collected = []
             return None
         values = self.calibrate(raw)
-        # the ContactDetector rule: more than min_count taxels above the threshold
-        activity = int((values > self.config.contact_threshold).sum())
-        contact = activity > self.config.contact_min_count
+        activity = int(self.config.contact_rule.activity(values))
+        contact = activity > self.config.contact_rule.min_count
         if not contact and self.config.drift_rate > 0:
             self.baseline += self.config.drift_rate * (raw - self.baseline)
         return CalibratedFrame(raw, values, contact, activity, timestamp)

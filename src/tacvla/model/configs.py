@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from tacvla import keys
+from tacvla.contact_rule import VITAC_PAD, ContactRule
 
 TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
@@ -101,15 +102,16 @@ class TactileConfig:
     token_grid: tuple[int, int] = (6, 6)
     hidden_dim: int = 256  # MLP width of the tactile tokenizer
     token_dim: int = 64  # per-token width before the projection to the backbone width
-    # Contact = more than `contact_min_count` taxels above `contact_threshold` (raw sensor
-    # units, 0-255 scale, baseline and noise floor subtracted). The paper does not publish
-    # either value. These defaults are for real pads (and equal `hardware.calibration`'s);
-    # the simulator's pad reads 150 counts/N with 0.8-count noise, so sim runs override them
-    # with `tacvla.sim.DEFAULT_CONTACT_THRESHOLD` / `_MIN_TAXELS` (5.0 / 2): e.g.
-    # `tactile.contact_threshold=5.0 tactile.contact_min_count=2`, which opens on a 2 x 2
-    # patch at ~0.26 N where 20 / 3 needs ~0.68 N.
-    contact_threshold: float = 20.0
-    contact_min_count: int = 3
+    # The contact rule (`tacvla.contact_rule`): more than `contact_min_count` taxels above
+    # `contact_threshold`. Training sets both from its datasets' recorded pad rule
+    # (`tacvla.train`); these defaults, the real 3D-ViTac-style pad's, apply to datasets that
+    # record none and to models built outside training.
+    contact_threshold: float = VITAC_PAD.threshold
+    contact_min_count: int = VITAC_PAD.min_count
+
+    @property
+    def contact_rule(self) -> ContactRule:
+        return ContactRule(self.contact_threshold, self.contact_min_count)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from tacvla import keys
+from tacvla.contact_rule import METADATA_KEY
 from tacvla.interface import InferResult
 from tacvla.model.build import build_policy_model, load_pretrained
 from tacvla.model.fakes import fake_stats
@@ -56,9 +57,7 @@ class TacVLAChunkPolicy:
             for cam in config.cameras
         }
         spec[keys.STATE] = {"shape": [self.model.state_dim], "dtype": "float32"}
-        if config.tactile_mode != "none":
-            spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
-        return {
+        metadata: dict[str, Any] = {
             "action_horizon": config.action_horizon,
             "action_dim": self.model.action_dim,
             "prompt": self.prompt,
@@ -66,6 +65,11 @@ class TacVLAChunkPolicy:
             "model_config": config.name,
             "tactile_mode": config.tactile_mode,
         }
+        if config.tactile_mode != "none":
+            spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
+            # The rule its gate was trained with, for `contact_rule.check_pad_rule`.
+            metadata[METADATA_KEY] = config.tactile.contact_rule.as_dict()
+        return metadata
 
     def reset(self) -> None:
         self.debouncer.reset()

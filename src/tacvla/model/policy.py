@@ -114,7 +114,7 @@ class TacVLAPolicyModel(nn.Module):
         self.time_mlp_out = nn.Linear(expert_width, expert_width)
 
         tac = config.tactile
-        self.contact_detector = ContactDetector(tac.contact_threshold, tac.contact_min_count)
+        self.contact_detector = ContactDetector(tac.contact_rule)
         self.tactile_encoder: TactileEncoder | None = None
         self.gate: ContactGate | None = None
         if config.tactile_mode != "none":

@@ -4,7 +4,8 @@
 backbone width, and fixed 2D sine-cosine positional embeddings on a 6 x 6 token grid keep
 the spatial layout. `ContactDetector` decides contact on the *raw* map (a per-frame
 normalization would destroy absolute force): contact when more than `min_count` taxels exceed
-`threshold`. `ContactDebouncer` optionally holds the flag across frames at inference.
+`threshold` (`tacvla.contact_rule.ContactRule`, whose values come from the training data's
+pad). `ContactDebouncer` optionally holds the flag across frames at inference.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from einops import rearrange
 from torch import nn
 
 from tacvla import keys
+from tacvla.contact_rule import ContactRule
 
 
 def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
@@ -72,21 +74,19 @@ class TactileEncoder(nn.Module):
 
 
 class ContactDetector(nn.Module):
-    """Threshold-and-count contact rule on the raw tactile map.
+    """The contact rule as a module of the model.
 
     forward: (B, 15, 8) raw map -> (contact (B,) bool, activity (B,) float32), where activity
-    is the number of taxels above `threshold` and contact = activity > `min_count`.
+    is the number of taxels above the rule's threshold.
     """
 
-    def __init__(self, threshold: float, min_count: int) -> None:
+    def __init__(self, rule: ContactRule) -> None:
         super().__init__()
-        if min_count < 0:
-            raise ValueError(f"contact min_count: expected >= 0, got {min_count}")
-        self.threshold, self.min_count = float(threshold), int(min_count)
+        self.rule = rule
 
     def forward(self, tactile_raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        activity = (tactile_raw > self.threshold).flatten(1).sum(-1).float()  # (B,)
-        return activity > self.min_count, activity
+        activity = self.rule.activity(tactile_raw).float()  # (B,)
+        return activity > self.rule.min_count, activity
 
 
 class ContactDebouncer:

@@ -39,7 +39,7 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager, suppress
 from http import HTTPStatus
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -47,6 +47,7 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from tacvla.contact_rule import PAD_RULES, check_pad_rule, metadata_rule
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.protocol import (
     INTERNAL_ERROR,
@@ -280,6 +281,9 @@ class ServeArgs:
     max_message_mib: float = 8.0
     """largest request accepted, in MiB"""
     device: str = "cpu"
+    pad: Literal["sim", "3d-vitac"] | None = None
+    """the tactile pad the robot sends (`tacvla.contact_rule.PAD_RULES`): a policy trained
+    with another contact rule is reported at start-up"""
 
 
 def _load_policy(args: ServeArgs) -> ChunkPolicy:
@@ -310,6 +314,8 @@ def main(argv: list[str]) -> None:
         max_message_bytes=int(args.max_message_mib * 2**20),
     )
     log.info("policy metadata: %s", {k: v for k, v in server.metadata.items() if k != "prompt"})
+    if args.pad is not None:
+        check_pad_rule(metadata_rule(server.metadata), PAD_RULES[args.pad], "tacvla serve")
     try:
         asyncio.run(server.serve_forever())
     except KeyboardInterrupt:

@@ -1,8 +1,8 @@
 """`EchoPolicy`: a model-free `ChunkPolicy` for tests, benchmarks and client wiring checks.
 
 Its actions are a known function of the request, so a caller can tell its own reply from
-anybody else's: `actions[h, a] = state[0] + h`. Its contact flag follows the paper's rule
-(more than `contact_min_count` taxels above `contact_threshold`).
+anybody else's: `actions[h, a] = state[0] + h`. Its contact flag follows `contact_rule`
+(the simulated pad's by default), which its metadata publishes as a trained policy's does.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import METADATA_KEY, SIM_PAD, ContactRule
 from tacvla.interface import InferResult
 from tacvla.serve.protocol import observation_spec_entry
 
@@ -29,12 +30,11 @@ class EchoPolicy:
         action_dim: int = 7,
         image_shape: tuple[int, int, int] = (96, 96, 3),
         prompt: str = "echo",
-        contact_threshold: float = 10.0,
-        contact_min_count: int = 2,
+        contact_rule: ContactRule = SIM_PAD,
         delay_s: float = 0.0,
     ) -> None:
         self.action_horizon, self.action_dim = action_horizon, action_dim
-        self.contact_threshold, self.contact_min_count = contact_threshold, contact_min_count
+        self.contact_rule = contact_rule
         self.delay_s = delay_s
         self.calls = 0
         spec = {key: observation_spec_entry(image_shape, np.uint8) for key in keys.IMAGE_KEYS}
@@ -45,6 +45,7 @@ class EchoPolicy:
             "action_dim": action_dim,
             "prompt": prompt,
             "observation_spec": spec,
+            METADATA_KEY: contact_rule.as_dict(),
         }
 
     @property
@@ -74,10 +75,10 @@ class EchoPolicy:
         self.calls += 1
         steps = np.arange(self.action_horizon, dtype=np.float32)[:, None]  # (H, 1)
         actions = np.broadcast_to(state[0] + steps, (self.action_horizon, self.action_dim))
-        activity = int((tactile > self.contact_threshold).sum())
+        activity = int(self.contact_rule.activity(tactile))
         return {
             "actions": actions.astype(np.float32),
-            "contact": activity > self.contact_min_count,
+            "contact": activity > self.contact_rule.min_count,
             "tactile_activity": float(activity),
         }
 

@@ -17,11 +17,6 @@ from tacvla.sim.spaces import (
     STATE_DIM,
     STATE_NAMES,
 )
-from tacvla.sim.tactile_pad import (
-    DEFAULT_CONTACT_MIN_TAXELS,
-    DEFAULT_CONTACT_THRESHOLD,
-    contact_flag,
-)
 from tacvla.sim.tasks import TASKS
 from tacvla.sim.video import render_episode_video
 
@@ -29,14 +24,11 @@ __all__ = [
     "ACTION_DIM",
     "ACTION_NAMES",
     "CONDITIONS",
-    "DEFAULT_CONTACT_MIN_TAXELS",
-    "DEFAULT_CONTACT_THRESHOLD",
     "ENVIRONMENT_STATE_NAMES",
     "STATE_DIM",
     "STATE_NAMES",
     "TASKS",
     "TacVLAEnv",
-    "contact_flag",
     "make_env",
     "make_expert",
     "render_episode_video",

@@ -15,7 +15,6 @@ from tacvla import keys
 from tacvla.provenance import write_result_json
 from tacvla.sim.env import make_env
 from tacvla.sim.experts import make_expert
-from tacvla.sim.tactile_pad import contact_flag
 from tacvla.sim.tasks import TASKS
 from tacvla.sim.video import render_episode_video
 
@@ -60,7 +59,7 @@ def render(args: Render) -> None:
     observations, info = run_expert_episode(env, make_expert(env), args.seed)
     frames = [(o[keys.FRONT_IMAGE], o[keys.WRIST_IMAGE]) for o in observations]
     tactile = [o[keys.TACTILE] for o in observations]
-    contact = [contact_flag(t) for t in tactile]
+    contact = [bool(env.contact_rule.contact(t)) for t in tactile]
     path = render_episode_video(frames, tactile, contact, args.out)
     print(f"{path}: {len(frames)} frames, success={info['success']}")
 

@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import ContactRule
 from tacvla.sim import point_cloud as cloud
 from tacvla.sim import scene
 from tacvla.sim.controller import DOWN_ROTATION, READY_Q, CartesianController
@@ -224,6 +225,11 @@ class TacVLAEnv(gym.Env):
             mujoco.mju_mulQuat(quat, turn, quat)  # world-frame rotation applied on the left
         mujoco.mju_quat2Mat(rotation, quat)
         self.target_rot = rotation.reshape(3, 3)
+
+    @property
+    def contact_rule(self) -> ContactRule:
+        """The contact rule calibrated for this env's pad (what demonstrations record)."""
+        return self.pad.config.contact_rule
 
     def pad_touches(self) -> bool:
         """Privileged: whether the tactile pad is in contact with anything."""

@@ -25,17 +25,12 @@ import mujoco
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import SIM_PAD, ContactRule
 from tacvla.sim import scene
 
 ROWS, COLS = keys.TACTILE_SHAPE
 COUNTS_PER_NEWTON = 150.0  # one taxel saturates near 1.6 N (a 23 N grasp spreads ~0.2 N)
 ADC_MAX = 255.0
-# Contact gate defaults, shared with the model's contact detector: contact when more than
-# DEFAULT_CONTACT_MIN_TAXELS taxels read above DEFAULT_CONTACT_THRESHOLD counts. The
-# threshold sits well above the noise floor (free space reads exactly 0 almost always) and
-# corresponds to 0.033 N on one taxel.
-DEFAULT_CONTACT_THRESHOLD = 5.0
-DEFAULT_CONTACT_MIN_TAXELS = 2
 PATCH_SHARE = 0.8  # share of a contact's force spread evenly over its touching region
 
 
@@ -53,6 +48,9 @@ class SensorConfig:
     noise_floor: float = 3.0  # counts subtracted after the baseline, as hosts do
     calibration_frames: int = 30
     dead_fraction: float = 0.0  # fraction of taxels that always read their baseline (fault)
+    # The contact rule calibrated for this sensor model (see `tacvla.contact_rule.SIM_PAD`);
+    # `tacvla collect` records it with the demonstrations.
+    contact_rule: ContactRule = SIM_PAD
 
 
 def taxel_centres() -> np.ndarray:
@@ -146,12 +144,3 @@ class TactilePad:
         self.drift += cfg.drift_rate + cfg.drift_std * self.rng.standard_normal((ROWS, COLS))
         value = np.clip(raw - self.calibration - cfg.noise_floor, 0.0, None)
         return value.astype(np.float32)
-
-
-def contact_flag(
-    tactile: np.ndarray,
-    threshold: float = DEFAULT_CONTACT_THRESHOLD,
-    min_taxels: int = DEFAULT_CONTACT_MIN_TAXELS,
-) -> bool:
-    """The paper's rule on one (15, 8) frame: more than `min_taxels` taxels above threshold."""
-    return int(np.count_nonzero(tactile > threshold)) > min_taxels

@@ -4,14 +4,17 @@
     torchrun --nproc-per-node 4 -m tacvla.train --method tacvla --datasets ... --lora
 
 The loop lives in `tacvla.train.loop`; this module reads the datasets, computes (or merges)
-their normalization statistics and hands both to it.
+their normalization statistics, sets the model's contact rule from the one the datasets
+record, and hands all of it to the loop. The exported policy's config holds that rule.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import tyro
@@ -20,7 +23,17 @@ from tacvla.methods import Method, get_method
 from tacvla.train.config import TrainConfig
 from tacvla.train.loop import TrainResult, train
 
-__all__ = ["TrainConfig", "TrainResult", "load_training_data", "main", "train", "train_on_datasets"]
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "load_training_data",
+    "main",
+    "train",
+    "train_on_datasets",
+    "with_datasets_contact_rule",
+]
+
+log = logging.getLogger(__name__)
 
 
 def load_training_data(
@@ -44,11 +57,53 @@ def load_training_data(
     return dataset, collate, dataset.stats
 
 
+CONTACT_FIELDS = ("tactile.contact_threshold", "tactile.contact_min_count")
+
+
+def with_datasets_contact_rule(config: TrainConfig, infos: Mapping[str, Any]) -> TrainConfig:
+    """`config` with the contact rule its datasets record (root -> info.json) as model
+    overrides, so the model gates as the pad that recorded them.
+
+    The user's own `tactile.contact_*` overrides win. Datasets that record different rules
+    are refused; datasets that record none (recorded before the rule was) keep the model
+    config's default, with a warning."""
+    overrides = config.parsed_overrides()
+    if any(name in overrides for name in CONTACT_FIELDS):
+        return config
+    from tacvla.data.collect import recorded_contact_rule
+
+    rules = {root: recorded_contact_rule(info) for root, info in infos.items()}
+    known = {rule for rule in rules.values() if rule is not None}
+    if len(known) > 1:
+        listed = "; ".join(f"{root}: {rule}" for root, rule in rules.items())
+        raise ValueError(
+            f"the training datasets record different contact rules ({listed}): train on one "
+            f"pad's data, or set the rule with --model-override {CONTACT_FIELDS[0]}=T "
+            f"{CONTACT_FIELDS[1]}=N"
+        )
+    unrecorded = [root for root, rule in rules.items() if rule is None]
+    if not known:
+        log.warning(
+            "%s record no contact rule (recorded before tacvla collect wrote one): the model "
+            "config's default applies; re-collect, or set %s and %s",
+            ", ".join(unrecorded), *CONTACT_FIELDS,
+        )  # fmt: skip
+        return config
+    (rule,) = known
+    if unrecorded:
+        log.warning("%s record no contact rule: assuming the others' (%s)", unrecorded, rule)
+    recorded = (f"{CONTACT_FIELDS[0]}={rule.threshold}", f"{CONTACT_FIELDS[1]}={rule.min_count}")
+    return dataclasses.replace(config, model_override=(*config.model_override, *recorded))
+
+
 def train_on_datasets(config: TrainConfig) -> TrainResult:
-    """Read `config.datasets` and run the training loop on them."""
+    """Read `config.datasets` and run the training loop on them, with the contact rule the
+    datasets record (`with_datasets_contact_rule`)."""
     method = get_method(config.method)
     horizon = config.parsed_overrides().get("action_horizon")  # a changed H changes the data
     dataset, collate_fn, stats = load_training_data(method, config.datasets, horizon)
+    infos = {str(root): ds.info for root, ds in zip(config.datasets, dataset.datasets, strict=True)}
+    config = with_datasets_contact_rule(config, infos)
     return train(config, dataset, collate_fn, stats, method)
 
 

@@ -20,7 +20,6 @@ import numpy as np
 
 from tacvla import keys
 from tacvla.sim.expert import Expert, Goal
-from tacvla.sim.tactile_pad import contact_flag
 from tacvla.sim.tasks.base import Task
 
 BOX_INNER = (0.08, 0.10)  # half sizes (x, y) of the box's inside (m)
@@ -116,7 +115,7 @@ class InBoxExpert(Expert):
         return belief
 
     def extract(self, obs: dict) -> Goal | None:
-        if contact_flag(obs[keys.TACTILE]):
+        if self.env.contact_rule.contact(obs[keys.TACTILE]):
             return None  # touch: the object is between the fingers
         self.attempt += 1  # a miss: open, rise and try the next point
         if self.attempt >= len(SEARCH_OFFSETS):
