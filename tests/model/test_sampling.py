@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from tacvla import keys
+from tacvla.model.policy import TacVLAPolicyModel
 
 
 def test_kv_cached_sampling_equals_recomputing_the_prefix(make_model, make_batch):
@@ -54,6 +55,76 @@ def test_loss_ignores_padded_chunk_steps_and_action_dims(make_model, make_batch,
     valid = ~batch[keys.ACTION_IS_PAD]
     expected = ((noise[..., : model.action_dim] - normalized) ** 2)[valid].mean()
     torch.testing.assert_close(base, expected)
+
+
+def test_loss_on_padded_steps_is_lerobots_mean_over_every_step(make_model, make_batch, monkeypatch):
+    model = make_model(loss_on_padded_steps=True)
+    horizon = model.config.action_horizon
+    monkeypatch.setattr(
+        model, "predict_velocity", lambda prefix, x, t, kv_cache=None: torch.zeros_like(x)
+    )
+    batch = make_batch(model, 2)
+    batch[keys.ACTION_IS_PAD] = torch.zeros(2, horizon, dtype=torch.bool)
+    batch[keys.ACTION_IS_PAD][:, -1] = True
+    noise = torch.randn(2, horizon, model.config.max_action_dim)
+    time = torch.tensor([0.3, 0.8])
+    loss = model.compute_loss(batch, noise=noise, time=time)
+    normalized = model.action_normalizer.normalize(batch[keys.ACTION])
+    # LeRobot: mse over (B, H, original action dims), padded steps included
+    expected = ((noise[..., : model.action_dim] - normalized) ** 2).mean()
+    torch.testing.assert_close(loss, expected)
+    padded_step = batch[keys.ACTION].clone()
+    padded_step[:, -1] += 100.0
+    assert model.compute_loss({**batch, keys.ACTION: padded_step}, noise, time) > 10 * loss
+
+
+def test_flow_time_is_beta_1_5_1_shifted_into_0_001_1():
+    torch.manual_seed(0)
+    t = TacVLAPolicyModel.sample_flow_time(20_000)
+    assert t.shape == (20_000,) and t.min() >= 0.001 and t.max() <= 1.0
+    # Beta(1.5, 1) has CDF x^1.5 (a uniform t would give x): check it at three points
+    for x in (0.25, 0.5, 0.75):
+        u = (x - 0.001) / 0.999
+        assert abs((t <= x).float().mean().item() - u**1.5) < 0.01, x
+
+
+def test_compute_loss_draws_its_flow_time_from_sample_flow_time(
+    make_model, make_batch, monkeypatch
+):
+    model = make_model()
+    seen = []
+
+    def velocity(prefix, x, t, kv_cache=None):
+        seen.append(t)
+        return torch.zeros_like(x)
+
+    monkeypatch.setattr(model, "predict_velocity", velocity)
+    batch = make_batch(model, 3)
+    torch.manual_seed(5)
+    model.compute_loss(
+        batch, noise=torch.zeros(3, model.config.action_horizon, model.config.max_action_dim)
+    )
+    torch.manual_seed(5)
+    torch.testing.assert_close(seen[0], TacVLAPolicyModel.sample_flow_time(3))
+
+
+def test_sampling_takes_ten_euler_steps_from_one_to_zero(make_model, make_batch, monkeypatch):
+    model = make_model()
+    assert model.config.num_sampling_steps == 10
+    times = []
+
+    def velocity(prefix, x, t, kv_cache=None):
+        times.append(round(float(t[0]), 6))
+        return torch.ones_like(x)
+
+    monkeypatch.setattr(model, "predict_velocity", velocity)
+    obs = model.make_observation(make_batch(model, 1))
+    noise = torch.zeros(1, model.config.action_horizon, model.config.max_action_dim)
+    sample = model.sample(obs, noise=noise)
+    assert times == [round(1.0 - i / 10, 6) for i in range(10)]  # dt = -1/10 from t = 1
+    # x_0 = noise - sum(dt * v) with v = 1: exactly -1 everywhere before unnormalizing
+    expected = model.action_normalizer.unnormalize(-torch.ones(1, noise.shape[1], model.action_dim))
+    torch.testing.assert_close(sample.actions, expected)
 
 
 def test_tiny_model_overfits_one_batch(make_model, make_batch):

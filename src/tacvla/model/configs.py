@@ -132,6 +132,10 @@ class ModelConfig:
     max_action_dim: int = 32
     max_state_dim: int = 32
     num_sampling_steps: int = 10
+    # Chunk steps past an episode's end (`keys.ACTION_IS_PAD`, holding the repeated last
+    # action) are left out of the flow-matching loss: they are not demonstrated. True gives
+    # LeRobot's pi0.5 loss instead, the mean over every step (padded ones included).
+    loss_on_padded_steps: bool = False
     normalization: NormalizationMode = "quantile"
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.

@@ -251,15 +251,22 @@ class TacVLAPolicyModel(nn.Module):
 
     # --- training --------------------------------------------------------------------------
 
+    @staticmethod
+    def sample_flow_time(batch_size: int) -> torch.Tensor:
+        """(B,) flow-matching times t ~ Beta(1.5, 1) * 0.999 + 0.001 (openpi: sample_time),
+        from the global RNG; t = 1 is pure noise."""
+        beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
+        return beta.sample((batch_size,)) * 0.999 + 0.001
+
     def compute_loss(
         self,
         batch: Mapping[str, Any],
         noise: torch.Tensor | None = None,
         time: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Flow-matching MSE on a raw batch (normalized actions; padded dims and
-        `keys.ACTION_IS_PAD` steps excluded). `noise` (B, H, A_max) and `time` (B,) are drawn
-        when None; fixing them gives a deterministic loss (validation, tests)."""
+        """Flow-matching MSE on a raw batch (normalized actions; padded dims excluded, and
+        `keys.ACTION_IS_PAD` steps unless `config.loss_on_padded_steps`). `noise` (B, H, A_max)
+        and `time` (B,) are drawn when None; fixing them gives a deterministic loss."""
         observation = self.make_observation(batch)
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
@@ -269,15 +276,14 @@ class TacVLAPolicyModel(nn.Module):
             )
         check_finite(keys.ACTION, actions)
         valid_steps = torch.ones(expected[:2], dtype=torch.bool, device=self.device)
-        if keys.ACTION_IS_PAD in batch:
+        if keys.ACTION_IS_PAD in batch and not self.config.loss_on_padded_steps:
             valid_steps = ~as_tensor(batch, keys.ACTION_IS_PAD, self.device).bool()
         actions = pad_last(self.action_normalizer.normalize(actions), self.config.max_action_dim)
 
         if noise is None:
             noise = torch.randn_like(actions)
         if time is None:
-            beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
-            time = beta.sample((actions.shape[0],)) * 0.999 + 0.001  # (B,)
+            time = self.sample_flow_time(actions.shape[0])
         noise, time = noise.to(self.device), time.to(self.device)
         t = time[:, None, None]
         noisy = t * noise + (1 - t) * actions

@@ -33,11 +33,19 @@ def as_tensor(batch: Mapping[str, Any], key: str, device: torch.device) -> torch
 
 def resize_with_pad(images: torch.Tensor, resolution: int) -> torch.Tensor:
     """(B, H, W, 3) uint8 -> (B, 3, R, R) float32 in [-1, 1], aspect ratio kept, padded
-    with black (openpi: image_tools.resize_with_pad)."""
+    with black (openpi: image_tools.resize_with_pad, its sizes and padding).
+
+    Bilinear *with* antialiasing, as the pipeline pi05_base was trained with: openpi's JAX
+    `resize_with_pad` calls `jax.image.resize`, which antialiases when downsampling by
+    default, and robots send images that `openpi_client.image_tools.resize_with_pad` already
+    resized with PIL's bilinear filter, which antialiases too. openpi's PyTorch port
+    (`resize_with_pad_torch`) and LeRobot's pi0.5 preprocessing call `F.interpolate` without
+    antialiasing; we do not follow them there.
+    """
     pixels = images.permute(0, 3, 1, 2).float() / 127.5 - 1.0  # (B, 3, H, W)
     height, width = pixels.shape[-2:]
-    scale = resolution / max(height, width)
-    new_h, new_w = max(1, round(height * scale)), max(1, round(width * scale))
+    ratio = max(height / resolution, width / resolution)
+    new_h, new_w = max(1, int(height / ratio)), max(1, int(width / ratio))  # openpi floors
     if (new_h, new_w) != (height, width):
         pixels = F.interpolate(
             pixels, size=(new_h, new_w), mode="bilinear", align_corners=False, antialias=True

@@ -9,7 +9,8 @@ Three vocabularies share one prompt format (`format_prompt`):
 
 Prompt cleaning and state discretization follow openpi's `PaligemmaTokenizer` (LeRobot's
 pi0.5 processor agrees): the instruction is stripped and `_` / newlines become spaces; it is
-*not* lowercased.
+*not* lowercased; the state is binned without clipping, so a value below -1 (quantile
+normalization gives one whenever a state falls under q01) is written `-1`.
 """
 
 from __future__ import annotations
@@ -48,17 +49,18 @@ def clean_prompt(text: str) -> str:
     return text.strip().replace("_", " ").replace("\n", " ")
 
 
-def discretize_state(state: np.ndarray) -> np.ndarray:
-    """(S,) normalized state -> (S,) int64 bins in [0, 255].
+def discretize_state(state: np.ndarray, clip: bool = False) -> np.ndarray:
+    """(S,) normalized state -> (S,) int64 bins: bin i covers [-1 + i/128, -1 + (i+1)/128).
 
-    Clipped to [-1, 1] first; bin i covers [-1 + i/128, -1 + (i+1)/128) and 1.0 falls in 255
-    (openpi: np.digitize over linspace(-1, 1, 257)[:-1], minus 1).
+    As openpi (`np.digitize(state, np.linspace(-1, 1, 257)[:-1]) - 1`): values >= 1 fall in
+    255 and values below -1 in -1. `clip=True` clips to [-1, 1] first (-1 then falls in 0).
     """
     edges = np.linspace(-1.0, 1.0, STATE_BINS + 1)[:-1]
-    return (np.digitize(np.clip(state, -1.0, 1.0), bins=edges) - 1).astype(np.int64)
+    values = np.clip(state, -1.0, 1.0) if clip else state
+    return (np.digitize(values, bins=edges) - 1).astype(np.int64)
 
 
-def format_prompt(text: str, state: np.ndarray | None) -> str:
+def format_prompt(text: str, state: np.ndarray | None, clip_state: bool = False) -> str:
     """pi0.5 prompt `Task: {text}, State: {ints};\\nAction: ` (without BOS).
 
     With `state=None` this is openpi's pi0 format: the cleaned text followed by a newline.
@@ -66,7 +68,7 @@ def format_prompt(text: str, state: np.ndarray | None) -> str:
     cleaned = clean_prompt(text)
     if state is None:
         return cleaned + "\n"
-    state_str = " ".join(str(b) for b in discretize_state(state))
+    state_str = " ".join(str(b) for b in discretize_state(state, clip=clip_state))
     return f"Task: {cleaned}, State: {state_str};\nAction: "
 
 
@@ -77,6 +79,7 @@ class _PromptTokenizerBase(ABC):
     pad_id: int
     bos_id: int
     eos_id: int
+    clip_state: bool = False  # see `discretize_state`; True only where no reference applies
 
     @abstractmethod
     def encode(self, text: str) -> list[int]:
@@ -110,7 +113,7 @@ class _PromptTokenizerBase(ABC):
         ids = np.full((batch, max_len), self.pad_id, dtype=np.int64)
         mask = np.zeros((batch, max_len), dtype=bool)
         for i, prompt in enumerate(prompts):
-            text = format_prompt(prompt, None if states is None else states[i])
+            text = format_prompt(prompt, None if states is None else states[i], self.clip_state)
             tokens = [self.bos_id, *self.encode(text)]
             if len(tokens) > max_len:
                 raise ValueError(
@@ -126,6 +129,10 @@ class AsciiTokenizer(_PromptTokenizerBase):
     """Byte-level vocabulary: PAD=0, BOS=1, EOS=2, then the 256 UTF-8 byte values."""
 
     _OFFSET = 3
+    # Keeps the clip: no pretrained model reads this vocabulary, so there is no reference to
+    # match, and the `tiny` models trained so far (the committed benchmark's) saw clipped
+    # states; unclipped, the same checkpoints would read `-1` where they were trained on `0`.
+    clip_state = True
 
     def __init__(self) -> None:
         self.pad_id, self.bos_id, self.eos_id = 0, 1, 2
