@@ -133,3 +133,19 @@ def test_a_remote_policy_is_evaluated_through_the_server(tmp_path):
         (r.seed, r.success, r.steps) for r in local
     ]
     assert {r.method for r in remote} == {"remote"}
+
+
+def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
+    # README: demonstrations use seeds from 0, evaluation seeds from 1,000,000.
+    import tacvla.evaluate
+
+    plans = []
+
+    def capture(source, plan, output):
+        plans.append(plan)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(tacvla.evaluate, "evaluate", capture)
+    with pytest.raises(SystemExit):
+        tacvla.evaluate.main([exported, "--episodes", "3"])
+    assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)

@@ -34,8 +34,6 @@ class HoldStill:
 @pytest.mark.parametrize("condition", ["nominal", "block_camera", "human_disturbance", "dim_light"])
 def test_one_short_episode_per_condition(condition):
     task = "in_box" if condition == "human_disturbance" else next(iter(sim.TASKS))
-    if task not in sim.TASKS:
-        pytest.skip(f"{task} is not in the simulator yet")
     env, prompt = sim_env(task, condition, 32, False)
     assert prompt == sim.TASKS[task].prompt and prompt
     fields = run_episode(

@@ -1,20 +1,12 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-import tacvla
 from tacvla import keys
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.serve.client import RemotePolicy, parse_url
 from tacvla.serve.server import serve_in_background
 
 pytestmark = pytest.mark.timeout(60)
-# A file check, not find_spec: that would import tacvla.model (transformers) at collection.
-_needs_model_loader = pytest.mark.skipif(
-    not (Path(tacvla.__file__).parent / "model" / "inference.py").exists(),
-    reason="tacvla.model.inference (the model helper's loader) has not landed yet",
-)
 
 
 def test_parse_url():
@@ -47,7 +39,6 @@ def test_remote_policy_raises_value_error_for_bad_observations(server, policy):
         assert remote.infer(policy.fake_observation(1.0))["actions"][0, 0] == 1.0
 
 
-@_needs_model_loader
 def test_tiny_policy_served_end_to_end():
     from tacvla.model.inference import random_policy
 
@@ -62,7 +53,6 @@ def test_tiny_policy_served_end_to_end():
     assert reply["contact"] is False  # an all-zero pad is no contact
 
 
-@_needs_model_loader
 def test_graded_gate_weight_reaches_the_robot():
     from tacvla.model.inference import random_policy
 
@@ -77,7 +67,6 @@ def test_graded_gate_weight_reaches_the_robot():
     assert reply["gate"] == pytest.approx(local["gate"])  # the gate is deterministic; noise isn't
 
 
-@_needs_model_loader
 @pytest.mark.timeout(120)
 def test_tacvla_serve_command_with_api_key(tmp_path):
     import os

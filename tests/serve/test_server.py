@@ -11,7 +11,7 @@ from websockets.sync.client import connect
 
 from tacvla import keys
 from tacvla.serve.protocol import pack, unpack
-from tacvla.serve.server import PolicyServer, main, serve_in_background
+from tacvla.serve.server import PolicyServer, ServeArgs, main, serve_in_background
 from tacvla.serve.testing import EchoPolicy
 
 pytestmark = pytest.mark.timeout(60)
@@ -213,3 +213,11 @@ def test_a_port_in_use_is_reported(server, policy):
 def test_cli_without_a_policy_source_explains_itself():
     with pytest.raises(SystemExit, match="--checkpoint"):
         main([])
+
+
+def test_the_server_binds_loopback_by_default(policy):
+    # README: `tacvla serve` binds 127.0.0.1 unless --host says otherwise.
+    assert ServeArgs().host == "127.0.0.1"
+    with serve_in_background(policy) as background:
+        sockets = background.server._server.sockets
+        assert {sock.getsockname()[0] for sock in sockets} == {"127.0.0.1"}

@@ -4,7 +4,7 @@
 The contact flag goes through an optional debouncer (off by default) and then overrides the
 model's detector for that frame. When the gate is closed the tactile tokens are left out of
 the sequence entirely (`drop_closed_tactile`), which gives the same actions as keeping them
-masked and skips their cost.
+masked, to float rounding, and skips their cost.
 """
 
 from __future__ import annotations
