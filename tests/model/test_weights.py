@@ -3,6 +3,7 @@ in HF naming, land in the right parameters of our model."""
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 from dataclasses import replace
@@ -12,10 +13,12 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from tacvla.model import get_config
+from tacvla.model import build_policy_model, get_config
+from tacvla.model.fakes import fake_stats
 from tacvla.model.weights import (
     check_gemma3_backbone,
     load_gemma3_language_model,
+    load_pi05_tensors,
     load_pi05_weights,
     load_pretrained_weights,
 )
@@ -44,7 +47,41 @@ def _snapshot(model: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {n: p.detach().clone() for n, p in model.named_parameters()}
 
 
+PI05_BASE_KEYS = Path(__file__).parent / "fixtures" / "pi05_base_keys.tsv"
+
+
+def _pi05_base_layout() -> dict[str, tuple[int, ...]]:
+    """name -> shape of every tensor in LeRobot 0.6.1's PI05Policy state dict (the fixture
+    was generated from that library, not from our names)."""
+    lines = [line for line in PI05_BASE_KEYS.read_text().splitlines() if not line.startswith("#")]
+    assert lines[0] == "name\tshape"
+    rows = [line.split("\t") for line in lines[1:]]
+    return {name: tuple(int(d) for d in shape.split("x")) for name, shape in rows}
+
+
+def test_every_pi05_base_tensor_has_a_home_of_its_shape_at_full_size() -> None:
+    layout = _pi05_base_layout()
+    assert len(layout) == 813
+    with torch.device("meta"):  # full pi0.5 size without allocating 3 B parameters
+        model = build_policy_model("pi05", fake_stats(32, 32))
+    tensors = {name: functools.partial(torch.empty, shape) for name, shape in layout.items()}
+    with torch.device("meta"):
+        report = load_pi05_tensors(model, tensors, PI05_BASE_KEYS.name, strict=True)
+    assert report.ok  # nothing missing, unexpected or mis-shaped
+    # ignored by design: the head tied to the embedding the file also holds, the expert's head
+    assert sorted(report.ignored) == [
+        "model.paligemma_with_expert.gemma_expert.lm_head.weight",
+        "model.paligemma_with_expert.paligemma.lm_head.weight",
+    ]
+    assert len(report.loaded) == len(layout) - 2
+    assert report.new_parameters and all(
+        name.startswith("tactile_encoder.") for name in report.new_parameters
+    )
+
+
 def test_lerobot_layout_sharded_checkpoint_loads(make_model, tmp_path: Path) -> None:
+    # Loading mechanics (shards, tied head, legacy names, values) at reduced width; the
+    # layout itself is pinned to LeRobot's names by the fixture test above.
     source, target = make_model("pi05", seed=1), make_model("pi05", seed=2)
     expected = _snapshot(source)
     before = _snapshot(target)

@@ -196,24 +196,40 @@ def load_pi05_weights(model: nn.Module, source: str | Path, *, strict: bool = Fa
 
     files = resolve_checkpoint_files(source)
     handles = [safe_open(str(f), framework="pt") for f in files]
-    names = {pi05_key_to_ours(k) for h in handles for k in h.keys()}  # noqa: SIM118
+    tensors = {
+        key: functools.partial(handle.get_tensor, key)
+        for handle in handles
+        for key in handle.keys()  # noqa: SIM118 (safe_open has no __iter__)
+    }
+    return load_pi05_tensors(model, tensors, str(source), strict=strict)
+
+
+def load_pi05_tensors(
+    model: nn.Module,
+    tensors: Mapping[str, Callable[[], torch.Tensor]],
+    source: str = "checkpoint",
+    *,
+    strict: bool = False,
+) -> LoadReport:
+    """`load_pi05_weights` on `pi05_base` key -> tensor getter (read lazily, one at a time):
+    the mapping from the checkpoint's names to ours, whatever holds the tensors."""
+    names = {pi05_key_to_ours(k) for k in tensors}
 
     def entries() -> Iterable[tuple[str, str | None, Callable[[], torch.Tensor]]]:
-        for handle in handles:
-            for key in handle.keys():  # noqa: SIM118 (safe_open has no __iter__)
-                name = pi05_key_to_ours(key)
-                ours: str | None = name
-                if name == _LM_HEAD:
-                    # tied to the embedding: fill it only where the checkpoint lacks it
-                    ours = _EMBED if _EMBED not in names else None
-                elif _IGNORED.match(name):
-                    ours = None
-                yield key, ours, functools.partial(handle.get_tensor, key)
+        for key, get in tensors.items():
+            name = pi05_key_to_ours(key)
+            ours: str | None = name
+            if name == _LM_HEAD:
+                # tied to the embedding: fill it only where the checkpoint lacks it
+                ours = _EMBED if _EMBED not in names else None
+            elif _IGNORED.match(name):
+                ours = None
+            yield key, ours, get
 
     # pi05_base has neither the tactile encoder nor the graded gate's score
     ours_only = (TACTILE_PREFIX, f"{GATE_PREFIX}.")
     report = _copy_tensors(model, entries(), lambda name: not name.startswith(ours_only))
-    return _finish(report, str(source), strict)
+    return _finish(report, source, strict)
 
 
 def _close(a: float | tuple[float, ...], b: float | tuple[float, ...]) -> bool:
