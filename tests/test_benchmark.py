@@ -16,7 +16,7 @@ METHODS = {"tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3"}
 
 
 def _check_summary(summary: dict, profile: str):
-    assert set(summary) == {"profile", "commit", "command", "wall_s", "cells"}
+    assert set(summary) == {"profile", "commit", "command", "wall_s", "cells", "stage_commits"}
     assert summary["profile"] == profile
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
     assert summary["commit"].removesuffix("-dirty") == head.stdout.strip()
@@ -95,6 +95,52 @@ def test_summary_and_tables_from_episode_records(tmp_path):
     assert (out / "block_camera.png").is_file()
 
 
+def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
+    tmp_path, monkeypatch
+):
+    import tacvla.benchmark as benchmark
+
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+    profile = dataclasses.replace(PROFILES["micro"], methods=("tacvla",))
+    cache = tmp_path / "cache"
+    benchmark._mark_done(cache / "data" / "tight_shaft")  # this code
+    (cache / "validation").mkdir(parents=True)
+    (cache / "validation" / "tight_shaft.done").write_text("2025-01-01T00:00:00\n")  # old
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "beef-dirty")
+    with benchmark._stage_clock(cache, "train/tacvla/all"):
+        pass
+    benchmark._mark_done(cache / "train" / "tacvla" / "all")
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+
+    commits = benchmark._stage_commits(profile, cache)
+    assert commits == {
+        "collect/tight_shaft": "c0ffee",
+        "validation/tight_shaft": "commit not recorded",  # an old marker still counts as done
+        "train/tacvla/all": "beef-dirty",
+    }
+    out = write_results(profile, cache, tmp_path / "results", "tacvla benchmark", 1.0, [])
+    text = (out / "results.md").read_text()
+    assert "The stages come from 3 code version(s), this report from `c0ffee`" in text
+    assert "| `beef-dirty` | train/tacvla/all |" in text
+    assert json.loads((out / "summary.json").read_text())["stage_commits"] == commits
+    with pytest.raises(SystemExit, match="validation/tight_shaft: commit not recorded"):
+        benchmark._check_clean(profile, cache)
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee-dirty")
+    with pytest.raises(SystemExit, match="commit your changes"):
+        benchmark._check_clean(profile, cache)
+
+    # one commit everywhere: said in a line, and --require-clean lets it run
+    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+    (cache / "validation" / "tight_shaft.done").unlink()
+    (cache / "train" / "tacvla" / "all.done").unlink()
+    benchmark._check_clean(profile, cache)
+    out = write_results(profile, cache, tmp_path / "results", "tacvla benchmark", 1.0, [])
+    assert (
+        "Every stage ran at commit `c0ffee`, as did this report."
+        in (out / "results.md").read_text()
+    )
+
+
 PIECES = ("tacvla.sim", "tacvla.data.collect", "tacvla.baselines", "tacvla.model.inference")
 
 
@@ -129,6 +175,8 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
     assert len(episodes) == sum(c["episodes"] for c in summary["cells"])
     ledger = json.loads((cache / "micro" / "stage_seconds.json").read_text())
     assert {k.split("/")[0] for k in ledger} == {"collect", "validation", "train", "eval", "fit"}
+    assert set(summary["stage_commits"]) == set(ledger)  # every stage names its commit
+    assert set(summary["stage_commits"].values()) == {summary["commit"]}
     assert "not clocked" not in text
 
     # A rerun finds every stage done and only rewrites the report: no stage clocks more time,

@@ -17,6 +17,10 @@ Stages (each cached under `cache/benchmark/<profile>/`, resumable after a kill):
               every episode record (`episodes.jsonl`)
 A stage is skipped when its done-marker exists. Every method gets the same datasets, steps
 and batch size; only the ablated part differs. No setting is tuned on evaluation seeds.
+Each done-marker records the commit (`-dirty` for uncommitted code) its stage finished at,
+and `stage_commits.json` every commit a stage ran at; the report lists them and says when
+they differ, and `--require-clean` refuses to mix them. Markers written before this was
+recorded still resume (reported as "commit not recorded").
 """
 
 from __future__ import annotations
@@ -53,6 +57,8 @@ ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
 TASK_ORDER = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
 STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
+STAGE_COMMITS_FILE = "stage_commits.json"  # per profile: the commits each stage ran at, in order
+NOT_RECORDED = "commit not recorded"  # a stage finished before markers held their commit
 # Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
 # trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
 # afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
@@ -174,6 +180,9 @@ class BenchmarkArgs:
     results_dir: str = "results"
     plan_only: bool = False
     """Print the plan and the time estimate, run nothing."""
+    require_clean: bool = False
+    """Refuse to run from uncommitted code, or to reuse finished stages of another commit
+    (the report would mix code versions; without the flag it says so)."""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -194,13 +203,26 @@ def main(argv: list[str] | None = None) -> None:
     if args.eval_workers:
         profile = dataclasses.replace(profile, eval_workers=args.eval_workers)
     command = "tacvla benchmark " + shlex.join(argv)
-    run_benchmark(profile, Path(args.cache_dir), Path(args.results_dir), command, args.plan_only)
+    run_benchmark(
+        profile,
+        Path(args.cache_dir),
+        Path(args.results_dir),
+        command,
+        args.plan_only,
+        args.require_clean,
+    )
 
 
 def run_benchmark(
-    profile: Profile, cache_root: Path, results_root: Path, command: str, plan_only: bool = False
+    profile: Profile,
+    cache_root: Path,
+    results_root: Path,
+    command: str,
+    plan_only: bool = False,
+    require_clean: bool = False,
 ) -> Path | None:
-    """Every stage of `profile`, skipping finished ones; returns `results/<profile>/`."""
+    """Every stage of `profile`, skipping finished ones; returns `results/<profile>/`.
+    `require_clean`: see `BenchmarkArgs.require_clean`."""
     started = time.perf_counter()
     cache = cache_root / profile.name
     available, skipped = _available_tasks(profile.tasks)
@@ -210,6 +232,8 @@ def run_benchmark(
     if plan_only:
         return None
     _check_cache(profile, cache)
+    if require_clean:
+        _check_clean(profile, cache)
     datasets = {task: _collect(profile, cache, task, cache_root) for task in available}
     held_out = {task: _collect(profile, cache, task, cache_root, True) for task in available}
     for method in profile.methods:
@@ -336,7 +360,7 @@ def _fit(
     cached = _read_json(output)
     if cached.get("frames_asked") == profile.fit_frames and "held_out" in cached:
         return
-    record: dict[str, object] = {"frames_asked": profile.fit_frames}
+    record: dict[str, object] = {"frames_asked": profile.fit_frames, "commit": git_commit()}
     with _stage_clock(cache, f"fit/{method}/{task}"):
         spec, model = load_exported(policy)
         for split, root in zip(("train", "held_out"), data, strict=True):
@@ -361,6 +385,7 @@ def write_results(
     ]
     cells = cells_from_records(records)
     staged, unclocked = _stage_seconds(profile, cache)
+    stage_commits = _stage_commits(profile, cache)
     out.mkdir(parents=True, exist_ok=True)
     methods = list(profile.methods)
     ablation = [m for m in ABLATION_METHODS if m in methods]
@@ -403,6 +428,7 @@ def write_results(
     for condition in profile.extra_conditions:
         lines += ["", f"## {condition}", "", success_table(cells, condition, methods)]
     lines += ["", *_fit_section(profile, cache)]
+    lines += ["", *_provenance_section(stage_commits, commit)]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     plot_condition_bars(cells, out / "block_camera.png", methods)
     summary = {
@@ -410,6 +436,7 @@ def write_results(
         "commit": commit,
         "command": command,
         "wall_s": round(max(wall_s, staged), 1),
+        "stage_commits": stage_commits,
         "cells": [_cell_json(c) for c in cells],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -422,20 +449,79 @@ def write_results(
 def _stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
     # (seconds the ledger holds for this profile's stages, finished stages it has no entry for)
     ledger = _read_json(cache / STAGE_SECONDS_FILE)
-    finished = [f"collect/{t}" for t in profile.tasks if _done(cache / "data" / t)]
-    finished += [
-        f"{stage}/{m}/{u}"
-        for m in profile.methods
-        for u in _unit_names(profile)
-        for stage in ("train", "eval")
-        if _done(cache / stage / m / u)
-    ]
+    finished = list(_finished_stages(profile, cache))
     mine = [
         k
         for k in ledger
         if k.startswith(("collect/", "validation/")) or k.split("/")[1] in profile.methods
     ]
     return sum(ledger[k] for k in mine), [k for k in finished if k not in ledger]
+
+
+def _finished_stages(profile: Profile, cache: Path) -> dict[str, Path]:
+    # stage name (as in the ledger) -> its done-marker, for this profile's finished stages
+    paths = {f"collect/{t}": cache / "data" / t for t in profile.tasks}
+    paths |= {f"validation/{t}": cache / "validation" / t for t in profile.tasks}
+    paths |= {
+        f"{stage}/{m}/{u}": cache / stage / m / u
+        for m in profile.methods
+        for u in _unit_names(profile)
+        for stage in ("train", "eval")
+    }
+    return {stage: _marker(path) for stage, path in paths.items() if _done(path)}
+
+
+def _stage_commits(profile: Profile, cache: Path) -> dict[str, str]:
+    # The commit every finished stage (fit results included) was produced at; several when
+    # a stage was resumed across commits (from the ledger), NOT_RECORDED for old markers.
+    ledger = _read_json(cache / STAGE_COMMITS_FILE)
+    commits = {}
+    for stage, marker in _finished_stages(profile, cache).items():
+        recorded = ledger.get(stage) or [_marker_commit(marker) or NOT_RECORDED]
+        commits[stage] = ", ".join(recorded)
+    for method in profile.methods:
+        for task in profile.tasks:
+            fit = _read_json(cache / "fit" / method / f"{task}.json")
+            if fit:
+                commits[f"fit/{method}/{task}"] = fit.get("commit", NOT_RECORDED)
+    return commits
+
+
+def _provenance_section(stage_commits: dict[str, str], report_commit: str) -> list[str]:
+    # Which code every number came from, said plainly when the stages disagree.
+    by_commit: dict[str, list[str]] = {}
+    for stage, commit in stage_commits.items():
+        by_commit.setdefault(commit, []).append(stage)
+    lines = ["## Provenance", ""]
+    if not by_commit:
+        return [*lines, "No stage has finished."]
+    if len(by_commit) == 1 and report_commit in by_commit and "-dirty" not in report_commit:
+        return [*lines, f"Every stage ran at commit `{report_commit}`, as did this report."]
+    lines.append(
+        f"The stages come from {len(by_commit)} code version(s), this report from "
+        f"`{report_commit}`: the numbers may mix code versions "
+        "(`--require-clean` refuses that)."
+    )
+    lines += ["", "| commit | stages |", "|---|---|"]
+    lines += [f"| `{c}` | {', '.join(stages)} |" for c, stages in by_commit.items()]
+    return lines
+
+
+def _check_clean(profile: Profile, cache: Path) -> None:
+    # --require-clean: this code is committed, and every finished stage came from it.
+    commit = git_commit()
+    if commit.endswith("-dirty") or commit == "unknown":
+        raise SystemExit(
+            f"--require-clean: the code is at {commit!r}; commit your changes (or drop the flag)"
+        )
+    others = {s: c for s, c in _stage_commits(profile, cache).items() if c != commit}
+    if others:
+        listed = "; ".join(f"{s}: {c}" for s, c in sorted(others.items()))
+        raise SystemExit(
+            f"--require-clean: {cache} holds stages from other code than {commit} ({listed}); "
+            "delete them (their folder and .done marker, or fit/*.json), pass another "
+            "--cache-dir, or drop the flag to mix them (the report then lists the commits)"
+        )
 
 
 def _fit_section(profile: Profile, cache: Path) -> list[str]:
@@ -622,12 +708,28 @@ def _stage_clock(cache: Path, stage: str) -> Iterator[None]:
         ledger = _read_json(cache / STAGE_SECONDS_FILE)
         ledger[stage] = round(ledger.get(stage, 0.0) + time.perf_counter() - started, 1)
         _write_json(cache / STAGE_SECONDS_FILE, ledger)
+        commits, commit = _read_json(cache / STAGE_COMMITS_FILE), git_commit()
+        if commit not in commits.setdefault(stage, []):
+            commits[stage].append(commit)
+        _write_json(cache / STAGE_COMMITS_FILE, commits)
+
+
+def _marker(path: Path) -> Path:
+    return path.with_name(path.name + ".done")
 
 
 def _done(path: Path) -> bool:
-    return path.with_name(path.name + ".done").is_file()
+    return _marker(path).is_file()
 
 
 def _mark_done(path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_name(path.name + ".done").write_text(time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+    # JSON with the commit the stage finished at; markers written before held a bare time.
+    finished = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "commit": git_commit()}
+    _write_json(_marker(path), finished)
+
+
+def _marker_commit(marker: Path) -> str | None:
+    try:
+        return json.loads(marker.read_text()).get("commit")
+    except (json.JSONDecodeError, AttributeError):  # an old marker: a timestamp line
+        return None

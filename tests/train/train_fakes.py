@@ -91,3 +91,42 @@ def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
         wrap=lambda model: model,
         execute_steps=2,
     )
+
+
+# --- a small recorded dataset for the real methods (tiny TacVLA, Diffusion Policy) ----------
+
+# Reduced sizes that keep a real method's training step in tens of milliseconds.
+REAL_METHOD_OVERRIDES: dict[str, tuple[str, ...]] = {
+    "tacvla": ("max_state_dim=8", "action_horizon=4"),
+    "diffusion_policy": ("unet.down_dims=[16,32]", "resnet_width=8", "image_feature_dim=16"),
+}
+
+
+def write_tiny_dataset(root: Path, episodes: int = 2, length: int = 10) -> Path:
+    """A LeRobot v3 dataset of random 32 px frames (state 4, action 3), pressed now and then."""
+    import numpy as np
+
+    from tacvla.data.lerobot_v3 import LeRobotV3Writer
+
+    features = {
+        key: {"dtype": "video", "shape": [32, 32, 3], "names": None} for key in keys.IMAGE_KEYS
+    }
+    features[keys.STATE] = {"dtype": "float32", "shape": [STATE_DIM], "names": None}
+    features[keys.TACTILE] = {"dtype": "float32", "shape": list(keys.TACTILE_SHAPE)}
+    features[keys.ACTION] = {"dtype": "float32", "shape": [ACTION_DIM], "names": None}
+    rng = np.random.default_rng(0)
+    with LeRobotV3Writer(root, keys.FPS, features) as writer:
+        for _ in range(episodes):
+            for frame in range(length):
+                tactile = np.zeros(keys.TACTILE_SHAPE, np.float32)
+                tactile[4:8, 2:6] = 60.0 * (frame % 3 == 0)  # closes the gate every third frame
+                writer.add_frame(
+                    {
+                        **{k: rng.integers(0, 256, (32, 32, 3), np.uint8) for k in keys.IMAGE_KEYS},
+                        keys.STATE: rng.standard_normal(STATE_DIM).astype(np.float32),
+                        keys.TACTILE: tactile,
+                        keys.ACTION: rng.standard_normal(ACTION_DIM).astype(np.float32),
+                    }
+                )
+            writer.save_episode("Pick it up.")
+    return root

@@ -1,0 +1,103 @@
+"""Exact resume and DDP with real methods (the tiny TacVLA and Diffusion Policy at reduced
+sizes), not only the 2-layer fake: their RNG use (flow-matching noise and time, diffusion
+noise and timesteps, image crops) must survive a checkpoint and stay in step across workers."""
+
+import os
+import socket
+from dataclasses import replace
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from safetensors.torch import load_file, save_file
+from train_fakes import REAL_METHOD_OVERRIDES, write_tiny_dataset
+
+from tacvla.checkpoint import load_checkpoint
+from tacvla.methods import get_method
+from tacvla.train import TrainConfig, load_training_data, train
+from tacvla.train.metrics import read_metrics
+
+METHODS = sorted(REAL_METHOD_OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    return write_tiny_dataset(tmp_path_factory.mktemp("data") / "tiny")
+
+
+def _config(method: str, output_dir, **kw) -> TrainConfig:
+    base = dict(
+        method=method,
+        model_override=REAL_METHOD_OVERRIDES[method],
+        output_dir=str(output_dir),
+        steps=4,
+        batch_size=4,
+        warmup_steps=1,
+        save_every=2,
+        log_every=1,
+        seed=1,
+        ema_decay=0.0,
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+def _train(config: TrainConfig, root) -> None:
+    method = get_method(config.method)
+    horizon = config.parsed_overrides().get("action_horizon")
+    dataset, collate_fn, stats = load_training_data(method, [str(root)], horizon)
+    train(config, dataset, collate_fn, stats, method)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_resume_is_bitwise_for_a_real_method(tmp_path, dataset_root, method):
+    _train(_config(method, tmp_path / "full"), dataset_root)
+    _train(_config(method, tmp_path / "cut", stop_after=2), dataset_root)
+    _train(_config(method, tmp_path / "cut", resume=True), dataset_root)
+    losses = {
+        run: [(r["step"], r["loss"]) for r in read_metrics(tmp_path / run / "metrics.jsonl")]
+        for run in ("full", "cut")
+    }
+    assert len(losses["full"]) == 4 and losses["cut"] == losses["full"]
+    a, _ = load_checkpoint(tmp_path / "full" / "checkpoints/last")
+    b, _ = load_checkpoint(tmp_path / "cut" / "checkpoints/last")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, port: int, root: str, out: str) -> None:
+    torch.set_num_threads(1)
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2",
+        LOCAL_RANK=str(rank),
+    )  # fmt: skip
+    for name in METHODS:
+        method = get_method(name)
+        built = []
+        build = method.build
+
+        def keep(config_name, stats, overrides, build=build, built=built):
+            built.append(build(config_name, stats, overrides))
+            return built[-1]
+
+        config = _config(name, os.path.join(out, name), steps=3, save_every=3)
+        horizon = config.parsed_overrides().get("action_horizon")
+        dataset, collate_fn, stats = load_training_data(method, [root], horizon)
+        train(config, dataset, collate_fn, stats, replace(method, build=keep))
+        save_file(
+            {k: v.contiguous() for k, v in built[0].state_dict().items()},
+            os.path.join(out, f"{name}_rank{rank}.safetensors"),
+        )
+
+
+def test_two_gloo_workers_keep_real_methods_in_sync(tmp_path, dataset_root):
+    mp.spawn(_ddp_worker, args=(_free_port(), str(dataset_root), str(tmp_path)), nprocs=2)
+    for name in METHODS:
+        rank0 = load_file(str(tmp_path / f"{name}_rank0.safetensors"))
+        rank1 = load_file(str(tmp_path / f"{name}_rank1.safetensors"))
+        assert rank0.keys() == rank1.keys()
+        assert all(torch.equal(rank0[k], rank1[k]) for k in rank0), name
