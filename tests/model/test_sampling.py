@@ -25,17 +25,23 @@ def test_sample_actions_shape_and_unnormalized_range(make_model, make_batch):
     assert torch.isfinite(actions).all()
 
 
-def test_loss_ignores_padded_chunk_steps_and_action_dims(make_model, make_batch, monkeypatch):
-    model = make_model()
-    horizon = model.config.action_horizon
-    # A fixed prediction isolates the loss masking from the model (action tokens attend to
-    # each other, so padded steps do change the prediction at real steps).
+def _padded_batch_and_zero_velocity(make_model, make_batch, monkeypatch, **overrides):
+    """A model predicting velocity 0 and a batch of 2 whose last chunk step is padding. The
+    fixed prediction isolates the loss masking from the model (action tokens attend to each
+    other, so padded steps do change the prediction at real steps)."""
+    model = make_model(**overrides)
     monkeypatch.setattr(
         model, "predict_velocity", lambda prefix, x, t, kv_cache=None: torch.zeros_like(x)
     )
     batch = make_batch(model, 2)
-    batch[keys.ACTION_IS_PAD] = torch.zeros(2, horizon, dtype=torch.bool)
+    batch[keys.ACTION_IS_PAD] = torch.zeros(2, model.config.action_horizon, dtype=torch.bool)
     batch[keys.ACTION_IS_PAD][:, -1] = True
+    return model, batch
+
+
+def test_loss_ignores_padded_chunk_steps_and_action_dims(make_model, make_batch, monkeypatch):
+    model, batch = _padded_batch_and_zero_velocity(make_model, make_batch, monkeypatch)
+    horizon = model.config.action_horizon
 
     def loss_with(actions):
         torch.manual_seed(0)
@@ -58,14 +64,10 @@ def test_loss_ignores_padded_chunk_steps_and_action_dims(make_model, make_batch,
 
 
 def test_loss_on_padded_steps_is_lerobots_mean_over_every_step(make_model, make_batch, monkeypatch):
-    model = make_model(loss_on_padded_steps=True)
-    horizon = model.config.action_horizon
-    monkeypatch.setattr(
-        model, "predict_velocity", lambda prefix, x, t, kv_cache=None: torch.zeros_like(x)
+    model, batch = _padded_batch_and_zero_velocity(
+        make_model, make_batch, monkeypatch, loss_on_padded_steps=True
     )
-    batch = make_batch(model, 2)
-    batch[keys.ACTION_IS_PAD] = torch.zeros(2, horizon, dtype=torch.bool)
-    batch[keys.ACTION_IS_PAD][:, -1] = True
+    horizon = model.config.action_horizon
     noise = torch.randn(2, horizon, model.config.max_action_dim)
     time = torch.tensor([0.3, 0.8])
     loss = model.compute_loss(batch, noise=noise, time=time)
