@@ -69,13 +69,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank: int, port: int, root: str, out: str) -> None:
+def _ddp_worker(rank: int, ports: list[int], root: str, out: str) -> None:
     torch.set_num_threads(1)
-    os.environ.update(
-        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2",
-        LOCAL_RANK=str(rank),
-    )  # fmt: skip
-    for name in METHODS:
+    os.environ.update(MASTER_ADDR="127.0.0.1", RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    for name, port in zip(METHODS, ports, strict=True):
+        # A fresh rendezvous port per run: the last run's store may still hold its port.
+        os.environ["MASTER_PORT"] = str(port)
         method = get_method(name)
         built = []
         build = method.build
@@ -94,8 +93,10 @@ def _ddp_worker(rank: int, port: int, root: str, out: str) -> None:
         )
 
 
+@pytest.mark.timeout(300)
 def test_two_gloo_workers_keep_real_methods_in_sync(tmp_path, dataset_root):
-    mp.spawn(_ddp_worker, args=(_free_port(), str(dataset_root), str(tmp_path)), nprocs=2)
+    ports = [_free_port() for _ in METHODS]
+    mp.spawn(_ddp_worker, args=(ports, str(dataset_root), str(tmp_path)), nprocs=2)
     for name in METHODS:
         rank0 = load_file(str(tmp_path / f"{name}_rank0.safetensors"))
         rank1 = load_file(str(tmp_path / f"{name}_rank1.safetensors"))

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from tacvla import keys
-from tacvla.baselines.config import NoiseConfig, TrainingDefaults, UnetConfig
+from tacvla.baselines.config import NoiseConfig, TactileConfig, TrainingDefaults, UnetConfig
 from tacvla.baselines.diffusion_head import DiffusionHead
 from tacvla.baselines.normalize import MinMaxNormalizer
 
@@ -67,6 +67,8 @@ class BaselineConfig(Protocol):
     def noise(self) -> NoiseConfig: ...
     @property
     def training(self) -> TrainingDefaults: ...
+    @property
+    def tactile(self) -> TactileConfig: ...
 
 
 class DiffusionBaseline(nn.Module):
