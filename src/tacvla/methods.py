@@ -64,6 +64,9 @@ class Method:
     wrap: Callable[[PolicyModel], ChunkPolicy]
     execute_steps: int  # k of the H predicted actions run open-loop before re-planning
     supports_lora: bool = False
+    # The model config has the `tactile.contact_*` fields: training sets them from the
+    # datasets' recorded pad rule (`tacvla.train.with_datasets_contact_rule`).
+    gates_on_contact: bool = True
     fixed_overrides: Mapping[str, Any] = field(default_factory=dict)
     # (config name, overrides) -> what the data loader caches per frame in place of images
     # (a frozen vision tower's cells), or None; None here: the method always reads images.
@@ -334,6 +337,7 @@ register(
         load=_load_privileged_mlp,
         wrap=_wrap_privileged_mlp,
         execute_steps=5,  # as TacVLA: the same chunks and broker
+        gates_on_contact=False,  # reads the tactile map, has no gate
     )
 )
 register(

@@ -1,9 +1,11 @@
 import json
+import logging
 from dataclasses import replace
 
 import pytest
 from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_env
 
+from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
 
@@ -64,6 +66,21 @@ def test_evaluation_resumes_per_episode(tmp_path, exported):
     assert len(read_records(path)) == 12
 
 
+class RobotPadReachEnv(ReachEnv):
+    contact_rule = VITAC_PAD
+
+
+def test_a_policy_trained_on_another_pads_rule_is_reported(tmp_path, exported, caplog):
+    plan = _plan(tasks=("tight_shaft",), seeds=(100,))
+    with caplog.at_level(logging.WARNING, logger="tacvla.contact_rule"):
+        evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "same")
+        assert not caplog.records  # the scripted policy gates as the reach env's pad
+        robot_pad = replace(plan, env_factory=lambda *args: (RobotPadReachEnv(), "reach"))
+        evaluate(PolicySource(checkpoint=exported), robot_pad, tmp_path / "other")
+    assert [r.getMessage().split(":")[0] for r in caplog.records] == ["eval tight_shaft"] * 2
+    assert "above 5" in caplog.text and "above 20" in caplog.text
+
+
 def test_parallel_workers_give_the_same_records(tmp_path, exported):
     plan = _plan(conditions=("nominal",))
     serial = evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "serial")
@@ -116,3 +133,19 @@ def test_a_remote_policy_is_evaluated_through_the_server(tmp_path):
         (r.seed, r.success, r.steps) for r in local
     ]
     assert {r.method for r in remote} == {"remote"}
+
+
+def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
+    # README: demonstrations use seeds from 0, evaluation seeds from 1,000,000.
+    import tacvla.evaluate
+
+    plans = []
+
+    def capture(source, plan, output):
+        plans.append(plan)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(tacvla.evaluate, "evaluate", capture)
+    with pytest.raises(SystemExit):
+        tacvla.evaluate.main([exported, "--episodes", "3"])
+    assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)

@@ -11,7 +11,7 @@ from websockets.sync.client import connect
 
 from tacvla import keys
 from tacvla.serve.protocol import pack, unpack
-from tacvla.serve.server import PolicyServer, main, serve_in_background
+from tacvla.serve.server import PolicyServer, ServeArgs, main, serve_in_background
 from tacvla.serve.testing import EchoPolicy
 
 pytestmark = pytest.mark.timeout(60)
@@ -265,3 +265,11 @@ def test_api_key_file_and_environment(tmp_path, monkeypatch):
     (tmp_path / "empty").write_text("")
     with pytest.raises(ValueError, match="holds no key"):
         resolve_api_key(None, tmp_path / "empty")
+
+
+def test_the_server_binds_loopback_by_default(policy):
+    # README: `tacvla serve` binds 127.0.0.1 unless --host says otherwise.
+    assert ServeArgs().host == "127.0.0.1"
+    with serve_in_background(policy) as background:
+        sockets = background.server._server.sockets
+        assert {sock.getsockname()[0] for sock in sockets} == {"127.0.0.1"}

@@ -22,6 +22,7 @@ from typing import Literal
 
 from tacvla import keys
 from tacvla.config_fields import NON_NEGATIVE
+from tacvla.contact_rule import VITAC_PAD, ContactRule
 
 TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
@@ -116,15 +117,16 @@ class TactileConfig:
     token_grid: tuple[int, int] = (6, 6)
     hidden_dim: int = 256  # MLP width of the tactile tokenizer
     token_dim: int = 64  # per-token width before the projection to the backbone width
-    # Contact = more than `contact_min_count` taxels above `contact_threshold` (raw sensor
-    # units, 0-255 scale, baseline and noise floor subtracted). The paper does not publish
-    # either value. These defaults are for real pads (and equal `hardware.calibration`'s);
-    # the simulator's pad reads 150 counts/N with 0.8-count noise, so sim runs override them
-    # with `tacvla.sim.DEFAULT_CONTACT_THRESHOLD` / `_MIN_TAXELS` (5.0 / 2): e.g.
-    # `tactile.contact_threshold=5.0 tactile.contact_min_count=2`, which opens on a 2 x 2
-    # patch at ~0.26 N where 20 / 3 needs ~0.68 N.
-    contact_threshold: float = 20.0
-    contact_min_count: int = field(default=3, metadata=NON_NEGATIVE)
+    # The contact rule (`tacvla.contact_rule`): more than `contact_min_count` taxels above
+    # `contact_threshold`. Training sets both from its datasets' recorded pad rule
+    # (`tacvla.train`); these defaults, the real 3D-ViTac-style pad's, apply to datasets that
+    # record none and to models built outside training.
+    contact_threshold: float = VITAC_PAD.threshold
+    contact_min_count: int = field(default=VITAC_PAD.min_count, metadata=NON_NEGATIVE)
+
+    @property
+    def contact_rule(self) -> ContactRule:
+        return ContactRule(self.contact_threshold, self.contact_min_count)
 
 
 @dataclass(frozen=True)
@@ -145,6 +147,10 @@ class ModelConfig:
     max_action_dim: int = 32
     max_state_dim: int = 32
     num_sampling_steps: int = 10
+    # Chunk steps past an episode's end (`keys.ACTION_IS_PAD`, holding the repeated last
+    # action) are left out of the flow-matching loss: they are not demonstrated. True gives
+    # LeRobot's pi0.5 loss instead, the mean over every step (padded ones included).
+    loss_on_padded_steps: bool = False
     normalization: NormalizationMode = "quantile"
     # How the state enters the prefix. "prompt" is pi0.5's: the normalized state as 256-bin
     # integers written into the prompt, which pi05_base reads through its pretrained

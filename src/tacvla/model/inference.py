@@ -4,7 +4,7 @@
 The contact flag goes through an optional debouncer (off by default) and then overrides the
 model's detector for that frame. When the gate is closed the tactile tokens are left out of
 the sequence entirely (`drop_closed_tactile`), which gives the same actions as keeping them
-masked and skips their cost.
+masked, to float rounding, and skips their cost.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from tacvla import keys
+from tacvla.contact_rule import METADATA_KEY
 from tacvla.interface import InferResult
 from tacvla.model.build import build_policy_model, load_pretrained
 from tacvla.model.fakes import fake_stats
@@ -59,9 +60,7 @@ class TacVLAChunkPolicy:
         if self.model.environment_normalizer is not None:  # diagnostic models only
             dim = self.model.environment_normalizer.dim
             spec[keys.ENVIRONMENT_STATE] = {"shape": [dim], "dtype": "float32"}
-        if config.tactile_mode != "none":
-            spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
-        return {
+        metadata: dict[str, Any] = {
             "action_horizon": config.action_horizon,
             "action_dim": self.model.action_dim,
             "prompt": self.prompt,
@@ -69,6 +68,11 @@ class TacVLAChunkPolicy:
             "model_config": config.name,
             "tactile_mode": config.tactile_mode,
         }
+        if config.tactile_mode != "none":
+            spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
+            # The rule its gate was trained with, for `contact_rule.check_pad_rule`.
+            metadata[METADATA_KEY] = config.tactile.contact_rule.as_dict()
+        return metadata
 
     def reset(self) -> None:
         self.debouncer.reset()
