@@ -76,6 +76,13 @@ RECIPES: dict[str, Recipe] = {
         lr=3e-4,
         ema_decay=0.99,
     ),
+    "privileged_long": Recipe(
+        "tacvla_privileged",
+        (*TINY, "state_input=token"),
+        "privileged_tacvla trained 3x longer (9,000 steps, about 105 epochs of one task)",
+        steps=9000,
+        lr=3e-4,
+    ),
     "pixels_state_prompt": Recipe(
         "tacvla",
         TINY,
