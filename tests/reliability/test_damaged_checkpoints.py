@@ -19,6 +19,7 @@ from safetensors.torch import load_file, save_file
 from tacvla import cli
 from tacvla.checkpoint import CONFIG_FILE, MANIFEST_FILE, WEIGHTS_FILE, CheckpointError
 from tacvla.config_fields import ConfigError
+from tacvla.contact_rule import SIM_PAD
 from tacvla.evaluate.rollout import run_episode
 from tacvla.interface import NonFiniteActionError
 from tacvla.methods import get_method, load_exported
@@ -156,6 +157,8 @@ class _NaNPolicy(EchoPolicy):
 
 class _StillEnv:
     """An env that never changes; only its first observation matters here."""
+
+    contact_rule = SIM_PAD  # what run_episode reads of a pad without `contact_true`
 
     def __init__(self, observation):
         self.observation = observation
