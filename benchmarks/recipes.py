@@ -76,6 +76,18 @@ RECIPES: dict[str, Recipe] = {
         lr=3e-4,
         ema_decay=0.99,
     ),
+    "privileged_expert_state": Recipe(
+        "tacvla_privileged",
+        (*TINY, "state_input=expert"),
+        "privileged_tacvla with the state (and pose) added to every action token's input",
+        lr=3e-4,
+    ),
+    "pixels_expert_state": Recipe(
+        "tacvla",
+        (*TINY, "state_input=expert"),
+        "TacVLA tiny from pixels, the state added to every action token's input",
+        lr=3e-4,
+    ),
     "privileged_long": Recipe(
         "tacvla_privileged",
         (*TINY, "state_input=token"),

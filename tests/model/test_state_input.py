@@ -38,23 +38,27 @@ def test_token_state_leaves_the_prompt_and_takes_one_prefix_token(make_model, ma
     images = len(token.config.cameras) * token.config.vision.tokens_per_image
     assert prefix.tokens.shape[1] == images + used + 1 + token.config.num_tactile_tokens
     assert token.config.prefix_len == digits.config.prefix_len + 1
+    expert = make_model(state_input="expert")
+    expert_obs = expert.make_observation(batch)
+    assert expert.embed_prefix(expert_obs).tokens.shape[1] == prefix.tokens.shape[1] - 1
 
 
-def test_token_state_reaches_the_actions(make_model, make_batch):
-    model = make_model(state_input="token")
+@pytest.mark.parametrize("state_input", ["token", "expert"])
+def test_projected_state_reaches_the_actions(make_model, make_batch, state_input):
+    model = make_model(state_input=state_input)
     batch = make_batch(model)
     moved = {**batch, keys.STATE: batch[keys.STATE].flip(0)}
     before, after = _actions(model, batch), _actions(model, moved)
     assert (before - after).abs().max() > 1e-3
-    # ... through the state token only: zero its projection and the state no longer matters
+    # ... through its projection only: zero it and the state no longer matters
     with torch.no_grad():
         model.state_proj.weight.zero_()
     torch.testing.assert_close(_actions(model, batch), _actions(model, moved))
 
 
 def test_state_projection_trains_fully_under_lora(tiny_config):
-    config = tiny_config.replace(state_input="token")
-    assert STATE_PROJECTION in config.fully_trained_modules
+    for mode in ("token", "expert"):
+        assert STATE_PROJECTION in tiny_config.replace(state_input=mode).fully_trained_modules
     assert STATE_PROJECTION not in tiny_config.fully_trained_modules
 
 

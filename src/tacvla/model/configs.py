@@ -28,7 +28,7 @@ TactileMode = Literal["gated", "ungated", "graded", "none"]
 GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
-StateInput = Literal["prompt", "token"]
+StateInput = Literal["prompt", "token", "expert"]
 VisionEncoder = Literal["siglip", "efficientnet_lite0"]
 
 # The projections LoRA wraps in both transformers (REFERENCE section 2).
@@ -47,7 +47,7 @@ VISION_PREFIXES = (f"{BACKBONE_PREFIX}.vision_tower", f"{BACKBONE_PREFIX}.multi_
 EXPERT_PREFIX = "paligemma_with_expert.gemma_expert.model"
 HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
 TACTILE_PREFIX = "tactile_encoder"
-STATE_PROJECTION = "state_proj"  # the state token's projection (state_input "token")
+STATE_PROJECTION = "state_proj"  # the state's projection (state_input "token" / "expert")
 GATE_PREFIX = "gate"  # the contact gate; it has parameters in mode "graded" only
 CNN_STRIDE, CNN_CHANNELS = 16, 112  # EfficientNet-Lite0's stride-16 map
 
@@ -157,8 +157,10 @@ class ModelConfig:
     # tokenizer and language model. "token": one prefix token after the prompt, a learned
     # projection of the normalized, padded state (pi0's `state_proj`, moved from the suffix
     # into the prefix so the KV cache holds it); the prompt is then the instruction alone.
-    # A model trained from scratch on one character per token must first learn to read
-    # numbers from digit strings; results/diagnosis/ measures what that costs.
+    # "expert": a learned projection of the state is added to every action token's input
+    # (the action expert reads it directly, as pi0's suffix state token lets it); the prompt
+    # is the instruction alone. A model trained from scratch on one character per token must
+    # first learn to read numbers from digit strings; results/diagnosis/ measures the options.
     state_input: StateInput = "prompt"
     # Diagnostic only (results/diagnosis/): the simulator's privileged object pose
     # (`keys.ENVIRONMENT_STATE`) is appended to the state, which isolates perception from
@@ -233,7 +235,7 @@ class ModelConfig:
         adaRMS dense layers stay frozen with the rest of it, as openpi's LoRA freeze filter
         does."""
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
-        if self.state_input == "token":
+        if self.state_input != "prompt":
             modules += (STATE_PROJECTION,)
         if self.vision.encoder == "efficientnet_lite0":  # the CNN stays frozen
             modules += (f"{BACKBONE_PREFIX}.vision_tower.position_embedding", VISION_PREFIXES[1])

@@ -65,6 +65,7 @@ class Prefix:
     activity: torch.Tensor
     gate: torch.Tensor
     key_bias: torch.Tensor | None = None
+    state: torch.Tensor | None = None  # (B, S), for the action tokens (state_input "expert")
 
     def padded_key_bias(self, extra: int) -> torch.Tensor | None:
         """(B, P + extra) key bias with zeros for `extra` keys after the prefix, or None."""
@@ -120,8 +121,10 @@ class TacVLAPolicyModel(nn.Module):
         self.time_mlp_in = nn.Linear(expert_width, expert_width)
         self.time_mlp_out = nn.Linear(expert_width, expert_width)
         self.state_proj: nn.Linear | None = None
-        if config.state_input == "token":
+        if config.state_input == "token":  # one prefix token
             self.state_proj = nn.Linear(config.max_state_dim, width)
+        elif config.state_input == "expert":  # added to every action token
+            self.state_proj = nn.Linear(config.max_state_dim, expert_width)
 
         tac = config.tactile
         self.contact_detector = ContactDetector(tac.contact_rule)
@@ -193,7 +196,8 @@ class TacVLAPolicyModel(nn.Module):
         tokens.append(model.language_model.embed(observation.prompt_tokens[:, :used]))
         attendable.append(prompt_mask)
         structural.append(prompt_mask)
-        if self.state_proj is not None:
+        if self.config.state_input == "token":
+            assert self.state_proj is not None
             tokens.append(self.state_proj(observation.state)[:, None])  # (B, 1, D)
             state_valid = torch.ones_like(prompt_mask[:, :1])
             attendable.append(state_valid)
@@ -228,15 +232,21 @@ class TacVLAPolicyModel(nn.Module):
             activity=activity,
             gate=gate,
             key_bias=key_bias,
+            state=observation.state if self.config.state_input == "expert" else None,
         )
 
     def embed_suffix(
-        self, noisy_actions: torch.Tensor, time: torch.Tensor
+        self, noisy_actions: torch.Tensor, time: torch.Tensor, state: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, H, A) noisy actions, (B,) time -> action tokens (B, H, De), adaRMS cond (B, De)."""
+        """(B, H, A) noisy actions, (B,) time -> action tokens (B, H, De), adaRMS cond (B, De);
+        `state` (B, S) is added to every action token (`state_input="expert"`)."""
         time_emb = sincos_time_embedding(time, self.config.expert.width).to(noisy_actions.dtype)
         cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
-        return self.action_in_proj(noisy_actions), cond
+        tokens = self.action_in_proj(noisy_actions)  # (B, H, De)
+        if state is not None:
+            assert self.state_proj is not None
+            tokens = tokens + self.state_proj(state)[:, None]
+        return tokens, cond
 
     def _suffix_layout(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
         """(mask (B, H, P + H), positions (B, H)) of the action tokens."""
@@ -256,7 +266,7 @@ class TacVLAPolicyModel(nn.Module):
         kv_cache: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
         """(B, H, A) velocity field; recomputes the prefix unless `kv_cache` holds it."""
-        suffix_tokens, cond = self.embed_suffix(noisy_actions, time)
+        suffix_tokens, cond = self.embed_suffix(noisy_actions, time, prefix.state)
         suffix_mask, suffix_positions = self._suffix_layout(prefix)
         key_bias = prefix.padded_key_bias(suffix_tokens.shape[1])  # (B, P + H) or None
         if kv_cache is not None:

@@ -1,0 +1,158 @@
+"""The probes behind `results/diagnosis/`: where the image policies' failure lives.
+
+    python benchmarks/diagnosis_probes.py --out results/diagnosis/probes.json
+
+Every probe rolls out on validation seeds from `seeds.SELECTION_SEED_START` (never the
+evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50 demos):
+
+- `replay`: the recorded actions of training demonstrations, replayed open-loop from their
+  seeds. All succeed if the action interface and the simulator are deterministic and sound.
+- `execute_steps`: one policy's success for k of its H actions run per chunk.
+- `noise_scale`: a TacVLA policy's success when the flow starts from `scale * N(0, I)`
+  instead of `N(0, I)` (0: deterministic); how much the sampler's spread costs.
+- `grip_modes`: the gripper command while the pad touches, demonstrations vs a policy, in
+  three bins (open < 0.05 <= between < 0.55 <= closed): an MSE regressor averages the
+  expert's open and closed modes into commands the expert never gives.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import tyro
+
+from tacvla import keys
+from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+from tacvla.data.seeds import SELECTION_SEED_START
+from tacvla.evaluate.rollout import run_episode
+from tacvla.evaluate.runner import EnvNeeds, sim_env
+from tacvla.methods import load_exported
+from tacvla.provenance import write_result_json
+from tacvla.serve.broker import ActionChunkBroker
+from tacvla.sim import make_env
+
+GRIP_BINS = [-1.0, 0.05, 0.55, 1.01]
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: str = "results/diagnosis/probes.json"
+    tasks: tuple[str, ...] = ("tight_shaft", "in_box")
+    data_dir: str = "cache/benchmark/full/data"
+    runs_dir: str = "cache/recipes"
+    episodes: int = 20
+    replay_episodes: int = 20
+    execute_policy: str = "privileged_mlp"
+    execute_steps: tuple[int, ...] = (1, 2, 5, 10)
+    noise_policies: tuple[str, ...] = ("privileged_tacvla", "effnet_state_token")
+    noise_scales: tuple[float, ...] = (0.0, 0.5, 1.0)
+    grip_policy: str = "privileged_mlp"
+
+
+def _policy_dir(args: Args, recipe: str, task: str) -> Path:
+    return Path(args.runs_dir) / recipe / task / "policy"
+
+
+def replay(args: Args, task: str) -> dict[str, Any]:
+    dataset = LeRobotV3Dataset(Path(args.data_dir) / task)
+    actions = dataset.frames()[keys.ACTION]
+    wins = 0
+    episodes = min(args.replay_episodes, dataset.num_episodes)
+    for index in range(episodes):
+        start, stop = dataset.episode_range(index)
+        env = make_env(task, image_size=32)
+        env.reset(seed=int(dataset.episodes[index]["tacvla/seed"]))
+        for action in actions[start:stop]:
+            *_, info = env.step(action)
+        wins += bool(info["success"])
+        env.close()
+    return {"successes": wins, "episodes": episodes}
+
+
+def _success(policy: Any, method: Any, task: str, k: int, episodes: int) -> dict[str, int]:
+    needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
+    env, prompt = sim_env(task, "nominal", 96, needs)
+    seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + episodes)
+    wins = sum(run_episode(policy, env, seed, k, prompt)["success"] for seed in seeds)
+    env.close()
+    return {"successes": int(wins), "episodes": episodes}
+
+
+def execute_steps(args: Args, task: str) -> dict[str, Any]:
+    method, model = load_exported(_policy_dir(args, args.execute_policy, task))
+    policy = method.wrap(model)
+    return {
+        "policy": args.execute_policy,
+        **{f"k={k}": _success(policy, method, task, k, args.episodes) for k in args.execute_steps},
+    }
+
+
+def noise_scale(args: Args, task: str, recipe: str) -> dict[str, Any]:
+    method, model = load_exported(_policy_dir(args, recipe, task))
+    policy = method.wrap(model)
+    sample = model.sample
+    shape = (1, model.config.action_horizon, model.config.max_action_dim)
+    results: dict[str, Any] = {"policy": recipe}
+    for scale in args.noise_scales:
+        # The chunk policy calls model.sample(observation, ...) without noise: give it ours.
+        model.sample = lambda obs, scale=scale, **kw: sample(  # type: ignore[method-assign]
+            obs, noise=scale * torch.randn(shape), **kw
+        )
+        results[f"scale={scale}"] = _success(
+            policy, method, task, method.execute_steps, args.episodes
+        )
+    model.sample = sample  # type: ignore[method-assign]
+    return results
+
+
+def grip_modes(args: Args, task: str) -> dict[str, Any]:
+    from tacvla.contact_rule import SIM_PAD
+
+    frames = LeRobotV3Dataset(Path(args.data_dir) / task).frames()
+    touching = SIM_PAD.contact(frames[keys.TACTILE])
+    demos = np.histogram(frames[keys.ACTION][touching, 6], GRIP_BINS)[0]
+    method, model = load_exported(_policy_dir(args, args.grip_policy, task))
+    policy, commands = method.wrap(model), []
+    needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
+    env, prompt = sim_env(task, "nominal", 96, needs)
+    for seed in range(SELECTION_SEED_START, SELECTION_SEED_START + 5):
+        obs, _ = env.reset(seed=seed)
+        broker = ActionChunkBroker(policy, method.execute_steps)
+        broker.reset()
+        done = False
+        while not done:
+            action = broker.step({**obs, keys.PROMPT: prompt})["action"]
+            if SIM_PAD.contact(np.asarray(obs[keys.TACTILE])):
+                commands.append(float(action[6]))
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated or info["success"]
+    rollouts = np.histogram(commands, GRIP_BINS)[0]
+
+    def fractions(counts: np.ndarray) -> dict[str, float]:
+        total = max(1, int(counts.sum()))
+        names = ("open", "between", "closed")
+        return {n: round(int(c) / total, 3) for n, c in zip(names, counts, strict=True)}
+
+    return {"policy": args.grip_policy, "demos": fractions(demos), "rollouts": fractions(rollouts),
+            "rollout_steps": len(commands)}  # fmt: skip
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    torch.set_num_threads(1)
+    result: dict[str, Any] = {"args": dataclasses.asdict(args), "seed_start": SELECTION_SEED_START}
+    for task in args.tasks:
+        probes = {"replay": replay(args, task), "execute_steps": execute_steps(args, task)}
+        probes["noise_scale"] = [noise_scale(args, task, r) for r in args.noise_policies]
+        probes["grip_modes"] = grip_modes(args, task)
+        result[task] = probes
+        print(task, probes, flush=True)
+    write_result_json(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
