@@ -71,7 +71,7 @@ def test_privileged_chunk_policy_reads_the_pose(recorded, tmp_path):
 
     data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
     torch.manual_seed(0)
-    policy = PrivilegedChunkPolicy(build_privileged_mlp("default", data.stats, {}))
+    policy = PrivilegedChunkPolicy(build_privileged_mlp("default", data.stats))
     item = data[0]
     frame = {k: item[k].numpy() for k in (keys.STATE, keys.TACTILE, keys.ENVIRONMENT_STATE)}
     chunk = policy.infer(frame)["actions"]

@@ -125,12 +125,12 @@ class PrivilegedChunkPolicy:
 
 
 def build_privileged_mlp(
-    config_name: str, stats: Mapping[str, Any], overrides: Mapping[str, Any]
+    config_name: str, stats: Mapping[str, Any], **overrides: Any
 ) -> PrivilegedMLP:
     """`config_name` must be "default" (the only config); overrides set config fields."""
     if config_name != "default":
         raise ValueError(f"privileged_mlp has one config, 'default'; got {config_name!r}")
-    return PrivilegedMLP(PrivilegedMLPConfig(**dict(overrides)), stats)
+    return PrivilegedMLP(PrivilegedMLPConfig(**overrides), stats)
 
 
 def save_privileged_mlp(model: PrivilegedMLP, directory: Path) -> Path:

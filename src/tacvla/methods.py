@@ -303,7 +303,7 @@ def _build_privileged_mlp(
 ) -> PolicyModel:
     from tacvla.diagnostics import build_privileged_mlp
 
-    return build_privileged_mlp(config_name, stats, overrides)
+    return build_privileged_mlp(config_name, stats, **overrides)
 
 
 def _save_privileged_mlp(model: Any, directory: Path) -> Any:
