@@ -34,6 +34,7 @@ from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
 from tacvla.evaluate.report import read_records
 from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.evaluate.wilson import wilson_interval
+from tacvla.methods import get_method
 from tacvla.provenance import git_commit
 
 # The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
@@ -258,7 +259,8 @@ def report(args: Args) -> None:
     for name in args.recipes:
         r = RECIPES[name]
         lines.append(
-            f"| {name} | {r.note} | {r.method} | {r.model_config or 'tiny'} "
+            f"| {name} | {r.note} | {r.method} "
+            f"| {r.model_config or get_method(r.method).default_config} "
             f"| {' '.join(r.overrides) or '-'} | {r.steps} "
             f"| {r.batch_size} | {r.ema_decay or '-'} |"
         )
