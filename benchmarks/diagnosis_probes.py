@@ -18,6 +18,7 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +49,11 @@ class Args:
     replay_episodes: int = 20
     execute_policy: str = "privileged_mlp"
     execute_steps: tuple[int, ...] = (1, 2, 5, 10)
-    noise_policies: tuple[str, ...] = ("privileged_tacvla", "effnet_state_token")
+    noise_policies: tuple[str, ...] = (
+        "privileged_flow_mlp",
+        "privileged_tacvla",
+        "effnet_state_token",
+    )
     noise_scales: tuple[float, ...] = (0.0, 0.5, 1.0)
     grip_policy: str = "privileged_mlp"
 
@@ -92,21 +97,30 @@ def execute_steps(args: Args, task: str) -> dict[str, Any]:
 
 
 def noise_scale(args: Args, task: str, recipe: str) -> dict[str, Any]:
+    from tacvla.diagnostics import PrivilegedMLP
+
     method, model = load_exported(_policy_dir(args, recipe, task))
     policy = method.wrap(model)
-    sample = model.sample
-    shape = (1, model.config.action_horizon, model.config.max_action_dim)
     results: dict[str, Any] = {"policy": recipe}
     for scale in args.noise_scales:
-        # The chunk policy calls model.sample(observation, ...) without noise: give it ours.
-        model.sample = lambda obs, scale=scale, **kw: sample(  # type: ignore[method-assign]
-            obs, noise=scale * torch.randn(shape), **kw
-        )
+        # The chunk policies sample without giving noise: patch in ours, scaled.
+        if isinstance(model, PrivilegedMLP):
+            model.sample_actions = functools.partial(  # type: ignore[method-assign]
+                PrivilegedMLP.sample_actions, model, noise_scale=scale
+            )
+        else:
+            shape = (1, model.config.action_horizon, model.config.max_action_dim)
+            model.sample = functools.partial(  # type: ignore[method-assign]
+                _scaled_sample, type(model).sample, model, shape, scale
+            )
         results[f"scale={scale}"] = _success(
             policy, method, task, method.execute_steps, args.episodes
         )
-    model.sample = sample  # type: ignore[method-assign]
     return results
+
+
+def _scaled_sample(sample: Any, model: Any, shape: tuple, scale: float, obs: Any, **kw: Any):
+    return sample(model, obs, noise=scale * torch.randn(shape), **kw)
 
 
 def grip_modes(args: Args, task: str) -> dict[str, Any]:

@@ -63,6 +63,11 @@ RECIPES: dict[str, Recipe] = {
     "privileged_mlp": Recipe(
         "privileged_mlp", note="object pose + state + tactile, MLP: the data's upper bound"
     ),
+    "privileged_flow_mlp": Recipe(
+        "privileged_mlp",
+        ("objective=flow",),
+        "privileged_mlp trained by TacVLA's flow matching and sampled as TacVLA samples",
+    ),
     "privileged_tacvla": Recipe(
         "tacvla_privileged",
         (*TINY, "state_input=token"),

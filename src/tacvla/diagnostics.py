@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from tacvla import keys
 from tacvla.checkpoint import load_checkpoint, save_checkpoint
 from tacvla.interface import InferResult
 from tacvla.model.normalize import Normalizer
+from tacvla.model.policy import TacVLAPolicyModel, sincos_time_embedding
 from tacvla.model.preprocess import as_tensor
 
 
@@ -31,11 +32,17 @@ class PrivilegedMLPConfig:
     action_horizon: int = 10
     hidden_dim: int = 512
     depth: int = 3  # hidden layers
+    # "mse": regress the chunk (one answer per state: it averages the expert's modes).
+    # "flow": TacVLA's objective on the same MLP (noisy chunk and flow time in, velocity
+    # out; pi0.5's time distribution and 10 Euler steps), which separates what flow
+    # matching and its sampler cost from what TacVLA's transformer costs.
+    objective: Literal["mse", "flow"] = "mse"
+    time_dim: int = 32  # sin-cos flow-time features ("flow" only)
 
 
 class PrivilegedMLP(nn.Module):
-    """MLP: (state, object pose, tactile map), all normalized -> (H, A) action chunk; an
-    MSE on normalized actions over the chunk steps inside the episode."""
+    """MLP: (state, object pose, tactile map), all normalized -> (H, A) action chunk, trained
+    by `objective` on normalized actions over the chunk steps inside the episode."""
 
     def __init__(self, config: PrivilegedMLPConfig, stats: Mapping[str, Any]) -> None:
         super().__init__()
@@ -50,6 +57,9 @@ class PrivilegedMLP(nn.Module):
         self.action_dim = self.action_normalizer.dim
         inputs = self.state_normalizer.dim + self.pose_normalizer.dim
         inputs += int(np.prod(keys.TACTILE_SHAPE))
+        self.chunk_size = config.action_horizon * self.action_dim
+        if config.objective == "flow":
+            inputs += self.chunk_size + config.time_dim
         layers: list[nn.Module] = []
         for _ in range(config.depth):
             layers += [nn.Linear(inputs, config.hidden_dim), nn.LayerNorm(config.hidden_dim)]
@@ -62,15 +72,21 @@ class PrivilegedMLP(nn.Module):
     def device(self) -> torch.device:
         return self.action_normalizer.offset.device
 
-    def _predict(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """Normalized (B, H, A) chunk."""
+    def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """(B, S + E + 120) normalized state, pose and tactile map."""
         device = self.device
         state = self.state_normalizer.normalize(as_tensor(batch, keys.STATE, device).float())
         pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
         tactile = self.tactile_normalizer.normalize(as_tensor(batch, keys.TACTILE, device))
-        features = torch.cat(
+        return torch.cat(
             [state, self.pose_normalizer.normalize(pose), tactile.flatten(1).float()], dim=-1
-        )  # (B, S + E + 120)
+        )
+
+    def _head(self, features: torch.Tensor, noisy=None, time=None) -> torch.Tensor:
+        """(B, H, A): the chunk ("mse") or the flow's velocity at (noisy, time) ("flow")."""
+        if self.config.objective == "flow":
+            embedded = sincos_time_embedding(time, self.config.time_dim)
+            features = torch.cat([features, noisy.flatten(1), embedded], dim=-1)
         return self.net(features).unflatten(-1, (self.config.action_horizon, self.action_dim))
 
     def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
@@ -79,12 +95,32 @@ class PrivilegedMLP(nn.Module):
         valid = torch.ones(target.shape[:2], dtype=torch.bool, device=device)  # (B, H)
         if keys.ACTION_IS_PAD in batch:
             valid = ~as_tensor(batch, keys.ACTION_IS_PAD, device).bool()
-        error = ((self._predict(batch) - target) ** 2).mean(dim=-1)  # (B, H)
+        features = self._features(batch)
+        if self.config.objective == "flow":  # TacVLA's flow matching (model.policy)
+            noise = torch.randn_like(target)
+            time = TacVLAPolicyModel.sample_flow_time(len(target)).to(device)
+            t = time[:, None, None]
+            predicted = self._head(features, t * noise + (1 - t) * target, time)
+            target = noise - target
+        else:
+            predicted = self._head(features)
+        error = ((predicted - target) ** 2).mean(dim=-1)  # (B, H)
         return (error * valid).sum() / valid.sum().clamp_min(1)
 
     @torch.no_grad()
-    def sample_actions(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        return self.action_normalizer.unnormalize(self._predict(batch))
+    def sample_actions(
+        self, batch: Mapping[str, Any], steps: int = 10, noise_scale: float = 1.0
+    ) -> torch.Tensor:
+        """(B, H, A) chunks; "flow" starts from `noise_scale * N(0, I)` (1: as trained)."""
+        features = self._features(batch)
+        if self.config.objective == "mse":
+            return self.action_normalizer.unnormalize(self._head(features))
+        shape = (len(features), self.config.action_horizon, self.action_dim)
+        x = noise_scale * torch.randn(shape)
+        for i in range(steps):  # Euler from t = 1 (noise) to t = 0, as TacVLA samples
+            time = torch.full((len(features),), 1.0 - i / steps)
+            x = x - self._head(features, x, time) / steps
+        return self.action_normalizer.unnormalize(x)
 
 
 class PrivilegedChunkPolicy:
