@@ -27,7 +27,7 @@ from tacvla import keys
 from tacvla.methods import load_exported
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import TASKS, make_env
-from tacvla.sim.experts import make_expert
+from tacvla.sim.tasks import make_demonstrator
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +51,7 @@ def _row(who: str, env: Any, action: np.ndarray, step: int) -> str:
 
 
 def _expert(env: Any, seed: int) -> Callable[[dict], np.ndarray]:
-    expert = make_expert(env)
+    expert = make_demonstrator(env)
     expert.reset(seed)
     return expert.act
 

@@ -40,8 +40,6 @@ import tyro
 
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
 from tacvla.evaluate.report import (
-    DISASSEMBLY_TASKS,
-    TASK_LABELS,
     Cell,
     cells_from_records,
     plot_condition_bars,
@@ -51,10 +49,10 @@ from tacvla.evaluate.report import (
 from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.methods import get_method
 from tacvla.provenance import git_commit
+from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_FACTS, TASK_IDS
 
 ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
-TASK_ORDER = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
 STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
 STAGE_COMMITS_FILE = "stage_commits.json"  # per profile: the commits each stage ran at, in order
@@ -76,7 +74,7 @@ class Profile:
 
     name: str
     note: str
-    tasks: tuple[str, ...] = TASK_ORDER
+    tasks: tuple[str, ...] = TASK_IDS
     methods: tuple[str, ...] = ALL_METHODS
     demos_per_task: int = 50
     train_steps: int = 3000
@@ -196,9 +194,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.methods:
         profile = dataclasses.replace(profile, methods=args.methods)
     if args.tasks:
-        unknown = sorted(set(args.tasks) - set(TASK_ORDER))
+        unknown = sorted(set(args.tasks) - set(TASK_IDS))
         if unknown:
-            raise SystemExit(f"unknown task ids {unknown}; expected some of {list(TASK_ORDER)}")
+            raise SystemExit(f"unknown task ids {unknown}; expected some of {list(TASK_IDS)}")
         profile = dataclasses.replace(profile, tasks=args.tasks)
     if args.eval_workers:
         profile = dataclasses.replace(profile, eval_workers=args.eval_workers)
@@ -547,7 +545,7 @@ def _fit_section(profile: Profile, cache: Path) -> list[str]:
         "memorized rather than generalized. Low on both with a failed rollout: it drifts once "
         "its own actions steer.",
         "",
-        "| method | " + " | ".join(TASK_LABELS[t] for t in profile.tasks) + " |",
+        "| method | " + " | ".join(TASK_FACTS[t].label for t in profile.tasks) + " |",
         "|" + "---|" * (len(profile.tasks) + 1),
     ]
     for method in profile.methods:

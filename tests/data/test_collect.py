@@ -66,9 +66,9 @@ class FakeExpert:
 
 
 FAKE_SIM = SimpleNamespace(
-    TASKS={"tight_shaft": SimpleNamespace(prompt=PROMPT)},
+    TASKS={"tight_shaft": SimpleNamespace(facts=SimpleNamespace(prompt=PROMPT))},
     make_env=lambda task, image_size, point_cloud, privileged: FakeEnv(image_size, point_cloud),
-    make_expert=lambda env: FakeExpert(),
+    make_demonstrator=lambda env: FakeExpert(),
     STATE_NAMES=("seed", "t", "half"),
     ACTION_NAMES=tuple(f"a{i}" for i in range(7)),
 )

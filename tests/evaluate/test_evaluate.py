@@ -1,5 +1,7 @@
 import json
 import logging
+import subprocess
+import sys
 from dataclasses import replace
 
 import pytest
@@ -149,3 +151,11 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     with pytest.raises(SystemExit):
         tacvla.evaluate.main([exported, "--episodes", "3"])
     assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)
+
+
+def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():
+    code = (
+        "import sys, tacvla.benchmark, tacvla.evaluate.report; "
+        "assert 'mujoco' not in sys.modules, 'the task table pulled in the simulator'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -4,7 +4,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 
-from tacvla.sim import make_env, make_expert
+from tacvla.sim import make_demonstrator, make_env
 
 
 def run_until(env, expert, phase: str, seed: int = 0, limit: int = 80):
@@ -26,7 +26,7 @@ def env_cache():
     def get(task: str, condition: str = "nominal"):
         if (task, condition) not in cache:
             env = make_env(task, condition=condition)
-            cache[task, condition] = (env, make_expert(env))
+            cache[task, condition] = (env, make_demonstrator(env))
         return cache[task, condition]
 
     yield get

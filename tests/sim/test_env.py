@@ -6,7 +6,9 @@ import pytest
 from conftest import run_until
 
 from tacvla import keys
-from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env, make_expert
+from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_demonstrator, make_env
+from tacvla.sim.demonstrator import Demonstrator
+from tacvla.task_facts import TASK_FACTS, TASK_IDS
 
 ALL_TASKS = sorted(TASKS)
 
@@ -159,7 +161,7 @@ def test_registered_gymnasium_ids():
     env = gym.make("TacVLA/TightShaft-v0", seed=0)
     assert env.unwrapped.task.name == "tight_shaft"
     obs, _ = env.reset(seed=0)
-    obs, *_ = env.step(make_expert(env).act(obs))
+    obs, *_ = env.step(make_demonstrator(env).act(obs))
     assert keys.TACTILE in obs
     assert {"TacVLA/InBox-v0", "TacVLA/PressClip-v0"} <= set(gym.registry)
     env.close()
@@ -179,3 +181,13 @@ def test_in_box_front_camera_cannot_see_inside(env_cache):
     assert np.abs(env._image("front_camera").astype(int) - seen).sum() > 1000  # now seen
     wrist = env._observation()[keys.WRIST_IMAGE]
     assert wrist.mean() < 0.5 * env._image("wrist_camera").mean()  # and the wrist is dim
+
+
+def test_tasks_are_the_task_facts():
+    """`TASKS` lists exactly the light task table, in its order, and each class carries its
+    facts and a demonstrator: reports label tasks from the table without importing MuJoCo."""
+    assert tuple(TASKS) == TASK_IDS
+    for task_id, task in TASKS.items():
+        assert task.facts is TASK_FACTS[task_id]
+        assert issubclass(task.demonstrator, Demonstrator)
+        assert task().name == task_id and task().prompt == TASK_FACTS[task_id].prompt

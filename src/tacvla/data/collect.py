@@ -126,7 +126,7 @@ def _next_seed(out: Path, prompt: str, seed_start: int) -> int:
 
 def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectReport:
     """Run the expert until `config.out` holds `config.episodes` successful episodes.
-    `sim` provides make_env / make_expert / TASKS / STATE_NAMES / ACTION_NAMES
+    `sim` provides make_env / make_demonstrator / TASKS / STATE_NAMES / ACTION_NAMES
     (default: `tacvla.sim`)."""
     if sim is None:
         import tacvla.sim
@@ -134,7 +134,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         sim = tacvla.sim
     if config.task not in sim.TASKS:
         raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
-    prompt = sim.TASKS[config.task].prompt
+    prompt = sim.TASKS[config.task].facts.prompt
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.
@@ -144,7 +144,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         point_cloud=config.point_cloud,
         privileged=True,
     )
-    expert = sim.make_expert(env)
+    expert = sim.make_demonstrator(env)
     observation, _ = env.reset(seed=seed)
     features = dataset_features(
         observation,

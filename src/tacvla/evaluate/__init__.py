@@ -23,8 +23,9 @@ import tyro
 
 from tacvla.evaluate.report import Cell, cells_from_records, plot_condition_bars, success_table
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
-from tacvla.evaluate.runner import ALL_TASKS, EvalPlan, PolicySource, evaluate
+from tacvla.evaluate.runner import EvalPlan, PolicySource, evaluate
 from tacvla.evaluate.wilson import wilson_interval
+from tacvla.task_facts import TASK_IDS
 
 __all__ = [
     "Cell",
@@ -52,7 +53,7 @@ class EvalArgs:
     """key for --remote; visible in `ps`: prefer --api-key-file or TACVLA_API_KEY"""
     api_key_file: str | None = None
     """file whose first line is the key for --remote"""
-    tasks: tuple[str, ...] = ALL_TASKS
+    tasks: tuple[str, ...] = TASK_IDS
     conditions: tuple[str, ...] = ("nominal",)
     """Any of nominal, block_camera, human_disturbance, dim_light."""
     episodes: int = 20

@@ -13,16 +13,8 @@ from pathlib import Path
 
 from tacvla.evaluate.rollout import EpisodeRecord
 from tacvla.evaluate.wilson import wilson_interval
+from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_FACTS
 
-# Table columns in the paper's order (Table I: T1-T4, their average, then in-box picking).
-TASK_LABELS: dict[str, str] = {
-    "tight_shaft": "T1 tight shaft",
-    "press_clip": "T2 press clip",
-    "shaft_rotation": "T3 shaft rotation",
-    "slide_pull": "T4 slide pull",
-    "in_box": "in-box picking",
-}
-DISASSEMBLY_TASKS: tuple[str, ...] = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull")
 CONDITION_LABELS: dict[str, str] = {
     "nominal": "nominal",
     "block_camera": "front camera blocked",
@@ -93,11 +85,12 @@ def cells_from_records(records: Iterable[EpisodeRecord]) -> list[Cell]:
 
 def success_table(cells: Sequence[Cell], condition: str, methods: Sequence[str]) -> str:
     """Markdown table in Table I's layout for one condition: one row per method, one column
-    per task present, plus the disassembly average when a disassembly task is present."""
+    per task present (in the paper's order, Table I: T1-T4, their average, then in-box
+    picking), plus the disassembly average when a disassembly task is present."""
     by_key = {(c.method, c.task): c for c in cells if c.condition == condition}
-    tasks = [t for t in TASK_LABELS if any(task == t for _, task in by_key)]
+    tasks = [t for t in TASK_FACTS if any(task == t for _, task in by_key)]
     disassembly = [t for t in tasks if t in DISASSEMBLY_TASKS]
-    header = ["method", *(TASK_LABELS[t] for t in tasks)]
+    header = ["method", *(TASK_FACTS[t].label for t in tasks)]
     if disassembly:
         header.insert(1 + len(disassembly), "disassembly avg")
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -180,7 +173,7 @@ def plot_condition_bars(
             edgecolor="white" if conditions.index(condition) else None,
             label=f"{method_label(method)}, {CONDITION_LABELS.get(condition, condition)}",
         )
-    ax.set_xticks(range(len(tasks)), [TASK_LABELS.get(t, t) for t in tasks])
+    ax.set_xticks(range(len(tasks)), [TASK_FACTS[t].label if t in TASK_FACTS else t for t in tasks])
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.legend(fontsize=7, ncols=2, loc="upper center", bbox_to_anchor=(0.5, -0.12))

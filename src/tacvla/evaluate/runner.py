@@ -23,9 +23,9 @@ from tacvla.evaluate.report import append_record, read_records
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.broker import BrokerStep
+from tacvla.task_facts import TASK_FACTS, TASK_IDS
 
 EPISODES_FILE = "episodes.jsonl"
-ALL_TASKS: tuple[str, ...] = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull", "in_box")
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ EnvFactory = Callable[[str, str, int, EnvNeeds], tuple[Any, str]]
 
 def sim_env(task: str, condition: str, image_size: int, needs: EnvNeeds) -> tuple[Any, str]:
     """The simulated task under `condition`, and the task's prompt."""
-    from tacvla.sim import TASKS, make_env
+    from tacvla.sim import make_env
 
     env = make_env(
         task,
@@ -82,14 +82,14 @@ def sim_env(task: str, condition: str, image_size: int, needs: EnvNeeds) -> tupl
         point_cloud=needs.point_cloud,
         privileged=needs.environment_state,
     )
-    return env, TASKS[task].prompt
+    return env, TASK_FACTS[task].prompt
 
 
 @dataclass(frozen=True)
 class EvalPlan:
     """What to run; see `tacvla eval --help` for the fields as flags."""
 
-    tasks: tuple[str, ...] = ALL_TASKS
+    tasks: tuple[str, ...] = TASK_IDS
     conditions: tuple[str, ...] = ("nominal",)
     cells: tuple[tuple[str, str], ...] | None = None  # (task, condition); None: tasks x conditions
     seeds: tuple[int, ...] = ()

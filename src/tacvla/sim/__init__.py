@@ -2,13 +2,12 @@
 the paper's five tasks, scripted experts and a gymnasium environment.
 
     env = make_env("tight_shaft", seed=0)
-    expert = make_expert(env)
+    expert = make_demonstrator(env)
     obs, info = env.reset(); expert.reset(seed=0)  # the expert after the env
     obs, reward, terminated, truncated, info = env.step(expert.act(obs))
 """
 
 from tacvla.sim.env import TacVLAEnv, make_env
-from tacvla.sim.experts import make_expert
 from tacvla.sim.perturbations import CONDITIONS
 from tacvla.sim.spaces import (
     ACTION_DIM,
@@ -17,7 +16,7 @@ from tacvla.sim.spaces import (
     STATE_DIM,
     STATE_NAMES,
 )
-from tacvla.sim.tasks import TASKS
+from tacvla.sim.tasks import TASKS, make_demonstrator
 from tacvla.sim.video import render_episode_video
 
 __all__ = [
@@ -29,7 +28,7 @@ __all__ = [
     "STATE_NAMES",
     "TASKS",
     "TacVLAEnv",
+    "make_demonstrator",
     "make_env",
-    "make_expert",
     "render_episode_video",
 ]

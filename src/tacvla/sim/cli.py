@@ -14,8 +14,7 @@ from tqdm import tqdm
 from tacvla import keys
 from tacvla.provenance import write_result_json
 from tacvla.sim.env import make_env
-from tacvla.sim.experts import make_expert
-from tacvla.sim.tasks import TASKS
+from tacvla.sim.tasks import TASKS, make_demonstrator
 from tacvla.sim.video import render_episode_video
 
 
@@ -56,7 +55,7 @@ def run_expert_episode(env, expert, seed: int) -> tuple[list[dict], dict]:
 
 def render(args: Render) -> None:
     env = make_env(args.task, condition=args.condition, image_size=args.image_size)
-    observations, info = run_expert_episode(env, make_expert(env), args.seed)
+    observations, info = run_expert_episode(env, make_demonstrator(env), args.seed)
     frames = [(o[keys.FRONT_IMAGE], o[keys.WRIST_IMAGE]) for o in observations]
     tactile = [o[keys.TACTILE] for o in observations]
     contact = [bool(env.contact_rule.contact(t)) for t in tactile]
@@ -90,7 +89,7 @@ def bench(args: Bench) -> None:
         wall, cpu = _steps_per_s(env, args.steps, observe=False)
         result["physics_steps_per_s"][task], result["cpu_physics_steps_per_s"][task] = wall, cpu
         if args.episodes:
-            expert = make_expert(env)
+            expert = make_demonstrator(env)
             # CPU time too: on a shared machine wall time mostly measures the neighbours
             start, cpu_start, successes, steps = time.perf_counter(), time.process_time(), 0, 0
             for seed in range(args.episodes):

@@ -1,8 +1,12 @@
-"""The five tasks of the paper, by id. Each module holds a task (mechanism, initial state,
-success) and its scripted expert."""
+"""The five tasks of the paper: `TASKS`, by id, is the only list. Each module holds a task
+(mechanism, initial state, success) and its scripted demonstrator; the task class carries
+its facts (`tacvla.task_facts`: id, label, prompt, kind) and its demonstrator class."""
 
 from __future__ import annotations
 
+from typing import Any
+
+from tacvla.sim.demonstrator import Demonstrator
 from tacvla.sim.tasks.base import Task
 from tacvla.sim.tasks.in_box import InBox
 from tacvla.sim.tasks.press_clip import PressClip
@@ -11,11 +15,7 @@ from tacvla.sim.tasks.slide_pull import SlidePull
 from tacvla.sim.tasks.tight_shaft import TightShaft
 
 TASKS: dict[str, type[Task]] = {
-    "tight_shaft": TightShaft,
-    "press_clip": PressClip,
-    "shaft_rotation": ShaftRotation,
-    "slide_pull": SlidePull,
-    "in_box": InBox,
+    task.facts.id: task for task in (TightShaft, PressClip, ShaftRotation, SlidePull, InBox)
 }
 
 
@@ -23,3 +23,8 @@ def make_task(name: str) -> Task:
     if name not in TASKS:
         raise ValueError(f"task: expected one of {sorted(TASKS)}, got {name!r}")
     return TASKS[name]()
+
+
+def make_demonstrator(env: Any) -> Demonstrator:
+    """The scripted demonstrator of `env`'s task; it reads privileged state from `env`."""
+    return env.unwrapped.task.demonstrator(env)

@@ -1,6 +1,6 @@
 """What every task shares: the graspable object, the jointed mount that holds it (the
-mechanism), the per-episode randomization, and success. (The experts' shared phase
-machine lives in `tacvla.sim.expert`.)
+mechanism), the per-episode randomization, and success. (The scripted demonstrators'
+shared phase machine lives in `tacvla.sim.demonstrator`.)
 
 A mechanism is a chain of joints fixed on the table ("carrier"), whose last body is welded
 to the free object. Each joint may be locked by an equality constraint that the task
@@ -12,11 +12,16 @@ top the weld is dropped: the object has come off its mount and is free in the ha
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, ClassVar
 
 import mujoco
 import numpy as np
 
 from tacvla.sim import scene
+from tacvla.task_facts import TaskFacts
+
+if TYPE_CHECKING:
+    from tacvla.sim.demonstrator import Demonstrator
 
 OBJECT_BODY = "object"
 OBJECT_GEOM = "object_geom"
@@ -41,17 +46,27 @@ class CarrierJoint:
 
 @dataclass
 class Task:
-    """Base of the five tasks. Subclasses set the fields (name, prompt, step limit, object)
-    and override what differs: `mechanism()`, `build_mount()`, `update_locks()`, and for a
-    free object `place_free_object()` (plus `sample_mount()`, `wrist_view()`, `disturb()`)."""
+    """Base of the five tasks. Subclasses set their `facts` (id, label, prompt, kind, from
+    `tacvla.task_facts`), their scripted `demonstrator` class and the fields (step limit,
+    object), and override what differs: `mechanism()`, `build_mount()`, `update_locks()`,
+    and for a free object `place_free_object()` (plus `sample_mount()`, `wrist_view()`,
+    `disturb()`)."""
 
-    name: str = ""
-    prompt: str = ""
+    facts: ClassVar[TaskFacts]
+    demonstrator: ClassVar[type[Demonstrator]]
     max_steps: int = 100
     object_half: tuple[float, float, float] = (0.02, 0.02, 0.03)
     object_rgba: tuple[float, float, float, float] = (0.2, 0.5, 0.85, 1.0)
     supports_disturbance: bool = False  # whether the human-disturbance condition applies
     ids: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.facts.id
+
+    @property
+    def prompt(self) -> str:
+        return self.facts.prompt
 
     # ----- building -------------------------------------------------------------------
     def mechanism(self) -> list[CarrierJoint]:

@@ -6,7 +6,7 @@ the front camera is tall, so the front view never sees inside, and the wrist cam
 Initial state: box at a random place, object at a random place inside it.
 Success: object in the bowl, released. Human disturbance: once lifting begins the object is
 put back in the box at a new place, once per episode.
-Expert: knows only roughly where the object is (a belief a few centimetres off); it
+Demonstrator: knows only roughly where the object is (a belief a few centimetres off); it
 descends there, closes, and reads the tactile pad: no contact means a miss, so it opens and
 tries the next point of a search pattern until the pad reports contact.
 """
@@ -14,13 +14,15 @@ tries the next point of a search pattern until the pad reports contact.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
 from tacvla import keys
-from tacvla.sim.expert import Expert, Goal
+from tacvla.sim.demonstrator import Demonstrator, Goal
 from tacvla.sim.tasks.base import Task
+from tacvla.task_facts import IN_BOX, TaskFacts
 
 BOX_INNER = (0.08, 0.10)  # half sizes (x, y) of the box's inside (m)
 WALL = 0.006
@@ -32,13 +34,47 @@ WRIST_GAIN = 0.35
 SEARCH_OFFSETS = (0.0, 0.022, -0.022, 0.044, -0.044)
 
 
+class InBoxDemonstrator(Demonstrator):
+    def reset_task(self) -> None:
+        self._new_belief()
+
+    def _new_belief(self) -> None:
+        """A rough guess of where the object lies, taken once and then searched around:
+        it must not follow the true object, which the fingers may push while closing."""
+        self.guess: np.ndarray | None = None  # drawn at first use, after the env's reset
+        self.attempt = 0
+
+    def locate(self) -> np.ndarray:
+        if self.guess is None:
+            error = np.array([self.rng.normal(0, 0.02), self.rng.normal(0, 0.01), 0.0])
+            self.guess = self.task.object_pos(self.env.data) + error
+        offset = SEARCH_OFFSETS[self.attempt % len(SEARCH_OFFSETS)]
+        belief = self.guess + np.array([offset, 0.0, 0.0])
+        # the box is in plain sight: keep the open fingers off its walls
+        centre = self.env.model.body_pos[self.task.ids["mount"]]
+        reach = np.array([BOX_INNER[0] - 0.02, BOX_INNER[1] - 0.055])
+        belief[:2] = np.clip(belief[:2], centre[:2] - reach, centre[:2] + reach)
+        belief[2] = FLOOR + 0.024  # grasp above the floor, pad tip just clear of it
+        return belief
+
+    def extract(self, obs: dict) -> Goal | None:
+        if self.env.contact_rule.contact(obs[keys.TACTILE]):
+            return None  # touch: the object is between the fingers
+        self.attempt += 1  # a miss: open, rise and try the next point
+        if self.attempt >= len(SEARCH_OFFSETS):
+            self._new_belief()
+        self._go("approach")
+        return Goal(self.env.ee_pos() + np.array([0, 0, 0.03]), 0.0, self.yaw, noisy=False)
+
+    def on_drop(self) -> None:
+        self._new_belief()
+        self._go("approach")
+
+
 @dataclass
 class InBox(Task):
-    name: str = "in_box"
-    prompt: str = (
-        "Explore inside the box until contact is established, then grasp the object and "
-        "place it in the bowl."
-    )
+    facts: ClassVar[TaskFacts] = IN_BOX
+    demonstrator: ClassVar[type[Demonstrator]] = InBoxDemonstrator
     max_steps: int = 180  # the search and a disturbance re-grasp need room
     object_half: tuple[float, float, float] = (OBJECT_HALF, OBJECT_HALF, OBJECT_HALF)
     object_rgba: tuple[float, float, float, float] = (0.35, 0.25, 0.2, 1.0)
@@ -89,40 +125,3 @@ class InBox(Task):
 
     def wrist_view(self, image: np.ndarray) -> np.ndarray:
         return (image.astype(np.float32) * WRIST_GAIN).astype(np.uint8)
-
-
-class InBoxExpert(Expert):
-    def reset_task(self) -> None:
-        self._new_belief()
-
-    def _new_belief(self) -> None:
-        """A rough guess of where the object lies, taken once and then searched around:
-        it must not follow the true object, which the fingers may push while closing."""
-        self.guess: np.ndarray | None = None  # drawn at first use, after the env's reset
-        self.attempt = 0
-
-    def locate(self) -> np.ndarray:
-        if self.guess is None:
-            error = np.array([self.rng.normal(0, 0.02), self.rng.normal(0, 0.01), 0.0])
-            self.guess = self.task.object_pos(self.env.data) + error
-        offset = SEARCH_OFFSETS[self.attempt % len(SEARCH_OFFSETS)]
-        belief = self.guess + np.array([offset, 0.0, 0.0])
-        # the box is in plain sight: keep the open fingers off its walls
-        centre = self.env.model.body_pos[self.task.ids["mount"]]
-        reach = np.array([BOX_INNER[0] - 0.02, BOX_INNER[1] - 0.055])
-        belief[:2] = np.clip(belief[:2], centre[:2] - reach, centre[:2] + reach)
-        belief[2] = FLOOR + 0.024  # grasp above the floor, pad tip just clear of it
-        return belief
-
-    def extract(self, obs: dict) -> Goal | None:
-        if self.env.contact_rule.contact(obs[keys.TACTILE]):
-            return None  # touch: the object is between the fingers
-        self.attempt += 1  # a miss: open, rise and try the next point
-        if self.attempt >= len(SEARCH_OFFSETS):
-            self._new_belief()
-        self._go("approach")
-        return Goal(self.env.ee_pos() + np.array([0, 0, 0.03]), 0.0, self.yaw, noisy=False)
-
-    def on_drop(self) -> None:
-        self._new_belief()
-        self._go("approach")

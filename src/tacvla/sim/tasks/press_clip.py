@@ -7,18 +7,20 @@ lock until both tabs are pressed in 5 mm, i.e. about 12 N of squeeze on each; a 
 holds the object but does not release the clip. Releasing the squeeze while the object is
 still seated latches it again.
 Initial state: clip at a random place. Success: object in the bowl, released.
-Expert: grasps lightly, then squeezes harder step by step until the clip gives (read from
+Demonstrator: grasps lightly, then squeezes harder step by step until the clip gives (read from
 the tabs), and pulls.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 
-from tacvla.sim.expert import Expert, Goal
+from tacvla.sim.demonstrator import Demonstrator, Goal
 from tacvla.sim.tasks.base import LIFT_JOINT, CarrierJoint, Task
+from tacvla.task_facts import PRESS_CLIP, TaskFacts
 
 TAB_STIFFNESS = 2400.0  # N/m
 TAB_TRAVEL = 0.007
@@ -27,10 +29,26 @@ TAB_HALF = (0.012, 0.0035, 0.012)
 TABS = ("tab_pos", "tab_neg")
 
 
+class PressClipDemonstrator(Demonstrator):
+    grip_strength = 0.45
+
+    def extract(self, obs: dict) -> Goal | None:
+        if self.task.released(self.env.data):
+            return None
+        obj = self.task.object_pos(self.env.data)
+        if (
+            not self.task.pressed(self.env.data)
+            and self.task.joint_pos(self.env.data, LIFT_JOINT) < 0.002
+        ):
+            self.grip = min(1.0, self.grip + 0.1)  # squeeze harder until the clip gives
+            return Goal(obj, self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off
+
+
 @dataclass
 class PressClip(Task):
-    name: str = "press_clip"
-    prompt: str = "Press the clip and pull the object out, then place it in the bowl."
+    facts: ClassVar[TaskFacts] = PRESS_CLIP
+    demonstrator: ClassVar[type[Demonstrator]] = PressClipDemonstrator
     max_steps: int = 120
     object_rgba: tuple[float, float, float, float] = (0.75, 0.2, 0.55, 1.0)
 
@@ -82,19 +100,3 @@ class PressClip(Task):
 
     def unlocked(self, data: mujoco.MjData) -> bool:
         return self.pressed(data)
-
-
-class PressClipExpert(Expert):
-    grip_strength = 0.45
-
-    def extract(self, obs: dict) -> Goal | None:
-        if self.task.released(self.env.data):
-            return None
-        obj = self.task.object_pos(self.env.data)
-        if (
-            not self.task.pressed(self.env.data)
-            and self.task.joint_pos(self.env.data, LIFT_JOINT) < 0.002
-        ):
-            self.grip = min(1.0, self.grip + 0.1)  # squeeze harder until the clip gives
-            return Goal(obj, self.grip, self.yaw, noisy=False)
-        return super().extract(obs)  # unlocked: pull it off

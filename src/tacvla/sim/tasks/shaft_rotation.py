@@ -5,30 +5,42 @@ vertical lift slide. The lift is held by an equality lock while the twist is und
 degrees and the object sits at the bottom of the shaft; past 85 degrees the pin is free
 of its slot and the lift unlocks.
 Initial state: shaft at a random place. Success: object in the bowl, released.
-Expert: grasps firmly, turns the hand a quarter turn, then pulls up.
+Demonstrator: grasps firmly, turns the hand a quarter turn, then pulls up.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
-from tacvla.sim.expert import Expert, Goal
+from tacvla.sim.demonstrator import Demonstrator, Goal
 from tacvla.sim.tasks.base import LIFT_JOINT, CarrierJoint, Task
+from tacvla.task_facts import SHAFT_ROTATION, TaskFacts
 
 TWIST_JOINT = "twist"
 UNLOCK_ANGLE = np.deg2rad(85.0)
 QUARTER_TURN = np.pi / 2
 
 
+class ShaftRotationDemonstrator(Demonstrator):
+    def extract(self, obs: dict) -> Goal | None:
+        if self.task.released(self.env.data):
+            self.yaw = 0.0
+            return None
+        obj = self.task.object_pos(self.env.data)
+        if self.task.joint_pos(self.env.data, TWIST_JOINT) < UNLOCK_ANGLE + 0.02:
+            self.yaw = QUARTER_TURN + 0.1  # turn a little past: the hinge's stop holds it
+            return Goal(obj, self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off
+
+
 @dataclass
 class ShaftRotation(Task):
-    name: str = "shaft_rotation"
-    prompt: str = (
-        "Twist the object 90 degrees and pull it out from the shaft, then place it in the bowl."
-    )
+    facts: ClassVar[TaskFacts] = SHAFT_ROTATION
+    demonstrator: ClassVar[type[Demonstrator]] = ShaftRotationDemonstrator
     max_steps: int = 120
     object_rgba: tuple[float, float, float, float] = (0.85, 0.6, 0.15, 1.0)
 
@@ -62,15 +74,3 @@ class ShaftRotation(Task):
 
     def unlocked(self, data: mujoco.MjData) -> bool:
         return self.joint_pos(data, TWIST_JOINT) >= UNLOCK_ANGLE
-
-
-class ShaftRotationExpert(Expert):
-    def extract(self, obs: dict) -> Goal | None:
-        if self.task.released(self.env.data):
-            self.yaw = 0.0
-            return None
-        obj = self.task.object_pos(self.env.data)
-        if self.task.joint_pos(self.env.data, TWIST_JOINT) < UNLOCK_ANGLE + 0.02:
-            self.yaw = QUARTER_TURN + 0.1  # turn a little past: the hinge's stop holds it
-            return Goal(obj, self.grip, self.yaw, noisy=False)
-        return super().extract(obs)  # unlocked: pull it off

@@ -4,18 +4,20 @@ Mechanism: a horizontal slide toward the robot (4 cm, with friction) below a ver
 The lift is held by an equality lock until the object has slid 3.5 cm inward; sliding back
 out while still seated locks it again.
 Initial state: rail at a random place. Success: object in the bowl, released.
-Expert: grasps, pushes the object along the rail to its end, then pulls up.
+Demonstrator: grasps, pushes the object along the rail to its end, then pulls up.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import mujoco
 import numpy as np
 
-from tacvla.sim.expert import Expert, Goal
+from tacvla.sim.demonstrator import Demonstrator, Goal
 from tacvla.sim.tasks.base import LIFT_JOINT, CarrierJoint, Task
+from tacvla.task_facts import SLIDE_PULL, TaskFacts
 
 SLIDE_JOINT = "slide"
 SLIDE_TRAVEL = 0.04
@@ -23,10 +25,20 @@ UNLOCK_TRAVEL = 0.035
 INWARD = np.array([-1.0, 0.0, 0.0])  # toward the robot base
 
 
+class SlidePullDemonstrator(Demonstrator):
+    def extract(self, obs: dict) -> Goal | None:
+        if self.task.released(self.env.data):
+            return None
+        obj = self.task.object_pos(self.env.data)
+        if self.task.joint_pos(self.env.data, SLIDE_JOINT) < UNLOCK_TRAVEL + 0.002:
+            return Goal(obj + 0.02 * INWARD, self.grip, self.yaw, noisy=False)
+        return super().extract(obs)  # unlocked: pull it off
+
+
 @dataclass
 class SlidePull(Task):
-    name: str = "slide_pull"
-    prompt: str = "Slide the object inward and pull it out, then place it in the bowl."
+    facts: ClassVar[TaskFacts] = SLIDE_PULL
+    demonstrator: ClassVar[type[Demonstrator]] = SlidePullDemonstrator
     max_steps: int = 120
     object_rgba: tuple[float, float, float, float] = (0.2, 0.7, 0.35, 1.0)
 
@@ -57,13 +69,3 @@ class SlidePull(Task):
 
     def unlocked(self, data: mujoco.MjData) -> bool:
         return self.joint_pos(data, SLIDE_JOINT) >= UNLOCK_TRAVEL
-
-
-class SlidePullExpert(Expert):
-    def extract(self, obs: dict) -> Goal | None:
-        if self.task.released(self.env.data):
-            return None
-        obj = self.task.object_pos(self.env.data)
-        if self.task.joint_pos(self.env.data, SLIDE_JOINT) < UNLOCK_TRAVEL + 0.002:
-            return Goal(obj + 0.02 * INWARD, self.grip, self.yaw, noisy=False)
-        return super().extract(obs)  # unlocked: pull it off

@@ -1,4 +1,5 @@
-"""Scripted experts: a phase machine that reads privileged simulator state.
+"""Scripted demonstrators (the paper's "scripted experts"; not the model's action expert,
+`tacvla.model.expert`): a phase machine that reads privileged simulator state.
 
 Every task runs the same skeleton (approach, descend, grasp, extract, lift, transport,
 lower, release, retreat); a task's expert overrides `extract` (its mechanism) and may
@@ -43,8 +44,9 @@ class Goal:
     noisy: bool = True  # add motion noise (free-space motion only)
 
 
-class Expert:
-    """Base expert. `reset(seed)` once per episode after `env.reset`, `act(obs)` per step."""
+class Demonstrator:
+    """Base demonstrator. `reset(seed)` once per episode after `env.reset`, `act(obs)` per
+    step."""
 
     grip_strength = 1.0  # command used to hold the object
     noise_std = 0.002  # m per step of motion noise in free space
