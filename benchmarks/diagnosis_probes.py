@@ -74,7 +74,7 @@ def replay(args: Args, task: str) -> dict[str, Any]:
 
 
 def _success(policy: Any, method: Any, task: str, k: int, episodes: int) -> dict[str, int]:
-    needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
+    needs = EnvNeeds(method.point_cloud, method.environment_state)
     env, prompt = sim_env(task, "nominal", 96, needs)
     seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + episodes)
     wins = sum(run_episode(policy, env, seed, k, prompt)["success"] for seed in seeds)
@@ -103,7 +103,7 @@ def noise_scale(args: Args, task: str, recipe: str) -> dict[str, Any]:
             obs, noise=scale * torch.randn(shape), **kw
         )
         results[f"scale={scale}"] = _success(
-            policy, method, task, method.execute_steps, args.episodes
+            policy, method, task, method.execute_steps(model.config), args.episodes
         )
     model.sample = sample  # type: ignore[method-assign]
     return results
@@ -117,11 +117,11 @@ def grip_modes(args: Args, task: str) -> dict[str, Any]:
     demos = np.histogram(frames[keys.ACTION][touching, 6], GRIP_BINS)[0]
     method, model = load_exported(_policy_dir(args, args.grip_policy, task))
     policy, commands = method.wrap(model), []
-    needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
+    needs = EnvNeeds(method.point_cloud, method.environment_state)
     env, prompt = sim_env(task, "nominal", 96, needs)
     for seed in range(SELECTION_SEED_START, SELECTION_SEED_START + 5):
         obs, _ = env.reset(seed=seed)
-        broker = ActionChunkBroker(policy, method.execute_steps)
+        broker = ActionChunkBroker(policy, method.execute_steps(model.config))
         broker.reset()
         done = False
         while not done:

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from tacvla import keys
-from tacvla.methods import get_method, method_names
+from tacvla.methods import DataSpec, get_method, method_names
 
 PAPER_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 
@@ -15,12 +15,32 @@ def test_registry_holds_the_papers_five_methods_with_their_data_needs():
     assert get_method("tacvla_graded").fixed_overrides == {"tactile_mode": "graded"}
     for name in PAPER_METHODS[3:]:
         method = get_method(name)
-        assert (method.data.n_obs_steps, method.data.action_horizon) == (2, 16)
-        assert method.execute_steps == 8 and not method.supports_lora
-    assert (
-        get_method("dp3").data.point_cloud and not get_method("diffusion_policy").data.point_cloud
-    )
-    assert all(get_method(m).data.n_obs_steps == 1 for m in PAPER_METHODS[:3])
+        config = method.model_config()
+        assert method.data_spec(config) == DataSpec(2, 16, point_cloud=name == "dp3")
+        assert method.execute_steps(config) == 8 and not method.supports_lora
+    for name in PAPER_METHODS[:3]:
+        method = get_method(name)
+        config = method.model_config()
+        assert method.data_spec(config) == DataSpec(n_obs_steps=1, action_horizon=10)
+        assert method.execute_steps(config) == 5
+
+
+@pytest.mark.parametrize(
+    ("method", "overrides", "spec", "execute_steps"),
+    [
+        ("tacvla", {"action_horizon": 6}, DataSpec(1, 6), 3),
+        ("diffusion_policy", {"horizon": 8, "execute_steps": 4}, DataSpec(2, 8), 4),
+        ("dp3", {"n_obs_steps": 3}, DataSpec(3, 16, point_cloud=True), 8),
+        ("privileged_mlp", {"action_horizon": 4}, DataSpec(1, 4, environment_state=True), 2),
+        ("tacvla_privileged", {}, DataSpec(1, 10, environment_state=True), 5),
+    ],
+)
+def test_the_data_spec_and_executed_steps_follow_the_model_config(
+    method, overrides, spec, execute_steps
+):
+    config = get_method(method).model_config(overrides=overrides)
+    assert get_method(method).data_spec(config) == spec
+    assert get_method(method).execute_steps(config) == execute_steps
 
 
 def test_unknown_method_lists_the_known_ones():

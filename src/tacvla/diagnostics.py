@@ -128,9 +128,14 @@ def build_privileged_mlp(
     config_name: str, stats: Mapping[str, Any], **overrides: Any
 ) -> PrivilegedMLP:
     """`config_name` must be "default" (the only config); overrides set config fields."""
+    return PrivilegedMLP(privileged_mlp_config(config_name, overrides), stats)
+
+
+def privileged_mlp_config(config_name: str, overrides: Mapping[str, Any]) -> PrivilegedMLPConfig:
+    """The one config, "default", with `overrides` set on its fields."""
     if config_name != "default":
         raise ValueError(f"privileged_mlp has one config, 'default'; got {config_name!r}")
-    return PrivilegedMLP(PrivilegedMLPConfig(**overrides), stats)
+    return PrivilegedMLPConfig(**overrides)
 
 
 def save_privileged_mlp(model: PrivilegedMLP, directory: Path) -> Path:

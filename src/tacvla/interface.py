@@ -74,6 +74,10 @@ class PolicyModel(Protocol):
     images uint8 (B, [T,] H, W, 3), state (B, [T,] S), tactile (B, [T,] 15, 8),
     action (B, H, A), action_is_pad (B, H), prompt list[str]."""
 
+    # The model config it was built from (`Method.model_config`): its data spec and
+    # executed steps per chunk are read from it (`Method.data_spec`, `Method.execute_steps`).
+    config: Any
+
     def compute_loss(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Scalar training loss for one raw batch."""
         ...

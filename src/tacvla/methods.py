@@ -2,10 +2,12 @@
 baselines, each a named entry rather than a copied script.
 
 A `Method` says how to build the trainable `PolicyModel` from a named model config and
-normalization statistics, what samples its data loader must produce (`DataSpec`), how to save
-and load it, and how to wrap it as a `ChunkPolicy` for evaluation. TacVLA's ablations differ
-only in `tactile_mode`; the baselines differ only in their builder. Model packages are imported
-when a method is used, so importing this registry never pulls transformers or diffusers.
+normalization statistics, how to save and load it, and how to wrap it as a `ChunkPolicy` for
+evaluation. What samples its data loader must produce (`DataSpec`) and how many actions of a
+chunk run before re-planning are read from the model config (`Chunking`), never restated.
+TacVLA's ablations differ only in `tactile_mode`; the baselines differ only in their builder.
+Model packages are imported when a method is used, so importing this registry never pulls
+transformers or diffusers.
 """
 
 from __future__ import annotations
@@ -25,10 +27,20 @@ METHOD_FILE = "method.json"  # written beside an exported policy so `tacvla eval
 
 
 @dataclass(frozen=True)
+class Chunking:
+    """How a model config cuts time: frames of history in, a chunk of H actions out, the
+    first `execute_steps` of them run open-loop before re-planning."""
+
+    n_obs_steps: int  # 1 for TacVLA, 2 for the baselines
+    action_horizon: int  # H
+    execute_steps: int
+
+
+@dataclass(frozen=True)
 class DataSpec:
     """What one training sample must hold for a method."""
 
-    n_obs_steps: int  # frames of observation history (1 for TacVLA, 2 for the baselines)
+    n_obs_steps: int  # frames of observation history
     action_horizon: int  # H, the chunk length the model predicts
     point_cloud: bool = False  # DP3 reads `keys.POINT_CLOUD`
     # Diagnostic methods read the simulator's privileged `keys.ENVIRONMENT_STATE`.
@@ -56,29 +68,46 @@ class Method:
     label: str  # the name tables and figures print
     description: str
     default_config: str
-    data: DataSpec
     optimizer: OptimizerDefaults
     build: Builder
     save: Callable[[PolicyModel, Path], Any]
     load: Callable[[Path], PolicyModel]
     wrap: Callable[[PolicyModel], ChunkPolicy]
-    execute_steps: int  # k of the H predicted actions run open-loop before re-planning
+    # (config name, overrides) -> the model config `build` makes; a built model has it as
+    # `.config`, and `chunking` reads its history, horizon and executed steps from it.
+    resolve_config: Callable[[str, Mapping[str, Any]], Any]
+    chunking: Callable[[Any], Chunking]
+    point_cloud: bool = False  # the data spec's flags: inputs beyond the model config's
+    environment_state: bool = False
     supports_lora: bool = False
     # The model config has the `tactile.contact_*` fields: training sets them from the
     # datasets' recorded pad rule (`tacvla.train.with_datasets_contact_rule`).
     gates_on_contact: bool = True
     fixed_overrides: Mapping[str, Any] = field(default_factory=dict)
-    # (config name, overrides) -> what the data loader caches per frame in place of images
-    # (a frozen vision tower's cells), or None; None here: the method always reads images.
-    frame_encoder: Callable[[str, Mapping[str, Any]], Any] | None = None
+    # model config -> what the data loader caches per frame in place of images (a frozen
+    # vision tower's cells), or None; None here: the method always reads images.
+    frame_encoder: Callable[[Any], Any] | None = None
 
-    def data_frame_encoder(
+    def model_config(
         self, config_name: str | None = None, overrides: Mapping[str, Any] | None = None
     ) -> Any:
-        """The `tacvla.data.features.FrameEncoder` of this method's model config, or None."""
-        if self.frame_encoder is None:
-            return None
-        return self.frame_encoder(config_name or self.default_config, dict(overrides or {}))
+        """The model config `build_model(stats, config_name, overrides)` builds."""
+        return self.resolve_config(config_name or self.default_config, self._merged(overrides))
+
+    def data_spec(self, model_config: Any) -> DataSpec:
+        """What a training sample must hold for a model of `model_config`."""
+        chunking = self.chunking(model_config)
+        return DataSpec(
+            chunking.n_obs_steps, chunking.action_horizon, self.point_cloud, self.environment_state
+        )
+
+    def execute_steps(self, model_config: Any) -> int:
+        """k of the H predicted actions a rollout runs open-loop before re-planning."""
+        return self.chunking(model_config).execute_steps
+
+    def data_frame_encoder(self, model_config: Any) -> Any:
+        """The `tacvla.data.features.FrameEncoder` of `model_config`, or None."""
+        return None if self.frame_encoder is None else self.frame_encoder(model_config)
 
     def build_model(
         self,
@@ -88,12 +117,15 @@ class Method:
     ) -> PolicyModel:
         """Build the method's model; the method's own fixed overrides (the ablated part)
         cannot be changed by the caller."""
+        return self.build(config_name or self.default_config, stats, self._merged(overrides))
+
+    def _merged(self, overrides: Mapping[str, Any] | None) -> dict[str, Any]:
         merged = dict(overrides or {})
         clash = sorted(set(merged) & set(self.fixed_overrides))
         if clash:
             raise ValueError(f"method {self.name!r} fixes {clash}; choose another method instead")
         merged.update(self.fixed_overrides)
-        return self.build(config_name or self.default_config, stats, merged)
+        return merged
 
     def export(self, model: PolicyModel, directory: str | Path) -> Path:
         """Save `model` for evaluation and serving, tagged with this method's name."""
@@ -161,11 +193,23 @@ def _build_tacvla(
     return build_policy_model(config_name, stats, **overrides)
 
 
-def _tacvla_frame_encoder(config_name: str, overrides: Mapping[str, Any]) -> Any:
+def _tacvla_config(config_name: str, overrides: Mapping[str, Any]) -> Any:
     from tacvla.model import get_config
-    from tacvla.model.build import apply_overrides, frame_encoder
+    from tacvla.model.build import apply_overrides
 
-    return frame_encoder(apply_overrides(get_config(config_name), overrides))
+    return apply_overrides(get_config(config_name), overrides)
+
+
+def _tacvla_chunking(config: Any) -> Chunking:
+    # Half the chunk runs before re-planning (5 of 10 at the paper's H), as the baselines'
+    # published 8 of 16 and as `tacvla eval` assumes for a remote policy.
+    return Chunking(1, config.action_horizon, max(1, config.action_horizon // 2))
+
+
+def _tacvla_frame_encoder(config: Any) -> Any:
+    from tacvla.model.build import frame_encoder
+
+    return frame_encoder(config)
 
 
 def _save_tacvla(model: Any, directory: Path) -> Any:
@@ -190,7 +234,6 @@ def _wrap_tacvla(model: Any) -> ChunkPolicy:
 _PI05_OPTIMIZER = OptimizerDefaults(
     lr=2.5e-5, betas=(0.9, 0.95), weight_decay=1e-10, ema_decay=None
 )
-_TACVLA_DATA = DataSpec(n_obs_steps=1, action_horizon=10)
 
 for _name, _label, _mode, _text in (
     ("tacvla", "TacVLA", "gated", "tactile tokens behind the contact-aware gate"),
@@ -205,13 +248,13 @@ for _name, _label, _mode, _text in (
             label=_label,
             description=_text,
             default_config="tiny",
-            data=_TACVLA_DATA,
             optimizer=_PI05_OPTIMIZER,
             build=_build_tacvla,
             save=_save_tacvla,
             load=_load_tacvla,
             wrap=_wrap_tacvla,
-            execute_steps=5,
+            resolve_config=_tacvla_config,
+            chunking=_tacvla_chunking,
             supports_lora=True,
             fixed_overrides={"tactile_mode": _mode},
             frame_encoder=_tacvla_frame_encoder,
@@ -236,6 +279,24 @@ def _build_dp3(
     from tacvla.baselines import build_dp3
 
     return build_dp3(config_name, stats, **overrides)
+
+
+def _diffusion_policy_config(config_name: str, overrides: Mapping[str, Any]) -> Any:
+    from tacvla.baselines import DP_CONFIGS
+    from tacvla.baselines.config import resolve_config
+
+    return resolve_config(DP_CONFIGS, config_name, overrides)
+
+
+def _dp3_config(config_name: str, overrides: Mapping[str, Any]) -> Any:
+    from tacvla.baselines import DP3_CONFIGS
+    from tacvla.baselines.config import resolve_config
+
+    return resolve_config(DP3_CONFIGS, config_name, overrides)
+
+
+def _baseline_chunking(config: Any) -> Chunking:
+    return Chunking(config.n_obs_steps, config.horizon, config.execute_steps)
 
 
 def _save_baseline(model: Any, directory: Path) -> Any:
@@ -265,13 +326,13 @@ register(
         label="Diffusion Policy + tactile",
         description="Diffusion Policy (CNN) with multi-view images + tactile",
         default_config="dp_small",
-        data=DataSpec(n_obs_steps=2, action_horizon=16),
         optimizer=_DP_OPTIMIZER,
         build=_build_diffusion_policy,
         save=_save_baseline,
         load=_load_baseline,
         wrap=_wrap_baseline,
-        execute_steps=8,  # Diffusion Policy's published 8 of 16
+        resolve_config=_diffusion_policy_config,
+        chunking=_baseline_chunking,
     )
 )
 register(
@@ -280,13 +341,14 @@ register(
         label="3D Diffusion Policy + tactile",
         description="3D Diffusion Policy with point cloud + tactile",
         default_config="dp3_small",
-        data=DataSpec(n_obs_steps=2, action_horizon=16, point_cloud=True),
         optimizer=_DP_OPTIMIZER,
         build=_build_dp3,
         save=_save_baseline,
         load=_load_baseline,
         wrap=_wrap_baseline,
-        execute_steps=8,  # Diffusion Policy's published 8 of 16
+        resolve_config=_dp3_config,
+        chunking=_baseline_chunking,
+        point_cloud=True,
     )
 )
 
@@ -295,7 +357,11 @@ register(
 # Never benchmarked: no deployed policy sees `keys.ENVIRONMENT_STATE`. They locate a failure
 # between the data and action interface, perception, and reading the state.
 
-_DIAGNOSTIC_DATA = DataSpec(n_obs_steps=1, action_horizon=10, environment_state=True)
+
+def _privileged_mlp_config(config_name: str, overrides: Mapping[str, Any]) -> Any:
+    from tacvla.diagnostics import privileged_mlp_config
+
+    return privileged_mlp_config(config_name, overrides)
 
 
 def _build_privileged_mlp(
@@ -330,13 +396,14 @@ register(
         label="privileged-state MLP (diagnostic)",
         description="object pose + state + tactile -> chunk, MSE: the data's upper bound",
         default_config="default",
-        data=_DIAGNOSTIC_DATA,
         optimizer=OptimizerDefaults(lr=1e-3, betas=(0.9, 0.999), weight_decay=1e-4, ema_decay=None),
         build=_build_privileged_mlp,
         save=_save_privileged_mlp,
         load=_load_privileged_mlp,
         wrap=_wrap_privileged_mlp,
-        execute_steps=5,  # as TacVLA: the same chunks and broker
+        resolve_config=_privileged_mlp_config,
+        chunking=_tacvla_chunking,  # as TacVLA: the same chunks and broker
+        environment_state=True,
         gates_on_contact=False,  # reads the tactile map, has no gate
     )
 )
@@ -346,13 +413,14 @@ register(
         label="TacVLA + object pose (diagnostic)",
         description="TacVLA with the privileged object pose appended to its state",
         default_config="tiny",
-        data=_DIAGNOSTIC_DATA,
         optimizer=_PI05_OPTIMIZER,
         build=_build_tacvla,
         save=_save_tacvla,
         load=_load_tacvla,
         wrap=_wrap_tacvla,
-        execute_steps=5,
+        resolve_config=_tacvla_config,
+        chunking=_tacvla_chunking,
+        environment_state=True,
         supports_lora=True,
         fixed_overrides={"tactile_mode": "gated", "privileged_state": True},
         frame_encoder=_tacvla_frame_encoder,

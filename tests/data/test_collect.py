@@ -66,7 +66,7 @@ class FakeExpert:
 
 
 FAKE_SIM = SimpleNamespace(
-    TASKS={"tight_shaft": SimpleNamespace(facts=SimpleNamespace(prompt=PROMPT))},
+    TASKS={"tight_shaft": SimpleNamespace(prompt=PROMPT)},
     make_env=lambda task, image_size, point_cloud, privileged: FakeEnv(image_size, point_cloud),
     make_demonstrator=lambda env: FakeExpert(),
     STATE_NAMES=("seed", "t", "half"),

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from tacvla import keys
 from tacvla.contact_rule import SIM_PAD
-from tacvla.methods import DataSpec, Method, OptimizerDefaults, register
+from tacvla.methods import Chunking, Method, OptimizerDefaults, register
 
 HORIZON, ACTION_DIM, STEP = 4, 7, 0.1
 TIME_LIMIT = 30
@@ -100,12 +102,12 @@ SCRIPTED = register(
         label="Scripted",
         description="test double for the evaluation loop",
         default_config="none",
-        data=DataSpec(n_obs_steps=1, action_horizon=HORIZON),
         optimizer=OptimizerDefaults(lr=0.0, betas=(0.9, 0.9), weight_decay=0.0, ema_decay=None),
         build=lambda name, stats, overrides: None,
         save=lambda model, directory: directory.mkdir(parents=True, exist_ok=True),
-        load=lambda directory: None,
+        load=lambda directory: SimpleNamespace(config=None),
         wrap=lambda model: ScriptedPolicy(),
-        execute_steps=3,
+        resolve_config=lambda name, overrides: None,
+        chunking=lambda config: Chunking(n_obs_steps=1, action_horizon=HORIZON, execute_steps=3),
     )
 )

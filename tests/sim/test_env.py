@@ -190,4 +190,5 @@ def test_tasks_are_the_task_facts():
     for task_id, task in TASKS.items():
         assert task.facts is TASK_FACTS[task_id]
         assert issubclass(task.demonstrator, Demonstrator)
-        assert task().name == task_id and task().prompt == TASK_FACTS[task_id].prompt
+        assert task.name == task().name == task_id
+        assert task.prompt == task().prompt == TASK_FACTS[task_id].prompt

@@ -43,8 +43,9 @@ def _config(method: str, output_dir, **kw) -> TrainConfig:
 
 def _train(config: TrainConfig, root) -> None:
     method = get_method(config.method)
-    horizon = config.parsed_overrides().get("action_horizon")
-    dataset, collate_fn, stats = load_training_data(method, [str(root)], horizon)
+    dataset, collate_fn, stats = load_training_data(
+        method, [str(root)], config.model_config, config.parsed_overrides()
+    )
     train(config, dataset, collate_fn, stats, method)
 
 
@@ -61,6 +62,18 @@ def test_resume_is_bitwise_for_a_real_method(tmp_path, dataset_root, method):
     a, _ = load_checkpoint(tmp_path / "full" / "checkpoints/last")
     b, _ = load_checkpoint(tmp_path / "cut" / "checkpoints/last")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize(
+    ("method", "override"),
+    [("tacvla", {"action_horizon": 6}), ("diffusion_policy", {"horizon": 8, "n_obs_steps": 3})],
+)
+def test_a_horizon_override_reaches_the_dataset_whatever_the_config_calls_it(
+    dataset_root, method, override
+):
+    dataset, _, _ = load_training_data(get_method(method), [str(dataset_root)], None, override)
+    expected = (override.get("n_obs_steps", 1), next(iter(override.values())))
+    assert (dataset.n_obs_steps, dataset.action_horizon) == expected
 
 
 def _free_port() -> int:
@@ -84,8 +97,9 @@ def _ddp_worker(rank: int, ports: list[int], root: str, out: str) -> None:
             return built[-1]
 
         config = _config(name, os.path.join(out, name), steps=3, save_every=3)
-        horizon = config.parsed_overrides().get("action_horizon")
-        dataset, collate_fn, stats = load_training_data(method, [root], horizon)
+        dataset, collate_fn, stats = load_training_data(
+            method, [root], config.model_config, config.parsed_overrides()
+        )
         train(config, dataset, collate_fn, stats, replace(method, build=keep))
         save_file(
             {k: v.contiguous() for k, v in built[0].state_dict().items()},

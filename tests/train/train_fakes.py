@@ -8,7 +8,7 @@ import torch
 
 from tacvla import keys
 from tacvla.checkpoint import load_checkpoint, save_checkpoint
-from tacvla.methods import DataSpec, Method, OptimizerDefaults
+from tacvla.methods import Chunking, Method, OptimizerDefaults
 
 STATE_DIM, ACTION_DIM, HORIZON = 4, 3, 5
 
@@ -19,6 +19,7 @@ class FakeModel(torch.nn.Module):
 
     def __init__(self, stats, noisy: bool = True):
         super().__init__()
+        self.config = None  # the fake method resolves every config to None
         self.noisy = noisy
         self.register_buffer("state_mean", torch.tensor(stats["state_mean"], dtype=torch.float32))
         self.net = torch.nn.Sequential(
@@ -81,7 +82,6 @@ def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
         label="Fake",
         description="test double",
         default_config="fake",
-        data=DataSpec(n_obs_steps=1, action_horizon=HORIZON),
         optimizer=OptimizerDefaults(
             lr=1e-2, betas=(0.9, 0.95), weight_decay=0.0, ema_decay=ema_decay
         ),
@@ -89,7 +89,8 @@ def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
         save=_save,
         load=_load,
         wrap=lambda model: model,
-        execute_steps=2,
+        resolve_config=lambda name, overrides: None,
+        chunking=lambda config: Chunking(n_obs_steps=1, action_horizon=HORIZON, execute_steps=2),
     )
 
 

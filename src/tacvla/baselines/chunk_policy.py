@@ -24,8 +24,8 @@ from tacvla.interface import InferResult
 
 class DiffusionChunkPolicy:
     """One raw frame per `infer` call -> the predicted (H, A) chunk in robot units, starting
-    at the current frame. `execute_steps` (Diffusion Policy's 8 of 16) is what a broker
-    should run of each chunk; it is published in `metadata`.
+    at the current frame. `execute_steps` (by default the config's: Diffusion Policy's 8 of
+    16) is what a broker should run of each chunk; it is published in `metadata`.
 
     Sampling draws from a generator seeded with `seed` at construction and at every
     `reset`, so an episode replayed with the same observations gets the same actions.
@@ -34,9 +34,11 @@ class DiffusionChunkPolicy:
     def __init__(
         self,
         model: DiffusionBaseline,
-        execute_steps: int = 8,
+        execute_steps: int | None = None,
         seed: int = 0,
     ) -> None:
+        if execute_steps is None:  # the config's own (Diffusion Policy's published 8 of 16)
+            execute_steps = model.config.execute_steps
         if not 1 <= execute_steps <= model.horizon:
             raise ValueError(f"execute_steps must be in [1, {model.horizon}], got {execute_steps}")
         self.model = model.eval()

@@ -134,7 +134,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         sim = tacvla.sim
     if config.task not in sim.TASKS:
         raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
-    prompt = sim.TASKS[config.task].facts.prompt
+    prompt = sim.TASKS[config.task].prompt
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.

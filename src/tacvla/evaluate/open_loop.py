@@ -66,7 +66,7 @@ def open_loop_fit(
 
     `n_obs_steps`, `action_horizon`, `point_cloud` and `environment_state` are the policy's
     data spec
-    (`Method.data`); `execute_steps` how many actions of each chunk a rollout runs."""
+    (`Method.data_spec`); `execute_steps` how many actions of each chunk a rollout runs."""
     from tacvla.data.dataset import ChunkDataset
 
     if frames < 1:
@@ -114,16 +114,17 @@ def method_open_loop_fit(
     frames: int = 64,
     execute_steps: int | None = None,
 ) -> OpenLoopFit:
-    """`open_loop_fit` of a trained `model` of `method`, with the method's data spec and (by
-    default) its own number of executed actions per chunk."""
+    """`open_loop_fit` of a trained `model` of `method`, with its config's data spec and (by
+    default) its config's number of executed actions per chunk."""
+    spec = method.data_spec(model.config)
     return open_loop_fit(
         method.wrap(model),
         datasets,
-        n_obs_steps=method.data.n_obs_steps,
-        action_horizon=method.data.action_horizon,
-        execute_steps=execute_steps or method.execute_steps,
-        point_cloud=method.data.point_cloud,
-        environment_state=method.data.environment_state,
+        n_obs_steps=spec.n_obs_steps,
+        action_horizon=spec.action_horizon,
+        execute_steps=execute_steps or method.execute_steps(model.config),
+        point_cloud=spec.point_cloud,
+        environment_state=spec.environment_state,
         frames=frames,
     )
 

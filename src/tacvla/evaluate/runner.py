@@ -55,8 +55,8 @@ class PolicySource:
         from tacvla.methods import load_exported
 
         method, model = load_exported(str(self.checkpoint))
-        needs = EnvNeeds(method.data.point_cloud, method.data.environment_state)
-        return method.wrap(model), method.name, method.execute_steps, needs
+        needs = EnvNeeds(method.point_cloud, method.environment_state)
+        return method.wrap(model), method.name, method.execute_steps(model.config), needs
 
 
 @dataclass(frozen=True)

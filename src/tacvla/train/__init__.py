@@ -39,12 +39,12 @@ log = logging.getLogger(__name__)
 def load_training_data(
     method: Method,
     roots: Sequence[str],
-    action_horizon: int | None = None,
     model_config: str | None = None,
     overrides: Mapping[str, Any] | None = None,
 ) -> tuple[Any, Any, Any]:
-    """(dataset, collate_fn, stats) over `roots`, shaped by the method's data needs (and, for
-    a model config with a frozen vision tower, its cached cells in place of images).
+    """(dataset, collate_fn, stats) over `roots`, shaped by the data spec of the model config
+    `model_config` with `overrides` (its horizon and history, whatever the config calls
+    them), and for a config with a frozen vision tower, its cached cells in place of images.
 
     Statistics come from each dataset's `meta/stats.json` (computed where it is missing),
     merged across datasets by frame count (`ChunkDataset.stats`)."""
@@ -52,14 +52,15 @@ def load_training_data(
         raise ValueError("no --datasets given: pass one or more LeRobot v3 dataset roots")
     from tacvla.data.dataset import ChunkDataset, collate
 
-    spec = method.data
+    config = method.model_config(model_config, overrides)
+    spec = method.data_spec(config)
     dataset = ChunkDataset(
         list(roots),
-        action_horizon=action_horizon or spec.action_horizon,
+        action_horizon=spec.action_horizon,
         n_obs_steps=spec.n_obs_steps,
         include_point_cloud=spec.point_cloud,
         include_environment_state=spec.environment_state,
-        frame_encoder=method.data_frame_encoder(model_config, overrides),
+        frame_encoder=method.data_frame_encoder(config),
     )
     return dataset, collate, dataset.stats
 
@@ -107,10 +108,8 @@ def train_on_datasets(config: TrainConfig) -> TrainResult:
     """Read `config.datasets` and run the training loop on them, with the contact rule the
     datasets record (`with_datasets_contact_rule`)."""
     method = get_method(config.method)
-    overrides = config.parsed_overrides()
-    horizon = overrides.get("action_horizon")  # a changed H changes the data
     dataset, collate_fn, stats = load_training_data(
-        method, config.datasets, horizon, config.model_config, overrides
+        method, config.datasets, config.model_config, config.parsed_overrides()
     )
     if method.gates_on_contact:
         infos = {str(r): ds.info for r, ds in zip(config.datasets, dataset.datasets, strict=True)}

@@ -12,7 +12,7 @@ top the weld is dropped: the object has come off its mount and is free in the ha
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -54,19 +54,17 @@ class Task:
 
     facts: ClassVar[TaskFacts]
     demonstrator: ClassVar[type[Demonstrator]]
+    name: ClassVar[str]  # `facts.id` and `facts.prompt`, on the class as on an instance
+    prompt: ClassVar[str]
     max_steps: int = 100
     object_half: tuple[float, float, float] = (0.02, 0.02, 0.03)
     object_rgba: tuple[float, float, float, float] = (0.2, 0.5, 0.85, 1.0)
     supports_disturbance: bool = False  # whether the human-disturbance condition applies
     ids: dict[str, int] = field(default_factory=dict)
 
-    @property
-    def name(self) -> str:
-        return self.facts.id
-
-    @property
-    def prompt(self) -> str:
-        return self.facts.prompt
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.name, cls.prompt = cls.facts.id, cls.facts.prompt
 
     # ----- building -------------------------------------------------------------------
     def mechanism(self) -> list[CarrierJoint]:
