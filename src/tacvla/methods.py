@@ -54,7 +54,10 @@ class OptimizerDefaults:
     lr: float
     betas: tuple[float, float]
     weight_decay: float
-    ema_decay: float | None
+    ema_decay: float | None  # None: no EMA of the weights
+    # None: a fixed decay. Else the warm-up power of Diffusion Policy's EMA, whose decay
+    # grows as 1 - (1 + step) ** -power up to `ema_decay` (`tacvla.train.state.WeightEMA`).
+    ema_power: float | None = None
 
 
 Builder = Callable[[str, Mapping[str, Any], Mapping[str, Any]], PolicyModel]
@@ -317,8 +320,11 @@ def _wrap_baseline(model: Any) -> ChunkPolicy:
     return DiffusionChunkPolicy(model)
 
 
-# Diffusion Policy's public recipe: AdamW 1e-4, EMA of the weights.
-_DP_OPTIMIZER = OptimizerDefaults(lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6, ema_decay=0.995)
+# Diffusion Policy's public recipe: AdamW 1e-4, an EMA of the weights warming up with power
+# 0.75 to at most 0.9999 (its EMAModel; DP3 trains the same way).
+_DP_OPTIMIZER = OptimizerDefaults(
+    lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6, ema_decay=0.9999, ema_power=0.75
+)
 
 register(
     Method(

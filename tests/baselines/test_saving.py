@@ -33,3 +33,12 @@ def test_unknown_method_is_refused(tmp_path):
     (directory / MANIFEST_FILE).unlink()  # as if written before manifests: no hash refuses it
     with pytest.raises(ValueError, match="'act'"):
         load_baseline(directory)
+
+
+def test_a_policy_exported_with_the_dropped_training_defaults_still_loads(tmp_path):
+    directory = save_baseline(build_tiny("diffusion_policy"), tmp_path / "ckpt")
+    payload = json.loads((directory / CONFIG_FILE).read_text())
+    payload["config"]["training"] = {"learning_rate": 1e-4, "ema_power": 0.75}
+    (directory / CONFIG_FILE).write_text(json.dumps(payload))
+    (directory / MANIFEST_FILE).unlink()  # as if written before manifests
+    assert load_baseline(directory).config == build_tiny("diffusion_policy").config

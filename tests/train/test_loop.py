@@ -10,7 +10,7 @@ from tacvla.checkpoint import load_checkpoint
 from tacvla.train import TrainConfig, train
 from tacvla.train.config import learning_rate
 from tacvla.train.metrics import read_metrics
-from tacvla.train.state import optimizer_from_tensors, optimizer_to_tensors
+from tacvla.train.state import WeightEMA, optimizer_from_tensors, optimizer_to_tensors
 
 
 class CrashingDataset(FakeDataset):
@@ -45,8 +45,13 @@ def _losses(tmp_path, name):
     return [(r["step"], r["loss"]) for r in read_metrics(tmp_path / name / "metrics.jsonl")]
 
 
-def test_resume_after_a_crash_matches_an_uninterrupted_run_bit_for_bit(tmp_path):
-    method = fake_method(ema_decay=0.9)
+# A fixed EMA (the TacVLA family) and Diffusion Policy's warm-up EMA, whose decay depends on
+# the update count the checkpoint must restore.
+@pytest.mark.parametrize(("ema_decay", "ema_power"), [(0.9, None), (0.9999, 0.75)])
+def test_resume_after_a_crash_matches_an_uninterrupted_run_bit_for_bit(
+    tmp_path, ema_decay, ema_power
+):
+    method = fake_method(ema_decay=ema_decay, ema_power=ema_power)
     full = train(_config(tmp_path, "full"), FakeDataset(), collate, FAKE_STATS, method)
     assert full.step == 12 and full.policy_dir is not None
 
@@ -82,6 +87,19 @@ def test_export_holds_the_ema_weights_and_the_checkpoint_the_raw_ones(tmp_path):
     assert not torch.equal(raw["net.0.weight"], exported["net.0.weight"])
     assert torch.equal(raw["state_mean"], exported["state_mean"])
     assert json.loads((tmp_path / "r" / "policy" / "method.json").read_text()) == {"method": "fake"}
+
+
+def test_the_warm_up_ema_follows_diffusion_policys_schedule_up_to_its_cap():
+    model = torch.nn.Linear(1, 1, bias=False)
+    ema = WeightEMA(model, decay=0.9999, power=0.75)
+    decays = []
+    for _ in range(4):
+        decays.append(ema.current_decay())
+        ema.update(model)
+    assert decays == [0.0, 1 - 2**-0.75, 1 - 3**-0.75, 1 - 4**-0.75]
+    ema.updates = 10**9
+    assert ema.current_decay() == 0.9999
+    assert WeightEMA(model, decay=0.995).current_decay() == 0.995
 
 
 def test_training_reduces_the_loss(tmp_path):

@@ -76,14 +76,16 @@ def _load(directory: Path):
     return model
 
 
-def fake_method(noisy: bool = True, ema_decay: float | None = None) -> Method:
+def fake_method(
+    noisy: bool = True, ema_decay: float | None = None, ema_power: float | None = None
+) -> Method:
     return Method(
         name="fake",
         label="Fake",
         description="test double",
         default_config="fake",
         optimizer=OptimizerDefaults(
-            lr=1e-2, betas=(0.9, 0.95), weight_decay=0.0, ema_decay=ema_decay
+            lr=1e-2, betas=(0.9, 0.95), weight_decay=0.0, ema_decay=ema_decay, ema_power=ema_power
         ),
         build=lambda name, stats, overrides: FakeModel(stats, noisy=noisy),
         save=_save,

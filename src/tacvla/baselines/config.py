@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
-from tacvla.config_fields import NON_NEGATIVE
 from tacvla.contact_rule import VITAC_PAD, ContactRule
 
 
@@ -59,21 +58,6 @@ class TactileConfig:
     @property
     def contact_rule(self) -> ContactRule:
         return ContactRule(self.contact_threshold, self.contact_min_count)
-
-
-@dataclass(frozen=True)
-class TrainingDefaults:
-    """What the public code trains these baselines with, for the training loop to read
-    (the loop owns the optimizer, the schedule and the EMA copy)."""
-
-    learning_rate: float = 1e-4
-    betas: tuple[float, float] = (0.95, 0.999)
-    weight_decay: float = 1e-6
-    warmup_steps: int = field(default=500, metadata=NON_NEGATIVE)
-    batch_size: int = 64
-    # diffusion_policy's EMAModel: decay = 1 - (1 + step) ** -power, capped at max_decay.
-    ema_power: float = 0.75
-    ema_max_decay: float = 0.9999
 
 
 Config = TypeVar("Config")

@@ -20,7 +20,6 @@ from tacvla import keys
 from tacvla.baselines.config import (
     NoiseConfig,
     TactileConfig,
-    TrainingDefaults,
     UnetConfig,
     resolve_config,
 )
@@ -48,7 +47,6 @@ class DiffusionPolicyConfig:
     tactile: TactileConfig = field(default_factory=TactileConfig)
     unet: UnetConfig = field(default_factory=UnetConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    training: TrainingDefaults = field(default_factory=TrainingDefaults)
 
 
 CONFIGS: dict[str, DiffusionPolicyConfig] = {
@@ -63,7 +61,6 @@ CONFIGS: dict[str, DiffusionPolicyConfig] = {
         image_feature_dim=32,
         tactile=TactileConfig(channels=8, feature_dim=32),
         unet=UnetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
-        training=TrainingDefaults(batch_size=32),
     ),
 }
 

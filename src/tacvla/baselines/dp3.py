@@ -21,7 +21,6 @@ from tacvla import keys
 from tacvla.baselines.config import (
     NoiseConfig,
     TactileConfig,
-    TrainingDefaults,
     UnetConfig,
     resolve_config,
 )
@@ -49,8 +48,6 @@ class DP3Config:
     tactile: TactileConfig = field(default_factory=TactileConfig)
     unet: UnetConfig = field(default_factory=UnetConfig)
     noise: NoiseConfig = DP3_NOISE
-    # DP3 trains with AdamW 1e-4 and EMA like Diffusion Policy; its batch size is 128.
-    training: TrainingDefaults = field(default_factory=lambda: TrainingDefaults(batch_size=128))
 
 
 CONFIGS: dict[str, DP3Config] = {
@@ -59,7 +56,6 @@ CONFIGS: dict[str, DP3Config] = {
     "dp3_small": DP3Config(
         tactile=TactileConfig(channels=8, feature_dim=32),
         unet=UnetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
-        training=TrainingDefaults(batch_size=32),
     ),
 }
 

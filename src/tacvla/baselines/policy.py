@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from tacvla import keys
-from tacvla.baselines.config import NoiseConfig, TactileConfig, TrainingDefaults, UnetConfig
+from tacvla.baselines.config import NoiseConfig, TactileConfig, UnetConfig
 from tacvla.baselines.diffusion_head import DiffusionHead
 from tacvla.baselines.normalize import MinMaxNormalizer
 
@@ -65,8 +65,6 @@ class BaselineConfig(Protocol):
     def unet(self) -> UnetConfig: ...
     @property
     def noise(self) -> NoiseConfig: ...
-    @property
-    def training(self) -> TrainingDefaults: ...
     @property
     def tactile(self) -> TactileConfig: ...
 

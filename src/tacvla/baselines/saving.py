@@ -47,7 +47,11 @@ def load_baseline(directory: str | Path) -> DiffusionBaseline:
     if method not in _METHODS:
         raise CheckpointError(f"{source} holds method {method!r}, not one of {sorted(_METHODS)}")
     config_class, build = _METHODS[method]
-    config: Any = config_from_dict(config_class, payload.get("config"), f"{source}: config")
+    fields = payload.get("config")
+    if isinstance(fields, dict):
+        # Policies exported before the unread `training` defaults were dropped still load.
+        fields = {name: value for name, value in fields.items() if name != "training"}
+    config: Any = config_from_dict(config_class, fields, f"{source}: config")
     check_finite_stats(payload.get("stats"), source)
     model = build(config, payload["stats"])
     model.load_state_dict(tensors, strict=True)

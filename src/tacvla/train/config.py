@@ -34,7 +34,8 @@ class TrainConfig:
     weight_decay: float | None = None
     grad_clip: float = 1.0
     ema_decay: float | None = None
-    """EMA of the weights, exported in place of the raw weights; 0 turns a default EMA off."""
+    """EMA of the weights, exported in place of the raw weights; 0 turns a default EMA off.
+    For a method whose EMA warms up (the baselines) this is the decay it warms up to."""
     lora: bool = False
     """LoRA fine-tuning (TacVLA family) instead of training every parameter."""
     pretrained: str | None = None

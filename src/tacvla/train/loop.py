@@ -114,7 +114,7 @@ def _run(
         weight_decay=defaults.weight_decay if config.weight_decay is None else config.weight_decay,
     )
     ema_decay = defaults.ema_decay if config.ema_decay is None else config.ema_decay
-    ema = WeightEMA(model, ema_decay) if ema_decay else None
+    ema = WeightEMA(model, ema_decay, defaults.ema_power) if ema_decay else None
     # Each worker draws its own flow-matching / diffusion noise.
     torch.manual_seed(config.seed + 1 + context.rank)
     np.random.seed(config.seed + context.rank)

@@ -7,7 +7,8 @@ A training checkpoint (`tacvla.checkpoint` folder) holds:
     optimizer.json         AdamW param groups (lr, betas, ...)
     ema.safetensors        the EMA shadow weights, when EMA is on
     rng.safetensors        torch (per distributed rank) and numpy generator states
-    trainer.json           step, epoch, batch position in the epoch, python RNG state
+    trainer.json           step, epoch, batch position in the epoch, EMA update count,
+                           python RNG state
 Data order is a function of (seed, epoch), so (epoch, batch position) restores it.
 """
 
@@ -34,19 +35,33 @@ class TrainerState:
 
 
 class WeightEMA:
-    """Exponential moving average of the trainable weights (Diffusion Policy's recipe)."""
+    """Exponential moving average of the trainable weights.
 
-    def __init__(self, model: torch.nn.Module, decay: float):
-        self.decay = decay
+    With `power` None the decay is fixed. With a `power` it warms up as Diffusion Policy's
+    `EMAModel` does (inv_gamma 1): decay = min(decay, 1 - (1 + updates) ** -power), so the
+    first, far-from-trained weights are soon forgotten and `decay` is the cap it reaches.
+    `updates` counts the updates done; a checkpoint keeps it (`save_training_checkpoint`)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float, power: float | None = None):
+        self.decay, self.power = decay, power
+        self.updates = 0
         self.shadow = {
             name: p.detach().clone() for name, p in model.named_parameters() if p.requires_grad
         }
 
+    def current_decay(self) -> float:
+        """The decay the next `update` applies."""
+        if self.power is None:
+            return self.decay
+        return min(self.decay, 1.0 - (1.0 + self.updates) ** -self.power)
+
     @torch.no_grad()
     def update(self, model: torch.nn.Module) -> None:
+        weight = 1.0 - self.current_decay()
         for name, p in model.named_parameters():
             if name in self.shadow:
-                self.shadow[name].lerp_(p.detach(), 1.0 - self.decay)
+                self.shadow[name].lerp_(p.detach(), weight)
+        self.updates += 1
 
     @torch.no_grad()
     def copy_to(self, model: torch.nn.Module) -> None:
@@ -118,6 +133,7 @@ def save_training_checkpoint(
         extra_tensors["ema"] = ema.shadow
     trainer = {
         **asdict(state),
+        "ema_updates": ema.updates if ema is not None else 0,
         "world_size": len(rng_per_rank),
         "numpy_rest": rng_per_rank[0]["numpy_rest"],
         "python_rng": rng_per_rank[0]["python"],
@@ -156,6 +172,8 @@ def load_training_checkpoint(
     )
     if ema is not None:
         ema.shadow = load_extra_tensors(directory, "ema")
+        # Checkpoints from before the count was kept updated the EMA once per step.
+        ema.updates = trainer.get("ema_updates", trainer["step"])
     rng = load_extra_tensors(directory, "rng")
     restore_rng(
         {
