@@ -1,7 +1,3 @@
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import pytest
 
 from tacvla.sim import make_demonstrator, make_env

@@ -1,5 +1,9 @@
 """One suite over every task: spec, determinism, rest stability, touch, expert success."""
 
+import os
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -192,3 +196,17 @@ def test_tasks_are_the_task_facts():
         assert issubclass(task.demonstrator, Demonstrator)
         assert task.name == task().name == task_id
         assert task.prompt == task().prompt == TASK_FACTS[task_id].prompt
+
+
+@pytest.mark.parametrize(("chosen", "expected"), [(None, "egl"), ("osmesa", "osmesa")])
+def test_importing_the_sim_sets_the_gl_backend_and_registers_the_tasks(chosen, expected):
+    code = (
+        "import os, sys, gymnasium, tacvla.sim.env; "
+        "from tacvla.sim.env import gym_id; from tacvla.sim import TASKS; "
+        f"assert os.environ['MUJOCO_GL'] == {expected!r}, os.environ['MUJOCO_GL']; "
+        "assert all(gym_id(t) in gymnasium.registry for t in TASKS)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    if chosen is not None:
+        env["MUJOCO_GL"] = chosen
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)

@@ -5,9 +5,19 @@ the paper's five tasks, scripted experts and a gymnasium environment.
     expert = make_demonstrator(env)
     obs, info = env.reset(); expert.reset(seed=0)  # the expert after the env
     obs, reward, terminated, truncated, info = env.step(expert.act(obs))
+
+Importing this package (which any `tacvla.sim.*` import does first) has two effects, both
+here and nowhere else: it sets `MUJOCO_GL=egl` unless the user chose a backend, before any
+module of the package imports MuJoCo (headless rendering; MuJoCo reads the variable once,
+at import), and it registers the tasks' gymnasium ids (`TacVLA/TightShaft-v0`, ...;
+`env.gym_id`) so `gymnasium.make` finds them.
 """
 
-from tacvla.sim.env import TacVLAEnv, make_env
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from tacvla.sim.env import TacVLAEnv, make_env, register_envs
 from tacvla.sim.perturbations import CONDITIONS
 from tacvla.sim.spaces import (
     ACTION_DIM,
@@ -18,6 +28,8 @@ from tacvla.sim.spaces import (
 )
 from tacvla.sim.tasks import TASKS, make_demonstrator
 from tacvla.sim.video import render_episode_video
+
+register_envs()
 
 __all__ = [
     "ACTION_DIM",

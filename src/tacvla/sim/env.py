@@ -21,10 +21,7 @@ for diagnostic policies; no benchmarked method reads it); `info` carries `succes
 
 from __future__ import annotations
 
-import os
 import string
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import mujoco
@@ -362,7 +359,8 @@ def gym_id(task: str) -> str:
 
 
 def register_envs() -> None:
-    """Register every task with gymnasium (`gymnasium.make("TacVLA/InBox-v0")`)."""
+    """Register every task with gymnasium (`gymnasium.make("TacVLA/InBox-v0")`); `import
+    tacvla.sim` calls it. Registering twice is harmless."""
     for task_name in TASKS:
         if gym_id(task_name) not in gym.registry:
             gym.register(
@@ -371,6 +369,3 @@ def register_envs() -> None:
                 kwargs={"task": task_name},
                 max_episode_steps=make_task(task_name).max_steps,
             )
-
-
-register_envs()
