@@ -48,18 +48,18 @@ def test_task_and_method_overrides_shape_the_plan(capsys):
 
 
 def test_a_cache_refuses_other_settings_but_shares_per_task_subsets(tmp_path):
-    from tacvla.benchmark import _check_cache
+    from tacvla.benchmark.cache import check_cache
 
     full = PROFILES["full"]
-    _check_cache(full, tmp_path / "multi")
-    _check_cache(dataclasses.replace(full, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
+    check_cache(full, tmp_path / "multi")
+    check_cache(dataclasses.replace(full, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
     with pytest.raises(SystemExit, match="different `full` configuration"):
-        _check_cache(dataclasses.replace(full, tasks=("in_box",)), tmp_path / "multi")
+        check_cache(dataclasses.replace(full, tasks=("in_box",)), tmp_path / "multi")
     per_task = dataclasses.replace(full, protocol="per_task")
-    _check_cache(dataclasses.replace(per_task, tasks=("in_box",)), tmp_path / "per_task")
-    _check_cache(dataclasses.replace(per_task, tasks=("tight_shaft",)), tmp_path / "per_task")
+    check_cache(dataclasses.replace(per_task, tasks=("in_box",)), tmp_path / "per_task")
+    check_cache(dataclasses.replace(per_task, tasks=("tight_shaft",)), tmp_path / "per_task")
     with pytest.raises(SystemExit, match="different `full` configuration"):
-        _check_cache(dataclasses.replace(per_task, train_steps=10), tmp_path / "per_task")
+        check_cache(dataclasses.replace(per_task, train_steps=10), tmp_path / "per_task")
 
 
 def test_summary_and_tables_from_episode_records(tmp_path):
@@ -98,21 +98,22 @@ def test_summary_and_tables_from_episode_records(tmp_path):
 def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
     tmp_path, monkeypatch
 ):
-    import tacvla.benchmark as benchmark
+    from tacvla import provenance
+    from tacvla.benchmark import cache as benchmark_cache
 
-    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+    monkeypatch.setattr(provenance, "git_commit", lambda: "c0ffee")
     profile = dataclasses.replace(PROFILES["micro"], methods=("tacvla",))
     cache = tmp_path / "cache"
-    benchmark._mark_done(cache / "data" / "tight_shaft")  # this code
+    benchmark_cache.mark_done(cache / "data" / "tight_shaft")  # this code
     (cache / "validation").mkdir(parents=True)
     (cache / "validation" / "tight_shaft.done").write_text("2025-01-01T00:00:00\n")  # old
-    monkeypatch.setattr(benchmark, "git_commit", lambda: "beef-dirty")
-    with benchmark._stage_clock(cache, "train/tacvla/all"):
+    monkeypatch.setattr(provenance, "git_commit", lambda: "beef-dirty")
+    with benchmark_cache.stage_clock(cache, "train/tacvla/all"):
         pass
-    benchmark._mark_done(cache / "train" / "tacvla" / "all")
-    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+    benchmark_cache.mark_done(cache / "train" / "tacvla" / "all")
+    monkeypatch.setattr(provenance, "git_commit", lambda: "c0ffee")
 
-    commits = benchmark._stage_commits(profile, cache)
+    commits = benchmark_cache.stage_commits(profile, cache)
     assert commits == {
         "collect/tight_shaft": "c0ffee",
         "validation/tight_shaft": "commit not recorded",  # an old marker still counts as done
@@ -124,16 +125,16 @@ def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
     assert "| `beef-dirty` | train/tacvla/all |" in text
     assert json.loads((out / "summary.json").read_text())["stage_commits"] == commits
     with pytest.raises(SystemExit, match="validation/tight_shaft: commit not recorded"):
-        benchmark._check_clean(profile, cache)
-    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee-dirty")
+        benchmark_cache.check_clean(profile, cache)
+    monkeypatch.setattr(provenance, "git_commit", lambda: "c0ffee-dirty")
     with pytest.raises(SystemExit, match="commit your changes"):
-        benchmark._check_clean(profile, cache)
+        benchmark_cache.check_clean(profile, cache)
 
     # one commit everywhere: said in a line, and --require-clean lets it run
-    monkeypatch.setattr(benchmark, "git_commit", lambda: "c0ffee")
+    monkeypatch.setattr(provenance, "git_commit", lambda: "c0ffee")
     (cache / "validation" / "tight_shaft.done").unlink()
     (cache / "train" / "tacvla" / "all.done").unlink()
-    benchmark._check_clean(profile, cache)
+    benchmark_cache.check_clean(profile, cache)
     out = write_results(profile, cache, tmp_path / "results", "tacvla benchmark", 1.0, [])
     assert (
         "Every stage ran at commit `c0ffee`, as did this report."

@@ -1,0 +1,149 @@
+"""The stage cache under `cache/benchmark/<profile>/`: done-markers (with the commit each
+stage finished at), the ledgers of stage seconds and commits, and the profile stamp that
+refuses a cache written by other settings."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from tacvla import provenance
+from tacvla.benchmark.profiles import Profile
+
+STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
+STAGE_COMMITS_FILE = "stage_commits.json"  # per profile: the commits each stage ran at, in order
+NOT_RECORDED = "commit not recorded"  # a stage finished before markers held their commit
+
+
+def check_cache(profile: Profile, cache: Path) -> None:
+    # Stages are cached by name only: refuse a cache that a differently configured profile
+    # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
+    # so may the number of evaluation workers (it changes speed, not results) and the open-loop
+    # frame count and held-out demonstrations (they feed only the fit, which checks its own
+    # count). Under the per-task protocol every
+    # stage belongs to one task, so runs over different task subsets share a cache too.
+    ignored = ["methods", "eval_workers", "fit_frames", "validation_demos"]
+    if profile.protocol == "per_task":
+        ignored.append("tasks")
+    settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
+    stamp = cache / "profile.json"
+    text = json.dumps(settings, indent=2, sort_keys=True)
+    if stamp.is_file() and stamp.read_text() != text:
+        raise SystemExit(
+            f"{cache} was written by a different `{profile.name}` configuration (see "
+            f"{stamp}); delete it or pass another --cache-dir"
+        )
+    cache.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(text)
+
+
+def stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
+    # (seconds the ledger holds for this profile's stages, finished stages it has no entry for)
+    ledger = read_json(cache / STAGE_SECONDS_FILE)
+    finished = list(_finished_stages(profile, cache))
+    mine = [
+        k
+        for k in ledger
+        if k.startswith(("collect/", "validation/")) or k.split("/")[1] in profile.methods
+    ]
+    return sum(ledger[k] for k in mine), [k for k in finished if k not in ledger]
+
+
+def _finished_stages(profile: Profile, cache: Path) -> dict[str, Path]:
+    # stage name (as in the ledger) -> its done-marker, for this profile's finished stages
+    paths = {f"collect/{t}": cache / "data" / t for t in profile.tasks}
+    paths |= {f"validation/{t}": cache / "validation" / t for t in profile.tasks}
+    paths |= {
+        f"{stage}/{m}/{u}": cache / stage / m / u
+        for m in profile.methods
+        for u in profile.unit_names()
+        for stage in ("train", "eval")
+    }
+    return {stage: _marker(path) for stage, path in paths.items() if done(path)}
+
+
+def stage_commits(profile: Profile, cache: Path) -> dict[str, str]:
+    # The commit every finished stage (fit results included) was produced at; several when
+    # a stage was resumed across commits (from the ledger), NOT_RECORDED for old markers.
+    ledger = read_json(cache / STAGE_COMMITS_FILE)
+    commits = {}
+    for stage, marker in _finished_stages(profile, cache).items():
+        recorded = ledger.get(stage) or [_marker_commit(marker) or NOT_RECORDED]
+        commits[stage] = ", ".join(recorded)
+    for method in profile.methods:
+        for task in profile.tasks:
+            fit = read_json(cache / "fit" / method / f"{task}.json")
+            if fit:
+                commits[f"fit/{method}/{task}"] = fit.get("commit", NOT_RECORDED)
+    return commits
+
+
+def check_clean(profile: Profile, cache: Path) -> None:
+    # --require-clean: this code is committed, and every finished stage came from it.
+    commit = provenance.git_commit()
+    if commit.endswith("-dirty") or commit == "unknown":
+        raise SystemExit(
+            f"--require-clean: the code is at {commit!r}; commit your changes (or drop the flag)"
+        )
+    others = {s: c for s, c in stage_commits(profile, cache).items() if c != commit}
+    if others:
+        listed = "; ".join(f"{s}: {c}" for s, c in sorted(others.items()))
+        raise SystemExit(
+            f"--require-clean: {cache} holds stages from other code than {commit} ({listed}); "
+            "delete them (their folder and .done marker, or fit/*.json), pass another "
+            "--cache-dir, or drop the flag to mix them (the report then lists the commits)"
+        )
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def write_json(path: Path, data: dict) -> None:
+    # Atomic: a kill mid-write leaves the previous file, never a torn one.
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+@contextmanager
+def stage_clock(cache: Path, stage: str) -> Iterator[None]:
+    # Adds the stage's seconds to the ledger even when it is interrupted, so a stage resumed
+    # over several invocations is counted in full and the summary's wall time spans them all.
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        ledger = read_json(cache / STAGE_SECONDS_FILE)
+        ledger[stage] = round(ledger.get(stage, 0.0) + time.perf_counter() - started, 1)
+        write_json(cache / STAGE_SECONDS_FILE, ledger)
+        commits, commit = read_json(cache / STAGE_COMMITS_FILE), provenance.git_commit()
+        if commit not in commits.setdefault(stage, []):
+            commits[stage].append(commit)
+        write_json(cache / STAGE_COMMITS_FILE, commits)
+
+
+def _marker(path: Path) -> Path:
+    return path.with_name(path.name + ".done")
+
+
+def done(path: Path) -> bool:
+    return _marker(path).is_file()
+
+
+def mark_done(path: Path) -> None:
+    # JSON with the commit the stage finished at; markers written before held a bare time.
+    finished = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "commit": provenance.git_commit()}
+    write_json(_marker(path), finished)
+
+
+def _marker_commit(marker: Path) -> str | None:
+    try:
+        return json.loads(marker.read_text()).get("commit")
+    except (json.JSONDecodeError, AttributeError):  # an old marker: a timestamp line
+        return None

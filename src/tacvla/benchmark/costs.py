@@ -1,0 +1,78 @@
+"""The plan printed before a run, with a time estimate from the per-unit costs measured on
+this machine (`costs.json` beside the profiles' caches, kept across profiles)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tacvla.benchmark.cache import read_json, write_json
+from tacvla.benchmark.profiles import Profile
+
+COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
+# Used until a run on this machine has measured its own (REFERENCE section 7 and the first
+# runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per
+# control step of an evaluation episode.
+DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.1}
+LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
+
+
+def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -> str:
+    """The stages with their unit counts and an estimate from measured per-unit costs."""
+    units = len(profile.unit_names())
+    cells = profile.cells()
+
+    def mean_cost(prefix: str, default: float) -> float:
+        found = [v for k, v in costs.items() if k.startswith(prefix)]
+        return sum(found) / len(found) if found else default
+
+    def step_cost(method: str) -> float:
+        # Measured at some batch size b0: scale linearly to the profile's batch.
+        measured = {
+            int(k.rsplit("batch", 1)[1]): v
+            for k, v in costs.items()
+            if k.startswith(f"train/{method}/batch")
+        }
+        if not measured:
+            return DEFAULT_COSTS["train"] * profile.batch_size / 32
+        b0 = min(measured, key=lambda b: abs(b - profile.batch_size))
+        return measured[b0] * profile.batch_size / b0
+
+    collect_s = sum(
+        mean_cost(f"collect/{t}", DEFAULT_COSTS["collect"]) * profile.demos_per_task
+        for t in profile.tasks
+    )
+    train_s = {m: units * profile.train_steps * step_cost(m) for m in profile.methods}
+    steps = profile.max_steps or LONGEST_EPISODE
+    eval_s = {
+        m: len(cells) * profile.episodes * steps
+        * mean_cost(f"eval_step/{m}", DEFAULT_COSTS["eval_step"])
+        / max(1, profile.eval_workers)
+        for m in profile.methods
+    }  # fmt: skip
+    total = collect_s + sum(train_s.values()) + sum(eval_s.values())
+    lines = [
+        f"benchmark `{profile.name}`: {profile.protocol_text()}",
+        f"  tasks {', '.join(profile.tasks)}"
+        + (f" (skipped: {', '.join(skipped)})" if skipped else ""),
+        f"  collect  {len(profile.tasks)} x {profile.demos_per_task} demos"
+        f" ~{collect_s / 60:.1f} min",
+    ]
+    for m in profile.methods:
+        lines.append(
+            f"  {m:<17} train {units} x {profile.train_steps} steps ~{train_s[m] / 60:.1f} min, "
+            f"eval {len(cells)} cells x {profile.episodes} ~{eval_s[m] / 60:.1f} min"
+        )
+    lines.append(f"  estimated total ~{total / 60:.0f} min (finished stages are skipped)")
+    return "\n".join(lines)
+
+
+def read_costs(root: Path) -> dict[str, float]:
+    return read_json(root / COSTS_FILE)
+
+
+def record_cost(root: Path, key: str, seconds: float) -> None:
+    costs = read_costs(root)
+    # Keep the best measurement: a run sharing the cores with other jobs measures the load,
+    # not the work, and would inflate every later estimate.
+    costs[key] = round(min(seconds, costs.get(key, seconds)), 4)
+    write_json(root / COSTS_FILE, costs)

@@ -1,0 +1,128 @@
+"""The benchmark's sizes (`PROFILES`: micro, quick, full), the methods it compares and the
+model overrides every run applies."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_IDS
+
+ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
+ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
+# Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
+# trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
+# afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
+# The simulator's state is 17-D; TacVLA's padded state width must hold it.
+MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
+    "diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10"),
+    **{m: ("max_state_dim=32",) for m in ("tacvla", "no_gating", "no_tactile")},
+}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One benchmark size. Cells: nominal for every task, block_camera for the disassembly
+    tasks (the paper's figure), human_disturbance for in_box, plus `extra_conditions`."""
+
+    name: str
+    note: str
+    tasks: tuple[str, ...] = TASK_IDS
+    methods: tuple[str, ...] = ALL_METHODS
+    demos_per_task: int = 50
+    train_steps: int = 3000
+    batch_size: int = 32
+    warmup_steps: int = 100
+    # The TacVLA family trains from scratch here (no pi05_base offline), so it needs a higher
+    # peak than pi0.5's fine-tuning 2.5e-5; the baselines keep their published 1e-4.
+    learning_rates: dict[str, float] = field(
+        default_factory=lambda: {m: 3e-4 for m in ABLATION_METHODS}
+    )
+    ema_decay: float | None = None  # None: each method's default (EMA for the baselines)
+    episodes: int = 20
+    max_steps: int | None = None  # None: each task's own time limit
+    image_size: int = 96
+    protocol: Literal["multi_task", "per_task"] = "multi_task"
+    extra_conditions: tuple[str, ...] = ()
+    model_configs: dict[str, str] = field(default_factory=dict)  # method -> config name
+    model_overrides: dict[str, tuple[str, ...]] = field(
+        default_factory=lambda: dict(MODEL_OVERRIDES)
+    )  # method -> KEY=VALUE overrides
+    # One evaluation process by default: a spawned pool of 2 stalled twice on this 2-core
+    # machine (a worker and a parent thread spinning for minutes, cause not found yet),
+    # while one process runs an episode in about a second. `--eval-workers 2` opts in.
+    eval_workers: int = 1
+    fit_frames: int = 64  # demonstration frames per task for the open-loop fit
+    validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
+
+    def cells(self) -> list[tuple[str, str]]:
+        """(task, condition) pairs evaluated for every method."""
+        cells = [(task, "nominal") for task in self.tasks]
+        cells += [(task, "block_camera") for task in self.tasks if task in DISASSEMBLY_TASKS]
+        cells += [(task, "human_disturbance") for task in self.tasks if task == "in_box"]
+        cells += [(task, cond) for cond in self.extra_conditions for task in self.tasks]
+        return cells
+
+    def unit_names(self) -> list[str]:
+        """The training units: "all" for one multi-task model, else one per task."""
+        return ["all"] if self.protocol == "multi_task" else list(self.tasks)
+
+    def protocol_text(self) -> str:
+        """The protocol in a sentence, for the plan and the report."""
+        models = (
+            "one model per method over all tasks"
+            if self.protocol == "multi_task"
+            else "one model per method and task (the paper's protocol)"
+        )
+        return (
+            f"{models}; {self.demos_per_task} demos per task, {self.train_steps} steps at "
+            f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
+        )
+
+
+PROFILES: dict[str, Profile] = {
+    p.name: p
+    for p in (
+        Profile(
+            name="micro",
+            note="Smoke test of the whole pipeline (tests); its numbers mean nothing.",
+            tasks=("tight_shaft",),
+            demos_per_task=1,
+            train_steps=3,
+            batch_size=4,
+            warmup_steps=1,
+            ema_decay=0.0,
+            episodes=1,
+            max_steps=12,
+            image_size=64,
+            eval_workers=1,
+            fit_frames=2,
+            validation_demos=1,
+        ),
+        Profile(
+            name="quick",
+            note=(
+                "Proves the pipeline end to end in minutes on 2 CPU cores: 2 demos per task, "
+                "a few dozen training steps, 1 episode per cell. Its success rates mean "
+                "nothing about the methods; run `--profile full` for that."
+            ),
+            demos_per_task=2,
+            train_steps=20,
+            batch_size=8,
+            warmup_steps=5,
+            ema_decay=0.0,
+            episodes=1,
+            max_steps=60,
+            image_size=64,
+            fit_frames=8,
+            validation_demos=1,
+        ),
+        Profile(
+            name="full",
+            note=(
+                "50 demonstrations per task, one multi-task model per method, 20 episodes "
+                "per cell on evaluation seeds disjoint from the demonstrations."
+            ),
+        ),
+    )
+}

@@ -1,0 +1,182 @@
+"""The stages of one benchmark run: collect, train, evaluate and fit, each skipped when its
+done-marker exists, then the report."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+from tacvla import provenance
+from tacvla.benchmark.cache import (
+    check_cache,
+    check_clean,
+    done,
+    mark_done,
+    read_json,
+    stage_clock,
+    write_json,
+)
+from tacvla.benchmark.costs import format_plan, read_costs, record_cost
+from tacvla.benchmark.profiles import Profile
+from tacvla.benchmark.report import write_results
+from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
+from tacvla.evaluate.report import read_records
+from tacvla.evaluate.runner import EPISODES_FILE
+
+
+def run_benchmark(
+    profile: Profile,
+    cache_root: Path,
+    results_root: Path,
+    command: str,
+    plan_only: bool = False,
+    require_clean: bool = False,
+) -> Path | None:
+    """Every stage of `profile`, skipping finished ones; returns `results/<profile>/`.
+    `require_clean`: see `BenchmarkArgs.require_clean`."""
+    started = time.perf_counter()
+    cache = cache_root / profile.name
+    available, skipped = _available_tasks(profile.tasks)
+    profile = dataclasses.replace(profile, tasks=available)
+    costs = read_costs(cache_root)
+    print(format_plan(profile, costs, skipped))
+    if plan_only:
+        return None
+    check_cache(profile, cache)
+    if require_clean:
+        check_clean(profile, cache)
+    datasets = {task: _collect(profile, cache, task, cache_root) for task in available}
+    held_out = {task: _collect(profile, cache, task, cache_root, True) for task in available}
+    for method in profile.methods:
+        for unit, roots in _training_units(profile, datasets):
+            policy = _train(profile, cache, method, unit, roots, cache_root)
+            _evaluate(profile, cache, method, unit, policy, cache_root)
+            for task, root in datasets.items():
+                if unit in ("all", task):
+                    _fit(profile, cache, method, task, policy, (root, held_out[task]))
+    wall_s = time.perf_counter() - started
+    return write_results(profile, cache, results_root / profile.name, command, wall_s, skipped)
+
+
+def _collect(
+    profile: Profile, cache: Path, task: str, root: Path, validation: bool = False
+) -> Path:
+    from tacvla.data.collect import CollectConfig, collect
+    from tacvla.data.seeds import DEMO_SEED_START, VALIDATION_SEED_START
+
+    folder, stage = ("validation", "validation") if validation else ("data", "collect")
+    out = cache / folder / task
+    if not done(out):
+        with stage_clock(cache, f"{stage}/{task}"):
+            report = collect(
+                CollectConfig(
+                    task=task,
+                    episodes=profile.validation_demos if validation else profile.demos_per_task,
+                    out=out,
+                    seed_start=VALIDATION_SEED_START if validation else DEMO_SEED_START,
+                    image_size=profile.image_size,
+                    point_cloud=True,  # one dataset serves every method, DP3 included
+                )
+            )
+        if report.saved:
+            record_cost(root, f"collect/{task}", report.seconds_per_episode)
+        mark_done(out)
+    return out
+
+
+def _training_units(profile: Profile, datasets: dict[str, Path]) -> list[tuple[str, list[str]]]:
+    # (unit name, dataset roots) for every model to train.
+    return [
+        (unit, [str(p) for task, p in datasets.items() if unit in ("all", task)])
+        for unit in profile.unit_names()
+    ]
+
+
+def _train(
+    profile: Profile, cache: Path, method: str, unit: str, roots: list[str], root: Path
+) -> Path:
+    from tacvla.train import TrainConfig, train_on_datasets
+    from tacvla.train.loop import POLICY_DIR
+    from tacvla.train.metrics import read_metrics
+
+    output = cache / "train" / method / unit
+    if not done(output):
+        config = TrainConfig(
+            method=method,
+            model_config=profile.model_configs.get(method),
+            model_override=profile.model_overrides.get(method, ()),
+            datasets=tuple(roots),
+            output_dir=str(output),
+            steps=profile.train_steps,
+            batch_size=profile.batch_size,
+            lr=profile.learning_rates.get(method),
+            warmup_steps=profile.warmup_steps,
+            ema_decay=profile.ema_decay,
+            save_every=max(1, min(500, profile.train_steps // 4)),
+            log_every=max(1, min(10, profile.train_steps // 10)),
+            resume=True,
+        )
+        with stage_clock(cache, f"train/{method}/{unit}"):
+            train_on_datasets(config)
+        rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
+        if rates:
+            per_step = profile.batch_size / (sum(rates) / len(rates))
+            record_cost(root, f"train/{method}/batch{profile.batch_size}", per_step)
+        mark_done(output)
+    return output / POLICY_DIR
+
+
+def _evaluate(
+    profile: Profile, cache: Path, method: str, unit: str, policy: Path, root: Path
+) -> None:
+    output = cache / "eval" / method
+    marker = output / unit
+    if done(marker):
+        return
+    plan = EvalPlan(
+        cells=tuple((t, c) for t, c in profile.cells() if unit in ("all", t)),
+        seeds=eval_seeds(profile.episodes),
+        max_steps=profile.max_steps,
+        image_size=profile.image_size,
+        workers=profile.eval_workers,
+        method_label=method,
+        videos=2,  # the first seed of the first two nominal cells
+    )
+    before = len(read_records(output / EPISODES_FILE))
+    with stage_clock(cache, f"eval/{method}/{unit}"):
+        evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+    new = read_records(output / EPISODES_FILE)[before:]
+    if new:  # a worker's seconds per control step (policy + simulation)
+        seconds = sum(r.wall_s for r in new) / max(1, sum(r.steps for r in new))
+        record_cost(root, f"eval_step/{method}", seconds)
+    mark_done(marker)
+
+
+def _fit(
+    profile: Profile, cache: Path, method: str, task: str, policy: Path, data: tuple[Path, Path]
+) -> None:
+    # The open-loop fit on the (training, held-out) demonstrations of one task.
+    from tacvla.evaluate.open_loop import method_open_loop_fit
+    from tacvla.methods import load_exported
+
+    output = cache / "fit" / method / f"{task}.json"
+    cached = read_json(output)
+    if cached.get("frames_asked") == profile.fit_frames and "held_out" in cached:
+        return
+    record: dict[str, object] = {
+        "frames_asked": profile.fit_frames,
+        "commit": provenance.git_commit(),
+    }
+    with stage_clock(cache, f"fit/{method}/{task}"):
+        spec, model = load_exported(policy)
+        for split, root in zip(("train", "held_out"), data, strict=True):
+            fit = method_open_loop_fit(spec, model, root, frames=profile.fit_frames)
+            record[split] = {**dataclasses.asdict(fit), "mean": fit.mean}
+    write_json(output, record)
+
+
+def _available_tasks(tasks: tuple[str, ...]) -> tuple[tuple[str, ...], list[str]]:
+    from tacvla.sim import TASKS
+
+    return tuple(t for t in tasks if t in TASKS), [t for t in tasks if t not in TASKS]
