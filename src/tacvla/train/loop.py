@@ -88,15 +88,7 @@ def _run(
     checkpoint = output / CHECKPOINT_DIR
     # A kill between save_checkpoint's two renames parks the last checkpoint aside: undo it.
     resuming = config.resume and recover_interrupted_save(checkpoint)
-    # Models get the statistics as plain JSON values (lists), the form they are stored in,
-    # so a fresh run and a resumed one (which reads them back) build identical models.
-    if resuming:
-        stats = json.loads((output / STATS_FILE).read_text())
-    else:
-        stats = _jsonable(stats)
-        if context.is_main:
-            output.mkdir(parents=True, exist_ok=True)
-            (output / STATS_FILE).write_text(json.dumps(stats))
+    stats = _run_stats(output, stats, resuming, context)
     if config.batch_size % context.world_size:
         raise ValueError(
             f"batch_size {config.batch_size} must divide evenly over {context.world_size} workers"
@@ -105,16 +97,8 @@ def _run(
     torch.manual_seed(config.seed)  # the same initial weights on every worker and every run
     model = _build(config, method, stats).to(context.device)
     trainable = [p for p in model.parameters() if p.requires_grad]
-    defaults = method.optimizer
-    peak_lr = config.lr if config.lr is not None else defaults.lr
-    optimizer = torch.optim.AdamW(
-        trainable,
-        lr=peak_lr,
-        betas=config.betas or defaults.betas,
-        weight_decay=defaults.weight_decay if config.weight_decay is None else config.weight_decay,
-    )
-    ema_decay = defaults.ema_decay if config.ema_decay is None else config.ema_decay
-    ema = WeightEMA(model, ema_decay, defaults.ema_power) if ema_decay else None
+    optimizer, peak_lr = _optimizer(config, method, trainable)
+    ema = _ema(config, method, model)
     # Each worker draws its own flow-matching / diffusion noise.
     torch.manual_seed(config.seed + 1 + context.rank)
     np.random.seed(config.seed + context.rank)
@@ -128,20 +112,7 @@ def _run(
     wrapped = wrap_for_training(model, context)
     use_bf16 = _use_bf16(config, context)
     local_batch = config.batch_size // context.world_size
-    sampler: DistributedSampler[int] = DistributedSampler(
-        dataset,
-        num_replicas=context.world_size,
-        rank=context.rank,
-        shuffle=True,
-        seed=config.seed,
-        drop_last=True,
-    )
-    batches_per_epoch = len(sampler) // local_batch
-    if batches_per_epoch == 0:
-        raise ValueError(
-            f"dataset has {len(sampler) * context.world_size} usable samples, "
-            f"fewer than one batch of {config.batch_size}"
-        )
+    sampler, batches_per_epoch = _sampler(dataset, config, context, local_batch)
     run_config = {"method": method.name, "train": asdict(config)}
     last_step = config.steps if config.stop_after is None else min(config.steps, config.stop_after)
     bar = tqdm(
@@ -156,18 +127,7 @@ def _run(
     while state.step < last_step:
         sampler.set_epoch(state.epoch)
         order = list(sampler)[state.batch_in_epoch * local_batch : batches_per_epoch * local_batch]
-        loader = DataLoader(
-            dataset,
-            batch_size=local_batch,
-            sampler=order,
-            collate_fn=collate_fn,
-            num_workers=config.num_workers,
-            drop_last=True,
-            # A private generator: creating a loader must not draw from the global RNG,
-            # or a resumed run (new loader mid-epoch) would shift every later noise sample.
-            generator=torch.Generator().manual_seed(config.seed + state.epoch),
-        )
-        for batch in loader:
+        for batch in _epoch_loader(dataset, order, collate_fn, config, state.epoch, local_batch):
             lr = learning_rate(
                 state.step, peak_lr, config.warmup_steps, config.steps, config.min_lr_ratio
             )
@@ -228,6 +188,84 @@ def _run(
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)
     return TrainResult(output, state.step, loss_value, policy_dir)
+
+
+def _run_stats(
+    output: Path, stats: dict[str, Any], resuming: bool, context: DistContext
+) -> dict[str, Any]:
+    # Models get the statistics as plain JSON values (lists), the form they are stored in,
+    # so a fresh run and a resumed one (which reads them back) build identical models.
+    if resuming:
+        return json.loads((output / STATS_FILE).read_text())
+    stats = _jsonable(stats)
+    if context.is_main:
+        output.mkdir(parents=True, exist_ok=True)
+        (output / STATS_FILE).write_text(json.dumps(stats))
+    return stats
+
+
+def _optimizer(
+    config: TrainConfig, method: Method, trainable: list[torch.nn.Parameter]
+) -> tuple[torch.optim.AdamW, float]:
+    # (AdamW, its peak learning rate): the run's settings, else the method's published ones.
+    defaults = method.optimizer
+    peak_lr = config.lr if config.lr is not None else defaults.lr
+    optimizer = torch.optim.AdamW(
+        trainable,
+        lr=peak_lr,
+        betas=config.betas or defaults.betas,
+        weight_decay=defaults.weight_decay if config.weight_decay is None else config.weight_decay,
+    )
+    return optimizer, peak_lr
+
+
+def _ema(config: TrainConfig, method: Method, model: torch.nn.Module) -> WeightEMA | None:
+    defaults = method.optimizer
+    decay = defaults.ema_decay if config.ema_decay is None else config.ema_decay
+    return WeightEMA(model, decay, defaults.ema_power) if decay else None
+
+
+def _sampler(
+    dataset: Dataset, config: TrainConfig, context: DistContext, local_batch: int
+) -> tuple[DistributedSampler[int], int]:
+    # (this worker's shuffling sampler, full batches per epoch)
+    sampler: DistributedSampler[int] = DistributedSampler(
+        dataset,
+        num_replicas=context.world_size,
+        rank=context.rank,
+        shuffle=True,
+        seed=config.seed,
+        drop_last=True,
+    )
+    batches_per_epoch = len(sampler) // local_batch
+    if batches_per_epoch == 0:
+        raise ValueError(
+            f"dataset has {len(sampler) * context.world_size} usable samples, "
+            f"fewer than one batch of {config.batch_size}"
+        )
+    return sampler, batches_per_epoch
+
+
+def _epoch_loader(
+    dataset: Dataset,
+    order: list[int],
+    collate_fn: Callable[[list[Any]], Mapping[str, Any]],
+    config: TrainConfig,
+    epoch: int,
+    local_batch: int,
+) -> DataLoader:
+    # The rest of an epoch's batches, in `order` (from the sampler, resumed mid-epoch).
+    return DataLoader(
+        dataset,
+        batch_size=local_batch,
+        sampler=order,
+        collate_fn=collate_fn,
+        num_workers=config.num_workers,
+        drop_last=True,
+        # A private generator: creating a loader must not draw from the global RNG,
+        # or a resumed run (new loader mid-epoch) would shift every later noise sample.
+        generator=torch.Generator().manual_seed(config.seed + epoch),
+    )
 
 
 def snapshot_dir(step: int) -> str:
