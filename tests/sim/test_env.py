@@ -1,12 +1,18 @@
 """One suite over every task: spec, determinism, rest stability, touch, expert success."""
 
+import os
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import run_until
 
 from tacvla import keys
-from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_env, make_expert
+from tacvla.sim import ACTION_DIM, STATE_DIM, TASKS, make_demonstrator, make_env
+from tacvla.sim.demonstrator import Demonstrator
+from tacvla.task_facts import TASK_FACTS, TASK_IDS
 
 ALL_TASKS = sorted(TASKS)
 
@@ -159,7 +165,7 @@ def test_registered_gymnasium_ids():
     env = gym.make("TacVLA/TightShaft-v0", seed=0)
     assert env.unwrapped.task.name == "tight_shaft"
     obs, _ = env.reset(seed=0)
-    obs, *_ = env.step(make_expert(env).act(obs))
+    obs, *_ = env.step(make_demonstrator(env).act(obs))
     assert keys.TACTILE in obs
     assert {"TacVLA/InBox-v0", "TacVLA/PressClip-v0"} <= set(gym.registry)
     env.close()
@@ -179,3 +185,28 @@ def test_in_box_front_camera_cannot_see_inside(env_cache):
     assert np.abs(env._image("front_camera").astype(int) - seen).sum() > 1000  # now seen
     wrist = env._observation()[keys.WRIST_IMAGE]
     assert wrist.mean() < 0.5 * env._image("wrist_camera").mean()  # and the wrist is dim
+
+
+def test_tasks_are_the_task_facts():
+    """`TASKS` lists exactly the light task table, in its order, and each class carries its
+    facts and a demonstrator: reports label tasks from the table without importing MuJoCo."""
+    assert tuple(TASKS) == TASK_IDS
+    for task_id, task in TASKS.items():
+        assert task.facts is TASK_FACTS[task_id]
+        assert issubclass(task.demonstrator, Demonstrator)
+        assert task.name == task().name == task_id
+        assert task.prompt == task().prompt == TASK_FACTS[task_id].prompt
+
+
+@pytest.mark.parametrize(("chosen", "expected"), [(None, "egl"), ("osmesa", "osmesa")])
+def test_importing_the_sim_sets_the_gl_backend_and_registers_the_tasks(chosen, expected):
+    code = (
+        "import os, sys, gymnasium, tacvla.sim.env; "
+        "from tacvla.sim.env import gym_id; from tacvla.sim import TASKS; "
+        f"assert os.environ['MUJOCO_GL'] == {expected!r}, os.environ['MUJOCO_GL']; "
+        "assert all(gym_id(t) in gymnasium.registry for t in TASKS)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    if chosen is not None:
+        env["MUJOCO_GL"] = chosen
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
