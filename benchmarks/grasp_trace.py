@@ -56,20 +56,20 @@ def _expert(env: Any, seed: int) -> Callable[[dict], np.ndarray]:
     return expert.act
 
 
-def _policy(policy: Any, method: Any, prompt: str) -> Callable[[dict], np.ndarray]:
-    broker = ActionChunkBroker(policy, method.execute_steps)
+def _policy(policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray]:
+    broker = ActionChunkBroker(policy, steps)
     broker.reset()
     return lambda obs: broker.step({**obs, keys.PROMPT: prompt})["action"]
 
 
-def summarize(args: Args, method: Any, policy: Any, prompt: str) -> None:
+def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
     print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'off mount':>9} "
           f"{'in bowl':>7} {'success':>7}")  # fmt: skip
     totals = np.zeros(4)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
         obs, info = env.reset(seed=seed)
-        act = _policy(policy, method, prompt)
+        act = _policy(policy, steps, prompt)
         step, done, held, closest, off, bowl = 0, False, 0, np.inf, False, False
         while not done:
             action = np.asarray(act(obs))
@@ -94,8 +94,8 @@ def _make(args: Args, method: Any) -> Any:
     return make_env(
         args.task,
         image_size=args.image_size,
-        point_cloud=method.data.point_cloud,
-        privileged=method.data.environment_state,
+        point_cloud=method.point_cloud,
+        privileged=method.environment_state,
     )
 
 
@@ -103,14 +103,15 @@ def trace(args: Args) -> None:
     method, model = load_exported(args.policy)
     policy = method.wrap(model)
     prompt = TASKS[args.task].prompt
+    steps = method.execute_steps(model.config)
     if args.summary:
-        summarize(args, method, policy, prompt)
+        summarize(args, method, policy, steps, prompt)
         return
     print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5}")
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)
-        act = _expert(env, args.seed) if who == "expert" else _policy(policy, method, prompt)
+        act = _expert(env, args.seed) if who == "expert" else _policy(policy, steps, prompt)
         step, done = 0, False
         while not done:
             action = np.asarray(act(obs))
