@@ -56,6 +56,7 @@ class Args:
     )
     noise_scales: tuple[float, ...] = (0.0, 0.5, 1.0)
     grip_policy: str = "privileged_mlp"
+    probes: tuple[str, ...] = ("replay", "execute_steps", "noise_scale", "grip_modes")
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -159,10 +160,17 @@ def main() -> None:
     args = tyro.cli(Args)
     torch.set_num_threads(1)
     result: dict[str, Any] = {"args": dataclasses.asdict(args), "seed_start": SELECTION_SEED_START}
+    run = {
+        "replay": lambda task: replay(args, task),
+        "execute_steps": lambda task: execute_steps(args, task),
+        "noise_scale": lambda task: [noise_scale(args, task, r) for r in args.noise_policies],
+        "grip_modes": lambda task: grip_modes(args, task),
+    }
+    unknown = sorted(set(args.probes) - set(run))
+    if unknown:
+        raise SystemExit(f"unknown probes {unknown}; expected some of {sorted(run)}")
     for task in args.tasks:
-        probes = {"replay": replay(args, task), "execute_steps": execute_steps(args, task)}
-        probes["noise_scale"] = [noise_scale(args, task, r) for r in args.noise_policies]
-        probes["grip_modes"] = grip_modes(args, task)
+        probes = {name: run[name](task) for name in args.probes}
         result[task] = probes
         print(task, probes, flush=True)
     write_result_json(args.out, result)
