@@ -281,14 +281,15 @@ def report(args: Args) -> None:
     figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks), 3.6))
     axes = [axes] if len(args.tasks) == 1 else list(axes)
     for axis, task in zip(axes, args.tasks, strict=True):
-        for name in args.recipes:
+        for index, name in enumerate(args.recipes):
             points = curves[(name, task)]["points"]
-            if points:
+            if points:  # one colour per recipe in every panel
                 axis.plot(
                     [p["step"] for p in points],
                     [100 * p["successes"] / p["episodes"] for p in points],
                     marker="o",
                     label=name,
+                    color=f"C{index % 10}",
                 )
         axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")
         axis.set_ylim(-5, 105)
