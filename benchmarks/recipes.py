@@ -120,6 +120,14 @@ RECIPES: dict[str, Recipe] = {
         model_config="tiny-effnet",
         lr=3e-4,
     ),
+    "effnet_long": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token"),
+        "effnet_state_token trained 3x longer (9,000 steps), as privileged_long",
+        model_config="tiny-effnet",
+        steps=9000,
+        lr=3e-4,
+    ),
     "effnet_wide_ema": Recipe(
         "tacvla",
         (*TINY, "state_input=token", "expert.width=128", "expert.mlp_dim=384"),
