@@ -146,3 +146,14 @@ def test_tiny_model_overfits_one_batch(make_model, make_batch):
         optimizer.step()
         losses.append(loss.item())
     assert losses[-1] < losses[0] / 10, losses
+
+
+def test_sampling_noise_scale_zero_is_deterministic_and_scales_the_start(make_model, make_batch):
+    model = make_model(sampling_noise_scale=0.0)
+    observation = model.make_observation(make_batch(model))
+    first, second = (model.sample(observation).actions for _ in range(2))
+    assert torch.equal(first, second)  # no random draw reaches the actions
+    shape = (2, model.config.action_horizon, model.config.max_action_dim)
+    torch.testing.assert_close(first, model.sample(observation, noise=torch.zeros(shape)).actions)
+    noisy = make_model(sampling_noise_scale=1.0)
+    assert not torch.equal(*(noisy.sample(observation).actions for _ in range(2)))

@@ -147,6 +147,11 @@ class ModelConfig:
     max_action_dim: int = 32
     max_state_dim: int = 32
     num_sampling_steps: int = 10
+    # The flow's starting noise is `sampling_noise_scale * N(0, I)` when no noise is given:
+    # 1 is pi0.5's sampler; 0 makes sampling deterministic. Beyond the paper: on the
+    # simulated T1 a model trained on multimodal demonstrations succeeded far more often
+    # from zero noise (results/diagnosis/). Choose it on validation seeds, per task.
+    sampling_noise_scale: float = field(default=1.0, metadata=NON_NEGATIVE)
     # Chunk steps past an episode's end (`keys.ACTION_IS_PAD`, holding the repeated last
     # action) are left out of the flow-matching loss: they are not demonstrated. True gives
     # LeRobot's pi0.5 loss instead, the mean over every step (padded ones included).

@@ -342,14 +342,15 @@ class TacVLAPolicyModel(nn.Module):
     ) -> Sample:
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
-        noise: (B, H, A_max) or None. The prefix runs once into a KV cache and each step runs
-        only the suffix (`use_kv_cache=False` recomputes everything, for tests and benchmarks).
+        noise: (B, H, A_max) or None (`config.sampling_noise_scale` * N(0, I)). The prefix
+        runs once into a KV cache and each step runs only the suffix (`use_kv_cache=False`
+        recomputes everything, for tests and benchmarks).
         """
         steps = num_steps or self.config.num_sampling_steps
         batch, horizon = observation.batch_size, self.config.action_horizon
         shape = (batch, horizon, self.config.max_action_dim)
         if noise is None:
-            noise = torch.randn(shape, device=self.device)
+            noise = self.config.sampling_noise_scale * torch.randn(shape, device=self.device)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
         prefix = self.embed_prefix(observation, drop_closed_tactile)
