@@ -94,6 +94,20 @@ def prepare_images(
     return images, masks, features
 
 
+def _normalized(
+    batch: Mapping[str, Any], key: str, normalizer: Normalizer, batch_size: int
+) -> torch.Tensor:
+    """batch[key] (B, D), checked against the statistics' dimension and finite, normalized."""
+    values = as_tensor(batch, key, normalizer.offset.device).float()
+    if values.shape != (batch_size, normalizer.dim):
+        raise ValueError(
+            f"{key}: expected shape ({batch_size}, {normalizer.dim}) "
+            f"(the dimension of the normalization stats), got {tuple(values.shape)}"
+        )
+    check_finite(key, values)
+    return normalizer.normalize(values)
+
+
 def make_observation(
     batch: Mapping[str, Any],
     config: ModelConfig,
@@ -116,23 +130,10 @@ def make_observation(
     prompts = [prompts] if isinstance(prompts, str) else list(prompts)
     batch_size = len(prompts)
 
-    state = as_tensor(batch, keys.STATE, device).float()
-    if state.shape != (batch_size, state_normalizer.dim):
-        raise ValueError(
-            f"{keys.STATE}: expected shape ({batch_size}, {state_normalizer.dim}) "
-            f"(the dimension of the normalization stats), got {tuple(state.shape)}"
-        )
-    check_finite(keys.STATE, state)
-    state = state_normalizer.normalize(state)  # (B, S)
+    state = _normalized(batch, keys.STATE, state_normalizer, batch_size)  # (B, S)
     if environment_normalizer is not None:
-        pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
-        if pose.shape != (batch_size, environment_normalizer.dim):
-            raise ValueError(
-                f"{keys.ENVIRONMENT_STATE}: expected shape ({batch_size}, "
-                f"{environment_normalizer.dim}), got {tuple(pose.shape)}"
-            )
-        check_finite(keys.ENVIRONMENT_STATE, pose)
-        state = torch.cat([state, environment_normalizer.normalize(pose)], dim=-1)  # (B, S + E)
+        pose = _normalized(batch, keys.ENVIRONMENT_STATE, environment_normalizer, batch_size)
+        state = torch.cat([state, pose], dim=-1)  # (B, S + E)
     prompt_state = state.detach().cpu().numpy() if config.state_input == "prompt" else None
     ids, prompt_mask = tokenizer.tokenize(prompts, prompt_state, config.max_prompt_len)
 
