@@ -80,3 +80,32 @@ def test_privileged_chunk_policy_reads_the_pose(recorded, tmp_path):
     assert np.abs(policy.infer(moved)["actions"] - chunk).max() > 1e-4
     with pytest.raises(ValueError, match="environment_state"):
         policy.infer({k: v for k, v in frame.items() if k != keys.ENVIRONMENT_STATE})
+
+
+def test_flow_objective_trains_and_samples_like_tacvla(recorded):
+    from tacvla.data.dataset import collate
+    from tacvla.diagnostics import build_privileged_mlp
+
+    data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
+    torch.manual_seed(0)
+    model = build_privileged_mlp("default", data.stats, objective="flow", hidden_dim=64)
+    batch = collate([data[i] for i in range(16)])
+
+    def loss_at_fixed_noise():  # the flow loss draws noise and time: fix them to compare
+        torch.manual_seed(1)
+        with torch.no_grad():
+            return float(model.compute_loss(batch))
+
+    before = loss_at_fixed_noise()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(100):
+        loss = model.compute_loss(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert loss_at_fixed_noise() < 0.7 * before
+    still = model.sample_actions(batch, noise_scale=0.0)
+    assert still.shape == (16, 10, 7) and torch.equal(
+        still, model.sample_actions(batch, noise_scale=0.0)
+    )
+    assert not torch.equal(model.sample_actions(batch), model.sample_actions(batch))
