@@ -184,10 +184,12 @@ def train(args: Args) -> None:
                 export_every=args.export_every,
                 resume=True,
             )
-            started = time.perf_counter()
+            # The commit of the code this run loads, read before it starts: editing the tree
+            # while it trains must not change what its record says it ran.
+            started, commit = time.perf_counter(), git_commit()
             train_on_datasets(config)
             (out / "train_seconds.json").write_text(
-                json.dumps({"seconds": time.perf_counter() - started, "commit": git_commit()})
+                json.dumps({"seconds": time.perf_counter() - started, "commit": commit})
             )
 
 
