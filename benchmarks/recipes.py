@@ -128,6 +128,22 @@ RECIPES: dict[str, Recipe] = {
         steps=9000,
         lr=3e-4,
     ),
+    "effnet_pose_aux": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token", "pose_auxiliary_weight=1.0"),
+        "effnet_long plus the training-only auxiliary loss that regresses the object pose "
+        "from the state token (the pose is never an input)",
+        model_config="tiny-effnet",
+        steps=9000,
+        lr=3e-4,
+    ),
+    "pixels_pose_aux": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token", "pose_auxiliary_weight=1.0"),
+        "TacVLA tiny (SigLIP tower from scratch) with the auxiliary pose loss, 9,000 steps",
+        steps=9000,
+        lr=3e-4,
+    ),
     "effnet_wide_ema": Recipe(
         "tacvla",
         (*TINY, "state_input=token", "expert.width=128", "expert.mlp_dim=384"),

@@ -81,7 +81,10 @@ class Method:
     resolve_config: Callable[[str, Mapping[str, Any]], Any]
     chunking: Callable[[Any], Chunking]
     point_cloud: bool = False  # the data spec's flags: inputs beyond the model config's
-    environment_state: bool = False
+    environment_state: bool = False  # read at inference too (diagnostic methods)
+    # model config -> whether training alone reads `keys.ENVIRONMENT_STATE` (TacVLA's
+    # auxiliary pose loss); evaluation never gives it. None: never.
+    trains_on_pose: Callable[[Any], bool] | None = None
     supports_lora: bool = False
     # The model config has the `tactile.contact_*` fields: training sets them from the
     # datasets' recorded pad rule (`tacvla.train.with_datasets_contact_rule`).
@@ -100,9 +103,10 @@ class Method:
     def data_spec(self, model_config: Any) -> DataSpec:
         """What a training sample must hold for a model of `model_config`."""
         chunking = self.chunking(model_config)
-        return DataSpec(
-            chunking.n_obs_steps, chunking.action_horizon, self.point_cloud, self.environment_state
+        pose = self.environment_state or bool(
+            self.trains_on_pose and self.trains_on_pose(model_config)
         )
+        return DataSpec(chunking.n_obs_steps, chunking.action_horizon, self.point_cloud, pose)
 
     def execute_steps(self, model_config: Any) -> int:
         """k of the H predicted actions a rollout runs open-loop before re-planning."""
@@ -215,6 +219,10 @@ def _tacvla_frame_encoder(config: Any) -> Any:
     return frame_encoder(config)
 
 
+def _tacvla_trains_on_pose(config: Any) -> bool:
+    return bool(config.pose_auxiliary_weight > 0)
+
+
 def _save_tacvla(model: Any, directory: Path) -> Any:
     from tacvla.model import save_pretrained
 
@@ -261,6 +269,7 @@ for _name, _label, _mode, _text in (
             supports_lora=True,
             fixed_overrides={"tactile_mode": _mode},
             frame_encoder=_tacvla_frame_encoder,
+            trains_on_pose=_tacvla_trains_on_pose,
         )
     )
 

@@ -47,6 +47,7 @@ VISION_PREFIXES = (f"{BACKBONE_PREFIX}.vision_tower", f"{BACKBONE_PREFIX}.multi_
 EXPERT_PREFIX = "paligemma_with_expert.gemma_expert.model"
 HEAD_MODULES = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
 TACTILE_PREFIX = "tactile_encoder"
+POSE_HEAD = "pose_head"  # the auxiliary pose regressor (pose_auxiliary_weight > 0)
 STATE_PROJECTION = "state_proj"  # the state's projection (state_input "token" / "expert")
 GATE_PREFIX = "gate"  # the contact gate; it has parameters in mode "graded" only
 CNN_STRIDE, CNN_CHANNELS = 16, 112  # EfficientNet-Lite0's stride-16 map
@@ -171,6 +172,14 @@ class ModelConfig:
     # (`keys.ENVIRONMENT_STATE`) is appended to the state, which isolates perception from
     # control. No benchmarked method uses it.
     privileged_state: bool = False
+    # Beyond the paper (results/learning/): the weight of an auxiliary loss, the MSE of the
+    # normalized object pose (`keys.ENVIRONMENT_STATE`) regressed from the state token's
+    # last-layer output (`pose_head`). Training only: the pose comes from the recorded
+    # demonstrations and is never read at inference, so the policy still acts from pixels,
+    # state and touch. It gives the backbone a dense localization signal where flow matching
+    # gives a weak one. Needs `state_input="token"` (the token that gathers the pose from the
+    # images, and whose keys and values the action expert reads); 0 turns it off.
+    pose_auxiliary_weight: float = field(default=0.0, metadata=NON_NEGATIVE)
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False
@@ -195,6 +204,11 @@ class ModelConfig:
                 f"config {self.name!r}: the efficientnet_lite0 tower is read at stride "
                 f"{CNN_STRIDE} with {CNN_CHANNELS} channels: set vision.patch_size="
                 f"{CNN_STRIDE} and vision.width={CNN_CHANNELS}"
+            )
+        if self.pose_auxiliary_weight > 0 and self.state_input != "token":
+            raise ValueError(
+                f"config {self.name!r}: pose_auxiliary_weight reads the state token's output; "
+                f"set state_input='token' (got {self.state_input!r})"
             )
         rows, cols = self.tactile.token_grid
         if rows * cols != self.tactile.num_tokens:
@@ -242,6 +256,8 @@ class ModelConfig:
         modules: tuple[str, ...] = (TACTILE_PREFIX, *HEAD_MODULES)
         if self.state_input != "prompt":
             modules += (STATE_PROJECTION,)
+        if self.pose_auxiliary_weight > 0:
+            modules += (POSE_HEAD,)
         if self.vision.encoder == "efficientnet_lite0":  # the CNN stays frozen
             modules += (f"{BACKBONE_PREFIX}.vision_tower.position_embedding", VISION_PREFIXES[1])
         elif not self.vision_pretrained:

@@ -11,7 +11,8 @@ left out entirely with the positions after them unchanged, which gives the same 
 
 Top-level parameter names (besides `paligemma_with_expert.*`, see backbone.py / expert.py):
 `action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out` as in pi05_base, and ours,
-`tactile_encoder.*` and `state_proj` (the state token). Normalization statistics are buffers
+`tactile_encoder.*`, `state_proj` (the state token) and `pose_head` (the training-only pose
+regressor, `config.pose_auxiliary_weight`). Normalization statistics are buffers
 under `*_normalizer`.
 """
 
@@ -66,6 +67,7 @@ class Prefix:
     gate: torch.Tensor
     key_bias: torch.Tensor | None = None
     state: torch.Tensor | None = None  # (B, S), for the action tokens (state_input "expert")
+    state_token_index: int | None = None  # the state token's place (state_input "token")
 
     def padded_key_bias(self, extra: int) -> torch.Tensor | None:
         """(B, P + extra) key bias with zeros for `extra` keys after the prefix, or None."""
@@ -125,6 +127,11 @@ class TacVLAPolicyModel(nn.Module):
             self.state_proj = nn.Linear(config.max_state_dim, width)
         elif config.state_input == "expert":  # added to every action token
             self.state_proj = nn.Linear(config.max_state_dim, expert_width)
+        self.pose_normalizer: Normalizer | None = None  # the auxiliary loss's target
+        self.pose_head: nn.Linear | None = None
+        if config.pose_auxiliary_weight > 0:
+            self.pose_normalizer = Normalizer(keys.ENVIRONMENT_STATE, stats, mode)
+            self.pose_head = nn.Linear(width, self.pose_normalizer.dim)
 
         tac = config.tactile
         self.contact_detector = ContactDetector(tac.contact_rule)
@@ -196,8 +203,10 @@ class TacVLAPolicyModel(nn.Module):
         tokens.append(model.language_model.embed(observation.prompt_tokens[:, :used]))
         attendable.append(prompt_mask)
         structural.append(prompt_mask)
+        state_token_index = None
         if self.config.state_input == "token":
             assert self.state_proj is not None
+            state_token_index = sum(part.shape[1] for part in tokens)
             tokens.append(self.state_proj(observation.state)[:, None])  # (B, 1, D)
             state_valid = torch.ones_like(prompt_mask[:, :1])
             attendable.append(state_valid)
@@ -233,6 +242,7 @@ class TacVLAPolicyModel(nn.Module):
             gate=gate,
             key_bias=key_bias,
             state=observation.state if self.config.state_input == "expert" else None,
+            state_token_index=state_token_index,
         )
 
     def embed_suffix(
@@ -266,9 +276,21 @@ class TacVLAPolicyModel(nn.Module):
         kv_cache: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
         """(B, H, A) velocity field; recomputes the prefix unless `kv_cache` holds it."""
+        return self._forward(prefix, noisy_actions, time, kv_cache)[0]
+
+    def _forward(
+        self,
+        prefix: Prefix,
+        noisy_actions: torch.Tensor,
+        time: torch.Tensor,
+        kv_cache: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(velocity (B, H, A), the prefix's last-layer output (B, P, D) or None when
+        `kv_cache` holds the prefix)."""
         suffix_tokens, cond = self.embed_suffix(noisy_actions, time, prefix.state)
         suffix_mask, suffix_positions = self._suffix_layout(prefix)
         key_bias = prefix.padded_key_bias(suffix_tokens.shape[1])  # (B, P + H) or None
+        prefix_out = None
         if kv_cache is not None:
             _, out, _ = self.paligemma_with_expert(
                 None, suffix_tokens, suffix_mask, suffix_positions, cond, kv_cache, key_bias
@@ -278,11 +300,11 @@ class TacVLAPolicyModel(nn.Module):
             prefix_mask = F.pad(prefix_mask, (0, suffix_tokens.shape[1]), value=False)
             mask = torch.cat([prefix_mask, suffix_mask], dim=1)  # (B, P + H, P + H)
             positions = torch.cat([prefix.positions, suffix_positions], dim=1)
-            _, out, _ = self.paligemma_with_expert(
+            prefix_out, out, _ = self.paligemma_with_expert(
                 prefix.tokens, suffix_tokens, mask, positions, cond, key_bias=key_bias
             )
         assert out is not None
-        return self.action_out_proj(out)
+        return self.action_out_proj(out), prefix_out
 
     # --- training --------------------------------------------------------------------------
 
@@ -300,8 +322,10 @@ class TacVLAPolicyModel(nn.Module):
         time: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Flow-matching MSE on a raw batch (normalized actions; padded dims excluded, and
-        `keys.ACTION_IS_PAD` steps unless `config.loss_on_padded_steps`). `noise` (B, H, A_max)
-        and `time` (B,) are drawn when None; fixing them gives a deterministic loss."""
+        `keys.ACTION_IS_PAD` steps unless `config.loss_on_padded_steps`), plus
+        `config.pose_auxiliary_weight` times the pose regression's MSE when it is on.
+        `noise` (B, H, A_max) and `time` (B,) are drawn when None; fixing them gives a
+        deterministic loss."""
         observation = self.make_observation(batch)
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
@@ -323,11 +347,37 @@ class TacVLAPolicyModel(nn.Module):
         t = time[:, None, None]
         noisy = t * noise + (1 - t) * actions
         target = noise - actions
-        velocity = self.predict_velocity(self.embed_prefix(observation), noisy, time)
+        prefix = self.embed_prefix(observation)
+        velocity, prefix_out = self._forward(prefix, noisy, time)
 
         dims = torch.arange(self.config.max_action_dim, device=self.device) < self.action_dim
         weight = (valid_steps[:, :, None] & dims).float()  # (B, H, A_max)
-        return ((velocity - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
+        loss = ((velocity - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
+        if self.pose_head is not None:
+            assert prefix_out is not None and prefix.state_token_index is not None
+            loss = loss + self.config.pose_auxiliary_weight * self.pose_loss(
+                batch, prefix_out[:, prefix.state_token_index]
+            )
+        return loss
+
+    def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
+        """MSE of the normalized object pose regressed from the state token's last-layer
+        output (B, D); the batch must hold `keys.ENVIRONMENT_STATE` (B, E)."""
+        assert self.pose_head is not None and self.pose_normalizer is not None
+        if keys.ENVIRONMENT_STATE not in batch:
+            raise ValueError(
+                f"pose_auxiliary_weight > 0 trains on {keys.ENVIRONMENT_STATE!r}, which the "
+                "batch lacks: record the demonstrations with the object pose (tacvla collect)"
+            )
+        pose = as_tensor(batch, keys.ENVIRONMENT_STATE, self.device).float()
+        expected = (state_token.shape[0], self.pose_normalizer.dim)
+        if tuple(pose.shape) != expected:
+            raise ValueError(
+                f"{keys.ENVIRONMENT_STATE}: expected shape {expected}, got {tuple(pose.shape)}"
+            )
+        check_finite(keys.ENVIRONMENT_STATE, pose)
+        predicted = self.pose_head(state_token.float())  # (B, E)
+        return F.mse_loss(predicted, self.pose_normalizer.normalize(pose))
 
     # --- sampling --------------------------------------------------------------------------
 
