@@ -19,6 +19,7 @@ them, so the two stages can run side by side on the two cores.
 
 from __future__ import annotations
 
+import itertools
 import json
 import re
 import shlex
@@ -57,6 +58,9 @@ class Recipe:
     lr: float | None = None  # None: the method's own
     ema_decay: float | None = None  # None: the method's own (none for the TacVLA family)
     model_config: str | None = None  # None: the method's default
+    # Rolled out also from these flow noise scales (`PolicySource.sampling_noise_scale`),
+    # beside the trained one: the same snapshots, another sampler.
+    eval_noise_scales: tuple[float, ...] = ()
 
 
 RECIPES: dict[str, Recipe] = {
@@ -136,6 +140,7 @@ RECIPES: dict[str, Recipe] = {
         model_config="tiny-effnet",
         steps=9000,
         lr=3e-4,
+        eval_noise_scales=(0.0,),
     ),
     "pixels_pose_aux": Recipe(
         "tacvla",
@@ -143,6 +148,7 @@ RECIPES: dict[str, Recipe] = {
         "TacVLA tiny (SigLIP tower from scratch) with the auxiliary pose loss, 9,000 steps",
         steps=9000,
         lr=3e-4,
+        eval_noise_scales=(0.0,),
     ),
     "effnet_wide_ema": Recipe(
         "tacvla",
@@ -209,6 +215,20 @@ def train(args: Args) -> None:
             )
 
 
+def eval_dir(out: Path, step: int, noise_scale: float | None) -> Path:
+    """Where the rollouts of the snapshot at `step` go (None: the trained noise scale)."""
+    suffix = "" if noise_scale is None else f"_noise{noise_scale:g}"
+    return out / f"eval_step{step:06d}{suffix}"
+
+
+def _scales(recipe: str) -> tuple[float | None, ...]:
+    return (None, *RECIPES[recipe].eval_noise_scales)
+
+
+def _label(recipe: str, noise_scale: float | None) -> str:
+    return recipe if noise_scale is None else f"{recipe} (noise x{noise_scale:g})"
+
+
 def _snapshots(out: Path) -> list[tuple[int, Path]]:
     """(step, policy folder) of every exported snapshot, the final policy included."""
     found = []
@@ -233,13 +253,15 @@ def evaluate_snapshots(args: Args) -> None:
         for name in args.recipes:
             for task in args.tasks:
                 out = run_dir(args, name, task)
-                for step, policy in _snapshots(out):
-                    target = out / f"eval_step{step:06d}"
+                for (step, policy), scale in itertools.product(_snapshots(out), _scales(name)):
+                    target = eval_dir(out, step, scale)
                     if len(read_records(target / EPISODES_FILE)) >= len(seeds):
                         continue
-                    print(f"== eval {name} on {task} at step {step}", flush=True)
-                    plan = EvalPlan(cells=((task, "nominal"),), seeds=seeds, method_label=name)
-                    evaluate(PolicySource(checkpoint=str(policy)), plan, target)
+                    label = _label(name, scale)
+                    print(f"== eval {label} on {task} at step {step}", flush=True)
+                    plan = EvalPlan(cells=((task, "nominal"),), seeds=seeds, method_label=label)
+                    source = PolicySource(checkpoint=str(policy), sampling_noise_scale=scale)
+                    evaluate(source, plan, target)
                 pending |= not (out / "policy").is_dir()
         if not (args.follow and pending):
             return
@@ -255,26 +277,26 @@ def report(args: Args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, curves = [], {}
-    for name in args.recipes:
-        for task in args.tasks:
-            run = run_dir(args, name, task)
-            points = []
-            for step, _ in _snapshots(run):
-                records = read_records(run / f"eval_step{step:06d}" / EPISODES_FILE)
-                if not records:
-                    continue
-                k, n = sum(r.success for r in records), len(records)
-                low, high = wilson_interval(k, n)
-                points.append({"step": step, "successes": k, "episodes": n})
-                rows.append(
-                    f"| {name} | {task} | {step} | {k}/{n} {100 * k / n:.0f}% "
-                    f"[{100 * low:.0f}, {100 * high:.0f}] |"
-                )
-            seconds = run / "train_seconds.json"
-            curves[(name, task)] = {
-                "points": points,
-                "train_seconds": json.loads(seconds.read_text()) if seconds.is_file() else None,
-            }
+    labels = [(name, scale) for name in args.recipes for scale in _scales(name)]
+    for (name, scale), task in itertools.product(labels, args.tasks):
+        run = run_dir(args, name, task)
+        points = []
+        for step, _ in _snapshots(run):
+            records = read_records(eval_dir(run, step, scale) / EPISODES_FILE)
+            if not records:
+                continue
+            k, n = sum(r.success for r in records), len(records)
+            low, high = wilson_interval(k, n)
+            points.append({"step": step, "successes": k, "episodes": n})
+            rows.append(
+                f"| {_label(name, scale)} | {task} | {step} | {k}/{n} {100 * k / n:.0f}% "
+                f"[{100 * low:.0f}, {100 * high:.0f}] |"
+            )
+        seconds = run / "train_seconds.json"
+        curves[(_label(name, scale), task)] = {
+            "points": points,
+            "train_seconds": json.loads(seconds.read_text()) if seconds.is_file() else None,
+        }
     command = "python benchmarks/recipes.py " + shlex.join(sys.argv[1:])
     commit = git_commit()
     lines = [
@@ -307,14 +329,14 @@ def report(args: Args) -> None:
     figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks), 3.6))
     axes = [axes] if len(args.tasks) == 1 else list(axes)
     for axis, task in zip(axes, args.tasks, strict=True):
-        for index, name in enumerate(args.recipes):
-            points = curves[(name, task)]["points"]
+        for index, (name, scale) in enumerate(labels):
+            points = curves[(_label(name, scale), task)]["points"]
             if points:  # one colour per recipe in every panel
                 axis.plot(
                     [p["step"] for p in points],
                     [100 * p["successes"] / p["episodes"] for p in points],
                     marker="o",
-                    label=name,
+                    label=_label(name, scale),
                     color=f"C{index % 10}",
                 )
         axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")

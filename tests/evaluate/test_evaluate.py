@@ -159,3 +159,30 @@ def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():
         "assert 'mujoco' not in sys.modules, 'the task table pulled in the simulator'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_sampling_noise_scale_can_be_chosen_at_evaluation(tmp_path, exported):
+    import torch
+
+    from tacvla.methods import get_method
+    from tacvla.model import build_policy_model, get_config
+    from tacvla.model.fakes import fake_batch, fake_stats
+
+    config = get_config("tiny").reduced()
+    folder = get_method("tacvla").export(build_policy_model(config, fake_stats()), tmp_path / "p")
+    batch = fake_batch(config, 1, 8, 7)
+
+    def two_draws(scale):
+        policy = PolicySource(checkpoint=str(folder), sampling_noise_scale=scale).open()[0]
+        model = policy.model
+        return [model.sample_actions(batch) for _ in range(2)], model.config
+
+    (first, second), chosen = two_draws(0.0)
+    assert chosen.sampling_noise_scale == 0.0
+    torch.testing.assert_close(first, second)  # zero noise: deterministic
+    (first, second), kept = two_draws(None)
+    assert kept.sampling_noise_scale == 1.0 and not torch.allclose(first, second)
+    with pytest.raises(ValueError, match="does not sample from flow noise"):
+        PolicySource(checkpoint=exported, sampling_noise_scale=0.0).open()
+    with pytest.raises(ValueError, match="must be >= 0"):
+        PolicySource(checkpoint=str(folder), sampling_noise_scale=-1.0).open()

@@ -60,6 +60,8 @@ class EvalArgs:
     seed_start: int | None = None
     """First evaluation seed; None: `tacvla.data.seeds.EVAL_SEED_START` (disjoint from demos)."""
     execute_steps: int | None = None
+    sampling_noise_scale: float | None = None
+    """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
     workers: int = 1
     videos: int = 2
@@ -107,7 +109,12 @@ def main(argv: list[str] | None = None) -> None:
     from tacvla.serve.protocol import resolve_api_key
 
     api_key = resolve_api_key(args.api_key, args.api_key_file)
-    source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=api_key)
+    source = PolicySource(
+        checkpoint=args.policy,
+        remote=args.remote,
+        api_key=api_key,
+        sampling_noise_scale=args.sampling_noise_scale,
+    )
     plan = EvalPlan(
         tasks=args.tasks,
         conditions=args.conditions,

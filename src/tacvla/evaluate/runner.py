@@ -36,6 +36,9 @@ class PolicySource:
     checkpoint: str | None = None
     remote: str | None = None
     api_key: str | None = None
+    # Start the flow from `sampling_noise_scale * N(0, I)` instead of the saved config's
+    # scale (`ModelConfig.sampling_noise_scale`); None keeps the trained one.
+    sampling_noise_scale: float | None = None
 
     def open(self) -> tuple[ChunkPolicy, str, int, EnvNeeds]:
         """(policy, method id, default execute steps, what the env must observe)."""
@@ -43,6 +46,9 @@ class PolicySource:
             raise ValueError("give exactly one of a policy folder or --remote ws://HOST:PORT")
         if self.remote is not None:
             from tacvla.serve.client import RemotePolicy
+
+            if self.sampling_noise_scale is not None:
+                raise ValueError("a --remote policy samples as its server does: no noise scale")
 
             policy = RemotePolicy(self.remote, api_key=self.api_key)
             meta = policy.metadata
@@ -55,6 +61,14 @@ class PolicySource:
         from tacvla.methods import load_exported
 
         method, model = load_exported(str(self.checkpoint))
+        if self.sampling_noise_scale is not None:
+            if not hasattr(model.config, "sampling_noise_scale"):
+                raise ValueError(f"method {method.name!r} does not sample from flow noise")
+            if self.sampling_noise_scale < 0:
+                raise ValueError(
+                    f"sampling noise scale must be >= 0, got {self.sampling_noise_scale}"
+                )
+            model.config = model.config.replace(sampling_noise_scale=self.sampling_noise_scale)
         needs = EnvNeeds(method.point_cloud, method.environment_state)
         return method.wrap(model), method.name, method.execute_steps(model.config), needs
 
