@@ -245,13 +245,29 @@ def test_two_authorization_headers_are_refused_not_a_500(policy, caplog):
 def test_refused_handshakes_are_logged_once_per_interval(policy, caplog):
     with (
         caplog.at_level(logging.WARNING, logger="tacvla.serve.server"),
-        serve_in_background(policy, api_key="k3y") as background,
+        serve_in_background(policy, api_key="k3y", max_failed_handshakes=0) as background,
     ):
         for _ in range(50):
             reply = _handshake(background.server.port, "Authorization: x")
             assert reply.startswith(b"HTTP/1.1 401")
     refusals = [r for r in caplog.records if "refused" in r.getMessage()]
     assert len(refusals) == 1
+
+
+def test_an_address_with_many_failed_handshakes_is_throttled(policy):
+    with serve_in_background(policy, api_key="k3y", max_failed_handshakes=5) as background:
+        port = background.server.port
+        for _ in range(5):
+            assert _handshake(port, "Authorization: Api-Key guess").startswith(b"HTTP/1.1 401")
+        # The limit is reached: even the right key is refused (a guesser learns nothing)
+        # without the key being compared, until the window is over.
+        assert _handshake(port, "Authorization: Api-Key k3y").startswith(b"HTTP/1.1 429")
+        assert _handshake(port, "Authorization: Api-Key guess").startswith(b"HTTP/1.1 429")
+        assert background.server.stats.throttled_handshakes == 2
+        # Health checks are never throttled.
+        connection = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+        connection.request("GET", "/healthz")
+        assert connection.getresponse().status == 200
 
 
 def test_api_key_file_and_environment(tmp_path, monkeypatch):

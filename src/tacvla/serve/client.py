@@ -19,6 +19,7 @@ from tacvla.serve.protocol import (
     INTERNAL_ERROR,
     MODEL_OUTPUT_ERROR,
     OBSERVATION_ERROR,
+    SERVER_BUSY,
     validate_observation,
 )
 
@@ -64,7 +65,7 @@ class RemotePolicy:
                 raise ValueError(message) from None
             if message.startswith(f"{MODEL_OUTPUT_ERROR}:"):
                 raise NonFiniteActionError(f"policy server {self.url}: {message}") from None
-            if message.startswith(f"{INTERNAL_ERROR}:"):
+            if message.startswith((f"{INTERNAL_ERROR}:", f"{SERVER_BUSY}:")):
                 raise RuntimeError(f"policy server {self.url} failed: {message}") from None
             raise
         result: InferResult = {

@@ -36,6 +36,7 @@ _NDARRAY, _NPGENERIC = "__ndarray__", "__npgeneric__"
 OBSERVATION_ERROR = "ObservationError"  # the request was wrong; fix it and send again
 INTERNAL_ERROR = "InternalError"  # the policy failed; the server logged the traceback
 MODEL_OUTPUT_ERROR = "ModelOutputError"  # the model produced non-finite actions
+SERVER_BUSY = "ServerBusy"  # queued requests hold the server's byte budget; retry later
 
 
 API_KEY_ENV = "TACVLA_API_KEY"

@@ -4,40 +4,57 @@ The unmodified `openpi_client.websocket_client_policy.WebsocketClientPolicy` con
 
 1. handshake. `GET /healthz` answers 200 without a key. With an API key configured, a
    client must send `Authorization: Api-Key <key>` (what openpi-client sends) or is
-   refused with HTTP 401 (constant-time comparison).
+   refused with HTTP 401 (constant-time comparison); an address with
+   `max_failed_handshakes` refusals in a minute gets HTTP 429 until the minute is over.
 2. the server sends one msgpack frame: the policy's metadata (`action_horizon`,
    `action_dim`, `prompt`, `observation_spec`), enough to build a valid request.
 3. per request: the client sends an observation map (msgpack-numpy); the server replies
    `{"actions": (H, A) float32, "contact": bool, "tactile_activity": float,
-   "server_timing": {"infer_ms", "total_ms"}}`.
+   "server_timing": {"infer_ms", "total_ms", "batch_size"}}`.
 
 Errors, a deliberate difference from openpi: openpi's server sends a traceback as a text
 frame and closes. We send a text frame too (openpi-client turns any text frame into a
 `RuntimeError` carrying it), prefixed `ObservationError:` for a bad request,
 `ModelOutputError:` when the model produced NaN or inf actions (the checkpoint is at fault,
-not the request) or `InternalError:` for another policy failure, and keep the connection
-open: the client may fix its observation and send again. Messages above
-`max_message_bytes` close that connection (WebSocket code 1009). Other clients never notice
-any of this.
+not the request), `InternalError:` for another policy failure (the traceback goes to the
+server's log) or `ServerBusy:` when the requests already queued hold `max_queued_bytes`,
+and keep the connection open: the client may fix its observation and send again. An error
+text names keys and sizes and never quotes the request; it is at most `MAX_ERROR_CHARS`
+long. Messages above `max_message_bytes` close that connection (WebSocket code 1009).
 
-Concurrency: every connection shares one policy; inference runs in a single worker thread,
-so requests are serialized (one model, one accelerator: batching would only pay off with
-many robots and costs latency to the single-robot case) while the event loop keeps
-answering handshakes, health checks and other clients' I/O.
+Bounds, so that one client cannot hold memory or time that belong to all:
+- backpressure: a connection has at most one request in flight; the server reads nothing
+  more from it (not even a ping) until that request's reply is sent. A client that never
+  reads its replies stalls only itself, and the keep-alive ping it cannot answer closes it.
+- `max_queued_bytes`: requests received and not yet answered, all connections together;
+  one that would exceed it is refused (`ServerBusy:`) without being decoded.
+- a request's msgpack structure (map keys, list items, nesting, object count, string
+  bytes: `structure.MessageLimits`) is checked from its headers before it is decoded, and
+  decoding runs on its own thread, off the event loop that answers handshakes and I/O.
+- when a client leaves, freed memory is handed back to the operating system
+  (glibc's `malloc_trim`; Python's allocator keeps freed large buffers otherwise).
+
+Concurrency: every connection shares one policy; inference runs in a single worker thread
+(`scheduler.InferenceScheduler`), oldest request first, so each client's next request
+waits behind everybody's current one. With `max_batch > 1` requests waiting together run
+as one batched forward pass (off by default; see `benchmarks/serve_latency.py --clients`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import ctypes
+import ctypes.util
 import dataclasses
 import hmac
 import logging
 import math
+import sys
 import threading
 import time
-import traceback
-from collections.abc import Iterator, Mapping
+from collections import deque
+from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from http import HTTPStatus
 from pathlib import Path
@@ -56,17 +73,35 @@ from tacvla.serve.protocol import (
     MAX_ERROR_CHARS,
     MODEL_OUTPUT_ERROR,
     OBSERVATION_ERROR,
+    SERVER_BUSY,
     ProtocolError,
     pack,
     resolve_api_key,
     unpack,
     validate_observation,
 )
+from tacvla.serve.scheduler import InferenceScheduler
+from tacvla.serve.structure import DEFAULT_LIMITS, MessageLimits, check_structure
 
 log = logging.getLogger(__name__)
 
 REQUIRED_METADATA = ("action_horizon", "action_dim", "prompt", "observation_spec")
 REFUSAL_LOG_INTERVAL_S = 60.0  # refused handshakes: one line, then a count per interval
+FAILED_HANDSHAKE_WINDOW_S = 60.0  # `max_failed_handshakes` counts refusals this far back
+_TRACKED_ADDRESSES = 4096  # failed-handshake bookkeeping is pruned beyond this many
+
+
+@dataclasses.dataclass
+class ServerStats:
+    """Counters for tests, benchmarks and operators (read on the server's event loop)."""
+
+    requests: int = 0  # requests answered (replies and error texts)
+    queued_bytes: int = 0  # bytes of requests received and not yet answered
+    peak_queued_bytes: int = 0
+    busy_refusals: int = 0  # requests refused because `max_queued_bytes` was reached
+    structure_refusals: int = 0  # requests refused from their msgpack headers
+    throttled_handshakes: int = 0  # handshakes refused by the per-address limit (429)
+    memory_releases: int = 0  # times freed memory was handed back (clients leaving)
 
 
 class PolicyServer:
@@ -78,6 +113,13 @@ class PolicyServer:
         port: TCP port; 0 picks a free one (see `port` once serving).
         api_key: if set, clients must send `Authorization: Api-Key <api_key>`.
         max_message_bytes: largest request accepted; bigger ones close the connection.
+        max_queued_bytes: requests received and not yet answered, all clients together.
+        limits: the msgpack structure a request may have.
+        max_batch: requests per forward pass (1: no micro-batching; the policy needs
+            `infer_batch` for more).
+        batch_window_ms: how long a partial batch waits for more requests.
+        max_failed_handshakes: refused handshakes per address per minute before that
+            address gets HTTP 429 for the rest of the minute (0: no limit).
     """
 
     def __init__(
@@ -88,21 +130,40 @@ class PolicyServer:
         port: int = 8000,
         api_key: str | None = None,
         max_message_bytes: int = 8 * 2**20,
+        max_queued_bytes: int = 256 * 2**20,
+        limits: MessageLimits = DEFAULT_LIMITS,
+        max_batch: int = 1,
+        batch_window_ms: float = 3.0,
+        max_failed_handshakes: int = 20,
     ) -> None:
         metadata = dict(policy.metadata)
         missing = [name for name in REQUIRED_METADATA if name not in metadata]
         if missing:
             raise ValueError(f"policy metadata lacks {missing}; it has {sorted(metadata)}")
+        if max_queued_bytes < max_message_bytes:
+            raise ValueError(
+                f"max_queued_bytes ({max_queued_bytes}) must hold at least one message of "
+                f"max_message_bytes ({max_message_bytes})"
+            )
         self._policy = policy
         self._metadata = metadata
         self._metadata_frame = pack(metadata)
         self._host, self._port = host, port
         self._api_key = api_key or None
         self._max_message_bytes = max_message_bytes
-        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._max_queued_bytes = max_queued_bytes
+        self._limits = limits
+        self._max_batch, self._batch_window_s = max_batch, batch_window_ms / 1e3
+        self._max_failed_handshakes = max_failed_handshakes
+        self._failed_handshakes: dict[str, deque[float]] = {}
+        self._scheduler: InferenceScheduler | None = None
+        self._decoder: concurrent.futures.ThreadPoolExecutor | None = None
         self._server: Server | None = None
         self._refusals_logged_at = -math.inf
         self._refusals_unlogged = 0
+        self._open = 0  # connections past the metadata frame
+        self._scheduled = 0  # requests handed to the scheduler and not yet back
+        self.stats = ServerStats()
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -124,10 +185,20 @@ class PolicyServer:
         """Open client connections right now."""
         return 0 if self._server is None else len(self._server.connections)
 
+    @property
+    def scheduler(self) -> InferenceScheduler | None:
+        return self._scheduler
+
     async def serve_forever(self, started: threading.Event | None = None) -> None:
         """Serve until cancelled. Sets `started` once the socket is bound."""
-        # One worker: inference is serialized; see the module docstring.
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, "tacvla-infer")
+        self._scheduler = InferenceScheduler(
+            self._policy,
+            max_batch=self._max_batch,
+            batch_window_s=self._batch_window_s,
+            may_join=lambda: self._open > self._scheduled,
+        )
+        self._decoder = concurrent.futures.ThreadPoolExecutor(1, "tacvla-decode")
+        dispatch = asyncio.create_task(self._scheduler.run())
         try:
             async with serve(
                 self._handle,
@@ -135,6 +206,9 @@ class PolicyServer:
                 self._port,
                 process_request=self._process_request,
                 max_size=self._max_message_bytes,
+                # Pause reading as soon as one frame is buffered; `_handle` keeps it paused
+                # until the reply is sent (the default read-ahead is 16 messages).
+                max_queue=0,
                 compression=None,  # images compress poorly; openpi-client disables it too
             ) as server:
                 self._server = server
@@ -143,22 +217,51 @@ class PolicyServer:
                     started.set()
                 await server.serve_forever()
         finally:
-            self._executor.shutdown(wait=True)
+            dispatch.cancel()
+            with suppress(asyncio.CancelledError):
+                await dispatch
+            self._scheduler.close()
+            self._decoder.shutdown(wait=True)
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
         if self._api_key is not None:
+            address = _host_of(connection)
+            if self._throttled(address):
+                self.stats.throttled_handshakes += 1
+                return connection.respond(
+                    HTTPStatus.TOO_MANY_REQUESTS, "too many failed handshakes; retry later\n"
+                )
             sent = request.headers.get_all("Authorization")
             if len(sent) > 1:
-                self._log_refusal(connection, "several Authorization headers")
+                self._refuse(connection, address, "several Authorization headers")
                 return connection.respond(HTTPStatus.BAD_REQUEST, "send one Authorization header\n")
             # Header values arrive as surrogate-escaped str: encode them back byte for byte.
             given = sent[0].encode("utf-8", "surrogateescape") if sent else b""
             if not hmac.compare_digest(given, f"Api-Key {self._api_key}".encode()):
-                self._log_refusal(connection, "missing or wrong API key")
+                self._refuse(connection, address, "missing or wrong API key")
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         return None
+
+    def _throttled(self, address: str) -> bool:
+        """Whether `address` used up its failed handshakes for the current window."""
+        failures = self._failed_handshakes.get(address)
+        if not self._max_failed_handshakes or failures is None:
+            return False
+        horizon = time.monotonic() - FAILED_HANDSHAKE_WINDOW_S
+        while failures and failures[0] < horizon:
+            failures.popleft()
+        return len(failures) >= self._max_failed_handshakes
+
+    def _refuse(self, connection: ServerConnection, address: str, reason: str) -> None:
+        now = time.monotonic()
+        if len(self._failed_handshakes) >= _TRACKED_ADDRESSES:  # forget quiet addresses
+            horizon = now - FAILED_HANDSHAKE_WINDOW_S
+            for stale in [a for a, f in self._failed_handshakes.items() if f[-1] < horizon]:
+                del self._failed_handshakes[stale]
+        self._failed_handshakes.setdefault(address, deque()).append(now)
+        self._log_refusal(connection, reason)
 
     def _log_refusal(self, connection: ServerConnection, reason: str) -> None:
         """At most one warning per `REFUSAL_LOG_INTERVAL_S`, then how many were not logged:
@@ -178,27 +281,79 @@ class PolicyServer:
 
     async def _handle(self, connection: ServerConnection) -> None:
         log.info("client %s connected", connection.remote_address)
+        self._open += 1
         try:
             await connection.send(self._metadata_frame)
-            async for message in connection:
-                await connection.send(await self._reply(message))
+            while True:
+                message = await connection.recv()
+                # One request in flight: read nothing more from this client until its reply
+                # is sent (`max_queue=0` paused reading when the frame came in; recv()
+                # resumed it).
+                connection.transport.pause_reading()
+                try:
+                    reply = await self._answer(message)
+                    del message
+                    await connection.send(reply)
+                finally:
+                    connection.transport.resume_reading()
         except ConnectionClosed:
             pass  # a client vanishing (even mid-request) concerns only itself
-        log.info("client %s left", connection.remote_address)
+        finally:
+            self._open -= 1
+            log.info("client %s left", connection.remote_address)
+            assert self._decoder is not None
+            with suppress(RuntimeError):  # the decoder is gone once the server stops
+                asyncio.get_running_loop().run_in_executor(self._decoder, self._release_memory)
+
+    def _release_memory(self) -> None:
+        if _malloc_trim is not None:
+            _malloc_trim(0)
+            self.stats.memory_releases += 1
+
+    async def _answer(self, message: str | bytes) -> str | bytes:
+        """The reply to one request, or an error text; accounts its bytes while queued."""
+        size = len(message)
+        stats = self.stats
+        stats.requests += 1
+        if stats.queued_bytes + size > self._max_queued_bytes:
+            stats.busy_refusals += 1
+            return (
+                f"{SERVER_BUSY}: the requests already queued hold {stats.queued_bytes} of "
+                f"{self._max_queued_bytes} bytes; this one has {size}: send it again later"
+            )
+        stats.queued_bytes += size
+        stats.peak_queued_bytes = max(stats.peak_queued_bytes, stats.queued_bytes)
+        try:
+            return await self._reply(message)
+        finally:
+            stats.queued_bytes -= size
+
+    def _decode(self, message: str | bytes) -> dict[str, Any]:
+        """On the decode thread: headers, then msgpack-numpy, then the observation spec."""
+        if isinstance(message, (bytes, bytearray, memoryview)):
+            try:
+                check_structure(message, self._limits)
+            except ProtocolError:
+                self.stats.structure_refusals += 1
+                raise
+        return validate_observation(
+            unpack(message), self._metadata["observation_spec"], self._metadata["prompt"]
+        )
 
     async def _reply(self, message: str | bytes) -> str | bytes:
         """The binary reply to one request, or an error text frame."""
         start = time.perf_counter()
-        try:
-            observation = validate_observation(
-                unpack(message), self._metadata["observation_spec"], self._metadata["prompt"]
-            )
-        except ProtocolError as exc:
-            return _error_text(OBSERVATION_ERROR, exc)
-        assert self._executor is not None
         loop = asyncio.get_running_loop()
         try:
-            result, infer_ms = await loop.run_in_executor(self._executor, self._infer, observation)
+            observation = await loop.run_in_executor(self._decoder, self._decode, message)
+        except ProtocolError as exc:
+            return _error_text(OBSERVATION_ERROR, exc)
+        del message
+        assert self._scheduler is not None
+        self._scheduled += 1
+        try:
+            scheduled = await self._scheduler.infer(observation)
+            result = scheduled.result
             actions = check_finite_actions(np.asarray(result["actions"], dtype=np.float32))
             if actions.ndim != 2 or actions.shape[1] != self._metadata["action_dim"]:
                 raise RuntimeError(
@@ -214,23 +369,46 @@ class PolicyServer:
                 reply["gate"] = float(result["gate"])
         except NonFiniteActionError as exc:  # the model's fault, not the client's
             log.error("%s", exc)
-            return f"{MODEL_OUTPUT_ERROR}: {exc}"
+            return _error_text(MODEL_OUTPUT_ERROR, exc)
         except ValueError as exc:  # the ChunkPolicy contract for bad input
             return _error_text(OBSERVATION_ERROR, exc)
         except Exception as exc:
-            log.exception("inference failed")
-            return f"{INTERNAL_ERROR}: {type(exc).__name__}: {exc}\n\n{traceback.format_exc()}"
+            log.exception("inference failed")  # the traceback stays in the server's log
+            return _error_text(INTERNAL_ERROR, f"{type(exc).__name__}: {exc}")
+        finally:
+            self._scheduled -= 1
         total_ms = (time.perf_counter() - start) * 1e3
-        reply["server_timing"] = {"infer_ms": infer_ms, "total_ms": total_ms}
+        reply["server_timing"] = {
+            "infer_ms": scheduled.infer_ms,
+            "total_ms": total_ms,
+            "batch_size": scheduled.batch_size,
+        }
         return pack(reply)
 
-    def _infer(self, observation: Mapping[str, Any]) -> tuple[Mapping[str, Any], float]:
-        start = time.perf_counter()
-        result = self._policy.infer(observation)
-        return result, (time.perf_counter() - start) * 1e3
+
+def _host_of(connection: ServerConnection) -> str:
+    address = connection.remote_address
+    return str(address[0]) if isinstance(address, tuple) and address else str(address)
 
 
-def _error_text(prefix: str, error: Exception) -> str:
+def _find_malloc_trim() -> Any:
+    """glibc's `malloc_trim`, or None elsewhere (macOS, musl): freed memory is then kept
+    by the allocator, as before."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
+
+
+_malloc_trim = _find_malloc_trim()
+
+
+def _error_text(prefix: str, error: Exception | str) -> str:
     """`prefix: message`, cut to `MAX_ERROR_CHARS`: a message may quote a huge request."""
     text = f"{prefix}: {error}"
     if len(text) <= MAX_ERROR_CHARS:
@@ -321,6 +499,12 @@ class ServeArgs:
     """file whose first line is the required client key"""
     max_message_mib: float = 8.0
     """largest request accepted, in MiB"""
+    max_queued_mib: float = 256.0
+    """requests received and not yet answered, all clients together, in MiB"""
+    max_batch: int = 1
+    """requests per forward pass (micro-batching; 1 = off, see benchmarks/serve_latency.py)"""
+    batch_window_ms: float = 3.0
+    """how long a partial batch waits for more requests (with --max-batch > 1)"""
     device: str = "cpu"
     pad: Literal["sim", "3d-vitac"] | None = None
     """the tactile pad the robot sends (`tacvla.contact_rule.PAD_RULES`): a policy trained
@@ -353,6 +537,9 @@ def main(argv: list[str]) -> None:
         port=args.port,
         api_key=api_key,
         max_message_bytes=int(args.max_message_mib * 2**20),
+        max_queued_bytes=int(args.max_queued_mib * 2**20),
+        max_batch=args.max_batch,
+        batch_window_ms=args.batch_window_ms,
     )
     log.info("policy metadata: %s", {k: v for k, v in server.metadata.items() if k != "prompt"})
     if args.pad is not None:

@@ -1,14 +1,15 @@
 """`EchoPolicy`: a model-free `ChunkPolicy` for tests, benchmarks and client wiring checks.
 
 Its actions are a known function of the request, so a caller can tell its own reply from
-anybody else's: `actions[h, a] = state[0] + h`. Its contact flag follows `contact_rule`
+anybody else's: `actions[h, a] = state[0] + h`. `infer_batch` answers several requests
+for the price of one (`delay_s` once per batch), as a batched forward pass would. Its contact flag follows `contact_rule`
 (the simulated pad's by default), which its metadata publishes as a trained policy's does.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,7 @@ class EchoPolicy:
         self.contact_rule = contact_rule
         self.delay_s = delay_s
         self.calls = 0
+        self.batch_sizes: list[int] = []  # one entry per infer / infer_batch call
         spec = {key: observation_spec_entry(image_shape, np.uint8) for key in keys.IMAGE_KEYS}
         spec[keys.STATE] = observation_spec_entry((state_dim,), np.float32)
         spec[keys.TACTILE] = observation_spec_entry(keys.TACTILE_SHAPE, np.float32)
@@ -64,14 +66,21 @@ class EchoPolicy:
         return observation
 
     def infer(self, observation: Mapping[str, Any]) -> InferResult:
+        return self.infer_batch([observation])[0]
+
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]]) -> list[InferResult]:
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        self.batch_sizes.append(len(observations))
+        return [self._echo(observation) for observation in observations]
+
+    def _echo(self, observation: Mapping[str, Any]) -> InferResult:
         state = np.asarray(observation[keys.STATE], dtype=np.float32)  # (S,)
         tactile = np.asarray(observation[keys.TACTILE], dtype=np.float32)  # (15, 8)
         if tactile.shape != keys.TACTILE_SHAPE:
             raise ValueError(
                 f"{keys.TACTILE!r}: expected {keys.TACTILE_SHAPE}, got {tactile.shape}"
             )
-        if self.delay_s:
-            time.sleep(self.delay_s)
         self.calls += 1
         steps = np.arange(self.action_horizon, dtype=np.float32)[:, None]  # (H, 1)
         actions = np.broadcast_to(state[0] + steps, (self.action_horizon, self.action_dim))
