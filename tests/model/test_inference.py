@@ -80,3 +80,29 @@ def test_load_policy_and_random_policy(tmp_path, make_model, make_batch):
     policy = random_policy("tiny", state_dim=model.state_dim, action_dim=3, prompt="Pick.")
     frame.pop(keys.PROMPT)
     assert policy.infer(frame)["actions"].shape == (10, 3)
+
+
+@pytest.mark.parametrize("tactile_mode", ["gated", "none"])
+def test_a_batch_gives_each_frame_what_it_gets_alone(make_model, make_batch, tactile_mode):
+    # The server's micro-batching stacks several robots' frames into one forward pass:
+    # with the same noise, every robot must get the chunk it would get on its own, whether
+    # its gate is open or closed and however long its prompt.
+    model = make_model(tactile_mode=tactile_mode)
+    policy = TacVLAChunkPolicy(model)
+    frames = [_frame(make_batch, model, touching) for touching in (False, True, False, True)]
+    frames[0][keys.PROMPT] = "pick"
+    frames[1][keys.PROMPT] = "press the clip and pull the object out, then place it in the bowl"
+    frames[2][keys.STATE] = frames[2][keys.STATE] + 0.5
+    shape = (len(frames), model.config.action_horizon, model.config.max_action_dim)
+    noise = torch.randn(shape, generator=torch.Generator().manual_seed(0))
+    together = policy.infer_batch(frames, noise)
+    alone = [policy.infer(frame, noise[i : i + 1]) for i, frame in enumerate(frames)]
+    for one, other in zip(together, alone, strict=True):
+        np.testing.assert_allclose(one["actions"], other["actions"], atol=1e-5, rtol=1e-5)
+        assert one["contact"] == other["contact"]
+        assert one["tactile_activity"] == other["tactile_activity"]
+        assert one.get("gate") == other.get("gate")
+    # The frames differ, so the batch really carried four different requests.
+    assert not np.allclose(together[0]["actions"], together[1]["actions"], atol=1e-3)
+    with pytest.raises(ValueError, match="share keys and shapes"):
+        policy.infer_batch([frames[0], {**frames[1], keys.STATE: np.zeros(3, np.float32)}])

@@ -9,7 +9,7 @@ masked, to float rounding, and skips their cost.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -77,46 +77,75 @@ class TacVLAChunkPolicy:
     def reset(self) -> None:
         self.debouncer.reset()
 
-    @torch.no_grad()
-    def infer(self, observation: Mapping[str, Any]) -> InferResult:
+    def infer(
+        self, observation: Mapping[str, Any], noise: torch.Tensor | None = None
+    ) -> InferResult:
         """`observation`: one frame (no batch axis) keyed by `tacvla.keys`; images may have
-        any size (they are resized with padding). Raises ValueError naming a bad key."""
-        prompt = observation.get(keys.PROMPT, self.prompt)
-        if not isinstance(prompt, str):
-            raise ValueError(
-                f"{keys.PROMPT}: expected a str in the observation or a default prompt, "
-                f"got {type(prompt).__name__}"
-            )
-        batch: dict[str, Any] = {keys.PROMPT: [prompt]}
-        for key, value in observation.items():
-            if key != keys.PROMPT:
-                batch[key] = np.asarray(value)[None]
+        any size (they are resized with padding). `noise`: (1, H, A_max) or None (drawn).
+        Raises ValueError naming a bad key."""
+        return self.infer_batch([observation], noise)[0]
+
+    @torch.no_grad()
+    def infer_batch(
+        self, observations: Sequence[Mapping[str, Any]], noise: torch.Tensor | None = None
+    ) -> list[InferResult]:
+        """Several frames (several robots, one each) in one forward pass: result i is what
+        `infer(observations[i])` gives with the same noise, to float rounding (prompts of
+        different lengths are padded and masked; a closed gate's tactile tokens are masked
+        rather than dropped unless every gate is closed). Every frame must carry the same
+        keys with the same array shapes. `noise`: (B, H, A_max) or None. The debouncer,
+        if on, sees the frames in order, as consecutive `infer` calls would."""
+        if not observations:
+            return []
+        prompts = []
+        for observation in observations:
+            prompt = observation.get(keys.PROMPT, self.prompt)
+            if not isinstance(prompt, str):
+                raise ValueError(
+                    f"{keys.PROMPT}: expected a str in the observation or a default prompt, "
+                    f"got {type(prompt).__name__}"
+                )
+            prompts.append(prompt)
+        batch: dict[str, Any] = {keys.PROMPT: prompts}
+        array_keys = [key for key in observations[0] if key != keys.PROMPT]
+        for key in array_keys:
+            try:
+                batch[key] = np.stack([np.asarray(o[key]) for o in observations])
+            except (KeyError, ValueError) as exc:
+                shapes = [np.shape(o[key]) if key in o else None for o in observations]
+                raise ValueError(
+                    f"{key}: frames of one batch must share keys and shapes, got {shapes}"
+                ) from exc
         device = self.model.device
         contact = activity = None
         if keys.TACTILE in batch:
-            tactile = as_tensor(batch, keys.TACTILE, device)
+            tactile = as_tensor(batch, keys.TACTILE, device)  # (B, 15, 8)
             if tactile.shape[1:] != keys.TACTILE_SHAPE:
                 raise ValueError(
                     f"{keys.TACTILE}: expected shape {keys.TACTILE_SHAPE}, "
                     f"got {tuple(tactile.shape[1:])}"
                 )
             detected, activity = self.model.contact_detector(tactile)
-            flag = self.debouncer.update(bool(detected[0]))
-            contact = torch.tensor([flag], device=device)
+            flags = [self.debouncer.update(bool(flag)) for flag in detected]
+            contact = torch.tensor(flags, device=device)
         obs = self.model.make_observation(batch, contact=contact)
         sample = self.model.sample(
-            obs, num_steps=self.num_steps, drop_closed_tactile=self.drop_closed_tactile
+            obs, noise, num_steps=self.num_steps, drop_closed_tactile=self.drop_closed_tactile
         )
-        result: InferResult = {
-            "actions": sample.actions[0].float().cpu().numpy(),  # (H, A)
-            "contact": self.model.gate is not None and bool(sample.contact[0]),
-            "tactile_activity": 0.0 if activity is None else float(activity[0]),
-        }
-        if self.model.gate is not None:
-            # InferResult's optional key: the gate's weight g (0 / 1 in the binary modes, in
-            # [0, 1] if graded). Readers of the three required keys are unaffected.
-            result["gate"] = float(sample.gate[0])
-        return result
+        actions = sample.actions.float().cpu().numpy()  # (B, H, A)
+        results: list[InferResult] = []
+        for i in range(len(observations)):
+            result: InferResult = {
+                "actions": actions[i],
+                "contact": self.model.gate is not None and bool(sample.contact[i]),
+                "tactile_activity": 0.0 if activity is None else float(activity[i]),
+            }
+            if self.model.gate is not None:
+                # InferResult's optional key: the gate's weight g (0 / 1 in the binary
+                # modes, in [0, 1] if graded). Readers of the required keys are unaffected.
+                result["gate"] = float(sample.gate[i])
+            results.append(result)
+        return results
 
 
 def load_policy(

@@ -77,7 +77,7 @@ class InferenceScheduler:
         policy: ChunkPolicy,
         *,
         max_batch: int = 1,
-        batch_window_s: float = 0.003,
+        batch_window_s: float = 0.002,
         may_join: Callable[[], bool] = lambda: False,
     ) -> None:
         if max_batch < 1:

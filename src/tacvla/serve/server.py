@@ -133,7 +133,7 @@ class PolicyServer:
         max_queued_bytes: int = 256 * 2**20,
         limits: MessageLimits = DEFAULT_LIMITS,
         max_batch: int = 1,
-        batch_window_ms: float = 3.0,
+        batch_window_ms: float = 2.0,
         max_failed_handshakes: int = 20,
     ) -> None:
         metadata = dict(policy.metadata)
@@ -503,7 +503,7 @@ class ServeArgs:
     """requests received and not yet answered, all clients together, in MiB"""
     max_batch: int = 1
     """requests per forward pass (micro-batching; 1 = off, see benchmarks/serve_latency.py)"""
-    batch_window_ms: float = 3.0
+    batch_window_ms: float = 2.0
     """how long a partial batch waits for more requests (with --max-batch > 1)"""
     device: str = "cpu"
     pad: Literal["sim", "3d-vitac"] | None = None

@@ -141,7 +141,9 @@ def check_structure(payload: bytes, limits: MessageLimits = DEFAULT_LIMITS) -> N
             limit = limits.max_map_keys if is_map else limits.max_list_items
             if count > limit:
                 kind, items = ("map", "keys") if is_map else ("list", "items")
-                raise ProtocolError(f"{where}: a {kind} of {count} {items}; at most {limit} accepted")
+                raise ProtocolError(
+                    f"{where}: a {kind} of {count} {items}; at most {limit} accepted"
+                )
             if len(stack) >= limits.max_depth:
                 raise ProtocolError(f"{where}: nested deeper than {limits.max_depth} levels")
             stack.append([2 * count if is_map else count, is_map, last_key if in_map else None])

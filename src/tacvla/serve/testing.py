@@ -1,9 +1,10 @@
 """`EchoPolicy`: a model-free `ChunkPolicy` for tests, benchmarks and client wiring checks.
 
 Its actions are a known function of the request, so a caller can tell its own reply from
-anybody else's: `actions[h, a] = state[0] + h`. `infer_batch` answers several requests
-for the price of one (`delay_s` once per batch), as a batched forward pass would. Its contact flag follows `contact_rule`
+anybody else's: `actions[h, a] = state[0] + h`. Its contact flag follows `contact_rule`
 (the simulated pad's by default), which its metadata publishes as a trained policy's does.
+`infer_batch` answers several requests for the price of one (`delay_s` once per batch), as
+a batched forward pass would.
 """
 
 from __future__ import annotations
