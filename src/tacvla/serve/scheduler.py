@@ -5,12 +5,12 @@ more from it until the reply is sent), and the scheduler serves requests oldest 
 a client's next request always queues behind every other client's current one: round
 robin, whatever rate a client sends at.
 
-Micro-batching (`max_batch > 1`, off by default; a deliberate addition to openpi, which
-runs one request at a time): when the worker is free it takes every waiting request with
-the same array shapes as the oldest one, up to `max_batch`, and runs them as one
-`infer_batch` call; per-request results go back to their own connections. If fewer than
-`max_batch` are waiting and some connection could still send (`may_join`), it waits up
-to `batch_window_s` for them. A lone client never waits: nobody else can join.
+Micro-batching (`max_batch > 1`; a deliberate addition to openpi, which runs one request
+at a time): when the worker is free it takes every waiting request with the same array
+shapes as the oldest one, up to `max_batch`, and runs them as one `infer_batch` call;
+per-request results go back to their own connections. If fewer than `max_batch` are
+waiting and some connection could still send (`may_join`), it waits up to
+`batch_window_s` for them. A lone client never waits: nobody else can join.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ class InferenceScheduler:
             raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         infer_batch = getattr(policy, "infer_batch", None)
         if max_batch > 1 and infer_batch is None:
-            log.warning("%s has no infer_batch: serving one request at a time", type(policy))
+            log.info("%s has no infer_batch: one request per call", type(policy).__name__)
             max_batch = 1
         self._policy = policy
         self._infer_batch: Callable[[Sequence[Mapping[str, Any]]], list[InferResult]] | None = (

@@ -37,7 +37,10 @@ Bounds, so that one client cannot hold memory or time that belong to all:
 Concurrency: every connection shares one policy; inference runs in a single worker thread
 (`scheduler.InferenceScheduler`), oldest request first, so each client's next request
 waits behind everybody's current one. With `max_batch > 1` requests waiting together run
-as one batched forward pass (off by default; see `benchmarks/serve_latency.py --clients`).
+as one batched forward pass (on by default for policies with `infer_batch`: with the tiny
+model on 2 CPU cores it tripled the throughput at 16 clients and left a lone client's
+latency unchanged, `results/bench/serve_concurrency_tiny.json`; `--max-batch 1` turns it
+off).
 """
 
 from __future__ import annotations
@@ -132,7 +135,7 @@ class PolicyServer:
         max_message_bytes: int = 8 * 2**20,
         max_queued_bytes: int = 256 * 2**20,
         limits: MessageLimits = DEFAULT_LIMITS,
-        max_batch: int = 1,
+        max_batch: int = 16,
         batch_window_ms: float = 2.0,
         max_failed_handshakes: int = 20,
     ) -> None:
@@ -501,8 +504,8 @@ class ServeArgs:
     """largest request accepted, in MiB"""
     max_queued_mib: float = 256.0
     """requests received and not yet answered, all clients together, in MiB"""
-    max_batch: int = 1
-    """requests per forward pass (micro-batching; 1 = off, see benchmarks/serve_latency.py)"""
+    max_batch: int = 16
+    """requests per forward pass (micro-batching; 1 = off; benchmarks/serve_latency.py)"""
     batch_window_ms: float = 2.0
     """how long a partial batch waits for more requests (with --max-batch > 1)"""
     device: str = "cpu"
