@@ -91,6 +91,7 @@ log = logging.getLogger(__name__)
 REQUIRED_METADATA = ("action_horizon", "action_dim", "prompt", "observation_spec")
 REFUSAL_LOG_INTERVAL_S = 60.0  # refused handshakes: one line, then a count per interval
 FAILED_HANDSHAKE_WINDOW_S = 60.0  # `max_failed_handshakes` counts refusals this far back
+RELEASE_DELAY_S = 0.5  # after a client leaves, freed memory is handed back this much later
 _TRACKED_ADDRESSES = 4096  # failed-handshake bookkeeping is pruned beyond this many
 
 
@@ -166,6 +167,7 @@ class PolicyServer:
         self._refusals_unlogged = 0
         self._open = 0  # connections past the metadata frame
         self._scheduled = 0  # requests handed to the scheduler and not yet back
+        self._trim_pending = False
         self.stats = ServerStats()
 
     @property
@@ -304,13 +306,18 @@ class PolicyServer:
         finally:
             self._open -= 1
             log.info("client %s left", connection.remote_address)
-            assert self._decoder is not None
-            with suppress(RuntimeError):  # the decoder is gone once the server stops
-                asyncio.get_running_loop().run_in_executor(self._decoder, self._release_memory)
+            # The connection's buffers are freed only after this handler returns: trim a
+            # moment later, once for any number of clients leaving together.
+            if not self._trim_pending:
+                self._trim_pending = True
+                asyncio.get_running_loop().call_later(RELEASE_DELAY_S, self._release_memory)
 
     def _release_memory(self) -> None:
-        if _malloc_trim is not None:
-            _malloc_trim(0)
+        self._trim_pending = False
+        if _malloc_trim is None or self._decoder is None:
+            return
+        with suppress(RuntimeError):  # the decoder is gone once the server stops
+            self._decoder.submit(_malloc_trim, 0)
             self.stats.memory_releases += 1
 
     async def _answer(self, message: str | bytes) -> str | bytes:
