@@ -144,6 +144,8 @@ class PolicyServer:
         missing = [name for name in REQUIRED_METADATA if name not in metadata]
         if missing:
             raise ValueError(f"policy metadata lacks {missing}; it has {sorted(metadata)}")
+        if max_batch < 1:
+            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
         if max_queued_bytes < max_message_bytes:
             raise ValueError(
                 f"max_queued_bytes ({max_queued_bytes}) must hold at least one message of "
