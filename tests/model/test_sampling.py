@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tacvla import keys
+from tacvla.model import sampler
 from tacvla.model.policy import TacVLAPolicyModel
 
 
@@ -110,7 +112,8 @@ def test_compute_loss_draws_its_flow_time_from_sample_flow_time(
     torch.testing.assert_close(seen[0], TacVLAPolicyModel.sample_flow_time(3))
 
 
-def test_sampling_takes_ten_euler_steps_from_one_to_zero(make_model, make_batch, monkeypatch):
+@pytest.mark.parametrize("fast", [False, True])
+def test_sampling_takes_ten_euler_steps_from_one_to_zero(fast, make_model, make_batch, monkeypatch):
     model = make_model()
     assert model.config.num_sampling_steps == 10
     times = []
@@ -119,10 +122,18 @@ def test_sampling_takes_ten_euler_steps_from_one_to_zero(make_model, make_batch,
         times.append(round(float(t[0]), 6))
         return torch.ones_like(x)
 
-    monkeypatch.setattr(model, "predict_velocity", velocity)
+    def planned_velocity(model, plan, x, mods):
+        step = next(i for i, step_mods in enumerate(plan.modulation) if step_mods is mods)
+        times.append(round(plan.times[step], 6))
+        return torch.ones_like(x)
+
+    if fast:
+        monkeypatch.setattr(sampler, "velocity", planned_velocity)
+    else:
+        monkeypatch.setattr(model, "predict_velocity", velocity)
     obs = model.make_observation(make_batch(model, 1))
     noise = torch.zeros(1, model.config.action_horizon, model.config.max_action_dim)
-    sample = model.sample(obs, noise=noise)
+    sample = model.sample(obs, noise=noise, fast=fast)
     assert times == [round(1.0 - i / 10, 6) for i in range(10)]  # dt = -1/10 from t = 1
     # x_0 = noise - sum(dt * v) with v = 1: exactly -1 everywhere before unnormalizing
     expected = model.action_normalizer.unnormalize(-torch.ones(1, noise.shape[1], model.action_dim))

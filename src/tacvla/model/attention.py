@@ -18,9 +18,7 @@ from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
-from einops import rearrange
 from torch import nn
-from transformers.models.gemma.modeling_gemma import apply_rotary_pos_emb
 
 MASKED_LOGIT = -2.3819763e38  # openpi's value: finite, so softmax of a fully masked row is not NaN
 
@@ -51,6 +49,30 @@ def rotary_tables(
     return emb.cos().to(dtype), emb.sin().to(dtype)
 
 
+def rotary_for_heads(
+    positions: torch.Tensor, head_dim: int, theta: float, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, T) positions -> the (cos, signed sin) tables `apply_rotary` takes, (B, 1, T, hd)."""
+    cos, sin = rotary_tables(positions, head_dim, theta, dtype)
+    return cos[:, None], signed_sin(sin)[:, None]
+
+
+def signed_sin(sin: torch.Tensor) -> torch.Tensor:
+    """(..., hd) sin table -> the table `apply_rotary` takes: the first half negated."""
+    first, second = sin.chunk(2, dim=-1)
+    return torch.cat((-first, second), dim=-1)
+
+
+def apply_rotary(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
+    """RoPE of (B, heads, T, hd) `x` with (B, 1, T, hd) tables (`sin_signed = signed_sin(sin)`).
+
+    x * cos + rotate_half(x) * sin, as `transformers`' apply_rotary_pos_emb computes it
+    (rotate_half(x) * sin = roll(x) * signed sin exactly), in three kernels instead of six:
+    this runs in every layer of every denoising step.
+    """
+    return torch.addcmul(x * cos, x.roll(x.shape[-1] // 2, dims=-1), sin_signed)
+
+
 class JointLayer(Protocol):
     """One transformer layer that can take part in joint attention."""
 
@@ -73,17 +95,39 @@ class JointLayer(Protocol):
         ...
 
 
+def split_heads(x: torch.Tensor, head_dim: int) -> torch.Tensor:
+    """(B, T, heads * hd) -> (B, heads, T, hd), a view (einops costs more per call here)."""
+    batch, length, _ = x.shape
+    return x.view(batch, length, -1, head_dim).transpose(1, 2)
+
+
+def merge_heads(x: torch.Tensor) -> torch.Tensor:
+    """(B, heads, T, hd) -> (B, T, heads * hd)."""
+    batch, _, length, _ = x.shape
+    return x.transpose(1, 2).reshape(batch, length, -1)
+
+
+def project_kv(layer: JointLayer, normed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, T, D) normed input -> k, v (B, KV, T, hd) before RoPE."""
+    attn: Any = layer.self_attn
+    k = split_heads(attn.k_proj(normed), attn.head_dim)  # (B, KV, T, hd)
+    v = split_heads(attn.v_proj(normed), attn.head_dim)
+    if hasattr(attn, "k_norm"):  # Gemma 3 normalizes keys (and queries) per head
+        k = attn.k_norm(k)
+    return k, v
+
+
+def project_q(layer: JointLayer, normed: torch.Tensor) -> torch.Tensor:
+    """(B, T, D) normed input -> q (B, H, T, hd) before RoPE."""
+    attn: Any = layer.self_attn
+    q = split_heads(attn.q_proj(normed), attn.head_dim)  # (B, H, T, hd)
+    return attn.q_norm(q) if hasattr(attn, "q_norm") else q
+
+
 def _project_qkv(
     layer: JointLayer, normed: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    attn: Any = layer.self_attn
-    hd = attn.head_dim
-    q = rearrange(attn.q_proj(normed), "b t (h d) -> b h t d", d=hd)  # (B, H, T, hd)
-    k = rearrange(attn.k_proj(normed), "b t (h d) -> b h t d", d=hd)  # (B, KV, T, hd)
-    v = rearrange(attn.v_proj(normed), "b t (h d) -> b h t d", d=hd)
-    if hasattr(attn, "q_norm"):  # Gemma 3 normalizes queries and keys per head
-        q, k = attn.q_norm(q), attn.k_norm(k)
-    return q, k, v
+    return (project_q(layer, normed), *project_kv(layer, normed))
 
 
 def joint_layer(
@@ -96,8 +140,9 @@ def joint_layer(
     """Run one layer over the present streams [(layer, x (B, T_i, D_i), cond)].
 
     bias: (B, 1, sum T_i, P + sum T_i) additive mask, P = cached length (0 without a cache).
-    cos, sin: (B, sum T_i, hd). Returns the new hidden states and this layer's (k, v) over
-    the cached keys and the streams' keys, for a KV cache.
+    cos, sin: (B, 1, sum T_i, hd), sin as `signed_sin` makes it. Returns the new hidden
+    states and this layer's (k, v) over the cached keys and the streams' keys, for a KV
+    cache.
     """
     normed_gates = [layer.attention_input(x, cond) for layer, x, cond in streams]
     qkvs = [
@@ -106,13 +151,13 @@ def joint_layer(
     q = torch.cat([t[0] for t in qkvs], dim=2)  # (B, H, T, hd)
     k = torch.cat([t[1] for t in qkvs], dim=2)  # (B, KV, T, hd)
     v = torch.cat([t[2] for t in qkvs], dim=2)
-    q, k = apply_rotary_pos_emb(q, k, cos, sin)
+    q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
     if cached is not None:
         k = torch.cat([cached[0], k], dim=2)  # (B, KV, P + T, hd)
         v = torch.cat([cached[1], v], dim=2)
     # Gemma scales by head_dim ** -0.5 (Gemma 3's query_pre_attn_scalar equals head_dim here).
     out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
-    out = rearrange(out, "b h t d -> b t (h d)")  # (B, T, H * hd)
+    out = merge_heads(out)  # (B, T, H * hd)
     lengths = [x.shape[1] for _, x, _ in streams]
     new_states = [
         layer.attention_output(x, part, gate, cond)
@@ -121,6 +166,19 @@ def joint_layer(
         )
     ]
     return new_states, (k, v)
+
+
+def keys_values_only(
+    streams: list[tuple[JointLayer, torch.Tensor, torch.Tensor | None]],
+    cos: torch.Tensor,
+    sin: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (k, v) a `joint_layer` call would return, without its queries, attention or MLP:
+    for the last layer of a KV-cache fill, whose outputs nothing reads."""
+    kvs = [project_kv(layer, layer.attention_input(x, cond)[0]) for layer, x, cond in streams]
+    k = torch.cat([kv[0] for kv in kvs], dim=2)  # (B, KV, T, hd)
+    v = torch.cat([kv[1] for kv in kvs], dim=2)
+    return apply_rotary(k, cos, sin), v
 
 
 def mask_to_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

@@ -20,7 +20,9 @@ import math
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 import transformers
+from einops import rearrange
 from torch import nn
 from transformers.models.gemma.modeling_gemma import GemmaDecoderLayer, GemmaRMSNorm
 from transformers.models.gemma3.modeling_gemma3 import Gemma3DecoderLayer
@@ -121,7 +123,23 @@ class VisionTower(nn.Module):
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3, R, R) -> (B, N, Dv) patch tokens after SigLIP's final layer norm."""
-        return self.vision_model(pixel_values=pixels).last_hidden_state
+        model = self.vision_model
+        encoded = model.encoder(inputs_embeds=self.embed_patches(pixels)).last_hidden_state
+        return model.post_layernorm(encoded)
+
+    def embed_patches(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(B, 3, R, R) -> (B, N, Dv) patch embeddings with their positions, what
+        `SiglipVisionEmbeddings` computes (R a multiple of the patch size). Its stride-p
+        convolution with a p x p kernel is one matrix product over the flattened patches,
+        which costs far less per call than the convolution primitive at small sizes."""
+        embeddings = self.vision_model.embeddings
+        conv = embeddings.patch_embedding
+        p = conv.kernel_size[0]
+        patches = rearrange(
+            pixels.to(conv.weight.dtype), "b c (h p) (w q) -> b (h w) (c p q)", p=p, q=p
+        )  # (B, N, 3 p p), in the conv weight's (c, p, q) order
+        tokens = F.linear(patches, conv.weight.flatten(1), conv.bias)  # (B, N, Dv)
+        return tokens + embeddings.position_embedding.weight
 
 
 class FrozenCNNTower(nn.Module):

@@ -13,6 +13,8 @@ Gemma, with `input_layernorm.dense`, `post_attention_layernorm.dense` and `norm.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from einops import rearrange
 from torch import nn
@@ -20,6 +22,16 @@ from transformers.models.gemma.modeling_gemma import GemmaDecoderLayer
 
 from tacvla.model.backbone import hf_text_config
 from tacvla.model.configs import GemmaConfig
+
+
+def sincos_time_embedding(
+    t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0
+) -> torch.Tensor:
+    """(B,) flow time in [0, 1] -> (B, dim) sin-cos embedding (openpi: posemb_sincos)."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    angles = t.double()[:, None] * (2 * math.pi / period)[None]  # (B, dim/2)
+    return torch.cat([angles.sin(), angles.cos()], dim=-1).float()
 
 
 class AdaRMSNorm(nn.Module):

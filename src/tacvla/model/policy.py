@@ -17,7 +17,6 @@ under `*_normalizer`.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -30,23 +29,15 @@ from torch import nn
 from tacvla import keys
 from tacvla.model.attention import attention_mask, positions_from_valid
 from tacvla.model.configs import ModelConfig
+from tacvla.model.expert import sincos_time_embedding
 from tacvla.model.gate import ContactGate
 from tacvla.model.normalize import Normalizer, Stats
 from tacvla.model.observation import Observation, check_finite
 from tacvla.model.preprocess import as_tensor, make_observation, pad_last
+from tacvla.model.sampler import denoise, fill_kv_cache, flow_times
 from tacvla.model.tactile import ContactDetector, TactileEncoder
 from tacvla.model.tokenizer import PromptTokenizer, make_tokenizer
 from tacvla.model.transformer import PaliGemmaWithExpert
-
-
-def sincos_time_embedding(
-    t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0
-) -> torch.Tensor:
-    """(B,) flow time in [0, 1] -> (B, dim) sin-cos embedding (openpi: posemb_sincos)."""
-    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
-    period = min_period * (max_period / min_period) ** fraction
-    angles = t.double()[:, None] * (2 * math.pi / period)[None]  # (B, dim/2)
-    return torch.cat([angles.sin(), angles.cos()], dim=-1).float()
 
 
 @dataclass(frozen=True)
@@ -178,12 +169,21 @@ class TacVLAPolicyModel(nn.Module):
     def embed_prefix(self, observation: Observation, drop_closed_tactile: bool = False) -> Prefix:
         """Images, prompt and (gated) tactile tokens of `observation`."""
         model = self.paligemma_with_expert.paligemma.model
+        dtype = self.action_in_proj.weight.dtype  # inputs enter the network in its dtype
         tokens, attendable, structural = [], [], []
+        # The tower sees every camera's image in one batch (per-image math: it only saves
+        # the per-call overhead, which dominates at small widths).
+        towered = [c for c in self.config.cameras if c not in observation.image_features]
+        embedded = {}
+        if towered:
+            pixels = torch.cat([observation.images[c] for c in towered]).to(dtype)
+            parts = model.embed_image(pixels).split(observation.batch_size)  # (B, N, D) each
+            embedded = dict(zip(towered, parts, strict=True))
         for cam in self.config.cameras:
             if cam in observation.image_features:  # cached cells of the frozen tower
                 image_tokens = model.embed_image_features(observation.image_features[cam])
             else:
-                image_tokens = model.embed_image(observation.images[cam])  # (B, N, D)
+                image_tokens = embedded[cam]  # (B, N, D)
             valid = observation.image_masks[cam][:, None].expand(-1, image_tokens.shape[1])
             tokens.append(image_tokens)
             attendable.append(valid)
@@ -198,7 +198,7 @@ class TacVLAPolicyModel(nn.Module):
         structural.append(prompt_mask)
         if self.config.state_input == "token":
             assert self.state_proj is not None
-            tokens.append(self.state_proj(observation.state)[:, None])  # (B, 1, D)
+            tokens.append(self.state_proj(observation.state.to(dtype))[:, None])  # (B, 1, D)
             state_valid = torch.ones_like(prompt_mask[:, :1])
             attendable.append(state_valid)
             structural.append(state_valid)
@@ -213,7 +213,7 @@ class TacVLAPolicyModel(nn.Module):
             if drop_closed_tactile and not bool(gate_open.any()):
                 skipped = self.config.tactile.num_tokens  # slots kept for the positions only
             else:
-                gated = self.gate(self.tactile_encoder(tactile), contact, raw, activity)
+                gated = self.gate(self.tactile_encoder(tactile.to(dtype)), contact, raw, activity)
                 tokens.append(gated.tokens)  # (B, 36, D)
                 attendable.append(gated.attendable)
                 # Structurally always present: positions come from padding, never contact.
@@ -251,10 +251,11 @@ class TacVLAPolicyModel(nn.Module):
     def _suffix_layout(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
         """(mask (B, H, P + H), positions (B, H)) of the action tokens."""
         batch, horizon = prefix.tokens.shape[0], self.config.action_horizon
-        ar = torch.zeros(batch, prefix.tokens.shape[1] + horizon, dtype=torch.long)
+        device = prefix.attendable.device
+        ar = torch.zeros(batch, prefix.tokens.shape[1] + horizon, dtype=torch.long, device=device)
         ar[:, prefix.tokens.shape[1]] = 1  # the action block starts a new causal segment
         attendable = F.pad(prefix.attendable, (0, horizon), value=True)
-        mask = attention_mask(ar.to(attendable.device), attendable)[:, -horizon:]
+        mask = attention_mask(ar, attendable)[:, -horizon:]
         steps = torch.arange(horizon, device=prefix.positions.device)
         return mask, prefix.next_position[:, None] + steps
 
@@ -339,12 +340,15 @@ class TacVLAPolicyModel(nn.Module):
         num_steps: int | None = None,
         use_kv_cache: bool = True,
         drop_closed_tactile: bool = False,
+        fast: bool = True,
     ) -> Sample:
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
         noise: (B, H, A_max) or None (`config.sampling_noise_scale` * N(0, I)). The prefix
-        runs once into a KV cache and each step runs only the suffix (`use_kv_cache=False`
-        recomputes everything, for tests and benchmarks).
+        runs once into a KV cache and each step runs only the suffix, with what the steps
+        share computed once (`tacvla.model.sampler`). `fast=False` sends every step through
+        `predict_velocity` instead, and `use_kv_cache=False` recomputes the prefix at every
+        step: the straightforward paths, for tests and benchmarks.
         """
         steps = num_steps or self.config.num_sampling_steps
         batch, horizon = observation.batch_size, self.config.action_horizon
@@ -354,17 +358,15 @@ class TacVLAPolicyModel(nn.Module):
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
         prefix = self.embed_prefix(observation, drop_closed_tactile)
-        kv_cache = None
-        if use_kv_cache:
-            mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
-            _, _, kv_cache = self.paligemma_with_expert(
-                prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias
-            )
         x = noise.to(self.device)
-        dt = -1.0 / steps
-        for i in range(steps):
-            time = torch.full((batch,), 1.0 + i * dt, device=self.device)
-            x = x + dt * self.predict_velocity(prefix, x, time, kv_cache)
+        if use_kv_cache and fast:
+            x = denoise(self, prefix, x, steps)
+        else:
+            kv_cache = fill_kv_cache(self, prefix) if use_kv_cache else None
+            dt = -1.0 / steps
+            for t in flow_times(steps):
+                time = torch.full((batch,), t, device=self.device)
+                x = x + dt * self.predict_velocity(prefix, x, time, kv_cache)
         actions = self.action_normalizer.unnormalize(x[..., : self.action_dim])
         return Sample(
             actions=actions, contact=prefix.contact, activity=prefix.activity, gate=prefix.gate

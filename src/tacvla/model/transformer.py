@@ -8,7 +8,13 @@ from typing import Any
 import torch
 from torch import nn
 
-from tacvla.model.attention import KVCache, joint_layer, mask_to_bias, rotary_tables
+from tacvla.model.attention import (
+    KVCache,
+    joint_layer,
+    keys_values_only,
+    mask_to_bias,
+    rotary_for_heads,
+)
 from tacvla.model.backbone import PaliGemma
 from tacvla.model.configs import ModelConfig
 from tacvla.model.expert import GemmaExpert
@@ -33,6 +39,7 @@ class PaliGemmaWithExpert(nn.Module):
         cond: torch.Tensor | None = None,
         kv_cache: KVCache | None = None,
         key_bias: torch.Tensor | None = None,
+        prefix_output: bool = True,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None, KVCache]:
         """Run the present streams through every layer.
 
@@ -41,6 +48,8 @@ class PaliGemmaWithExpert(nn.Module):
         positions: (B, P + S). cond: (B, De) time embedding (needed with a suffix).
         key_bias: (B, C + P + S) additive logits per key, for every query (the graded gate's
         log g on the tactile keys), or None.
+        prefix_output=False (a prefix-only KV-cache fill): the last layer computes only its
+        keys and values, and the prefix output is None (pi0.5 reads only the cache).
         Returns (prefix out, suffix out after the adaptive final norm, per-layer (k, v) of
         everything attended: a prefix-only call's result is the KV cache for later calls).
         """
@@ -54,10 +63,11 @@ class PaliGemmaWithExpert(nn.Module):
         if key_bias is not None:
             bias = bias + key_bias[:, None, None, :].to(dtype)
         tables = {
-            theta: rotary_tables(positions, self.head_dim, theta, dtype)
+            theta: rotary_for_heads(positions, self.head_dim, theta, dtype)
             for theta in set(self.rope_thetas)
         }
         new_cache: KVCache = []
+        kv_only = suffix is None and not prefix_output
         for i, theta in enumerate(self.rope_thetas):
             streams: list[tuple[Any, torch.Tensor, torch.Tensor | None]] = []
             if prefix is not None:
@@ -65,6 +75,9 @@ class PaliGemmaWithExpert(nn.Module):
             if suffix is not None:
                 streams.append((expert_layers[i], hidden[-1], cond))
             cached = None if kv_cache is None else kv_cache[i]
+            if kv_only and i == len(self.rope_thetas) - 1:
+                new_cache.append(keys_values_only(streams, *tables[theta]))
+                return None, None, new_cache
             hidden, kv = joint_layer(streams, bias, *tables[theta], cached)
             new_cache.append(kv)
         prefix_out = hidden[0] if prefix is not None else None

@@ -1,0 +1,215 @@
+"""Cached Euler sampling with everything the denoising steps share computed once per chunk.
+
+pi0.5 samples a chunk in 10 Euler steps from t = 1 to t = 0: the prefix runs once into a KV
+cache and each step runs only the H action tokens against it (openpi: sample_actions). Only
+the action tokens' activations change from step to step. Their attention bias and RoPE
+tables depend on the prefix alone, and the flow times, their sin-cos embeddings, the time
+MLP and every adaRMS norm's (scale, shift, gate) depend on the step index alone, so
+`SuffixPlan` computes them once (the time-dependent ones for all steps in one batched call).
+Each step writes its action keys and values into buffers that already hold the prefix's,
+instead of concatenating them in every layer. The KV-cache fill skips the last backbone
+layer's queries, attention and MLP, whose outputs nothing reads.
+
+`denoise` computes what `TacVLAPolicyModel.sample` computes when each step goes through
+`predict_velocity` (`fast=False`), to float rounding; tests compare the two.
+
+Precision: the Euler state x stays float32 whatever the weights' dtype; the action tokens
+enter the network in the weights' dtype (`compute_dtype`), and the velocity is added in
+float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+
+from tacvla.model.attention import (
+    KVCache,
+    apply_rotary,
+    attention_mask,
+    mask_to_bias,
+    merge_heads,
+    project_kv,
+    project_q,
+    rotary_for_heads,
+)
+from tacvla.model.expert import AdaRMSNorm, ExpertLayer, sincos_time_embedding
+
+if TYPE_CHECKING:
+    from tacvla.model.policy import Prefix, TacVLAPolicyModel
+
+# (1 + scale, shift, gate) of one adaRMS norm at one step, each (B, 1, De)
+Modulation = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def compute_dtype(model: TacVLAPolicyModel) -> torch.dtype:
+    """The dtype the action expert computes in (its weights')."""
+    return model.action_in_proj.weight.dtype
+
+
+def flow_times(steps: int) -> list[float]:
+    """t of each Euler step, from 1 (noise) down by dt = -1 / steps."""
+    dt = -1.0 / steps
+    return [1.0 + i * dt for i in range(steps)]
+
+
+def fill_kv_cache(model: TacVLAPolicyModel, prefix: Prefix) -> KVCache:
+    """Run the prefix once: per backbone layer (k, v), each (B, KV, P, hd)."""
+    mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+    _, _, cache = model.paligemma_with_expert(
+        prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias, prefix_output=False
+    )
+    return cache
+
+
+def modulated_rms_norm(
+    x: torch.Tensor, eps: float, scale: torch.Tensor, shift: torch.Tensor
+) -> torch.Tensor:
+    """adaRMS with precomputed modulation: rms_norm(x) * (1 + scale) + shift, in float32
+    like `AdaRMSNorm`; `scale` is already 1 + scale."""
+    normed = F.rms_norm(x.float(), (x.shape[-1],), eps=eps)
+    return torch.addcmul(shift, normed, scale).type_as(x)
+
+
+@dataclass(frozen=True)
+class SuffixPlan:
+    """What every denoising step of one chunk shares (B = batch, H = action tokens,
+    C = cached prefix length, De = expert width).
+
+    bias: (B, 1, H, C + H) additive logits of the action queries (mask and graded key bias);
+    rope: per layer (cos, signed sin), each (B, 1, H, hd); keys / values: per layer (B, KV, C + H,
+    hd), the prefix's cache followed by the current step's action keys and values;
+    modulation: [step][norm] for the norms in order (each layer's input and post-attention
+    norm, then the final norm); state_tokens: (B, 1, De) (`state_input="expert"`) or None.
+    """
+
+    times: list[float]
+    bias: torch.Tensor
+    rope: list[tuple[torch.Tensor, torch.Tensor]]
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    modulation: list[list[Modulation]]
+    state_tokens: torch.Tensor | None
+
+    @classmethod
+    def build(
+        cls, model: TacVLAPolicyModel, prefix: Prefix, kv_cache: KVCache, steps: int
+    ) -> SuffixPlan:
+        joint = model.paligemma_with_expert
+        dtype = compute_dtype(model)
+        horizon = model.config.action_horizon
+        # The action tokens open a new causal segment: each sees every attendable prefix
+        # token and every action token (what `_suffix_layout` derives from the ar flags).
+        keys_valid = F.pad(prefix.attendable, (0, horizon), value=True)  # (B, C + H)
+        mask = keys_valid[:, None, :].expand(-1, horizon, -1)  # (B, H, C + H)
+        bias = mask_to_bias(mask, dtype)  # (B, 1, H, C + H)
+        key_bias = prefix.padded_key_bias(horizon)
+        if key_bias is not None:
+            bias = bias + key_bias[:, None, None, :].to(dtype)
+        steps_ = torch.arange(horizon, device=prefix.positions.device)
+        positions = prefix.next_position[:, None] + steps_  # (B, H)
+        tables = {
+            theta: rotary_for_heads(positions, joint.head_dim, theta, dtype)
+            for theta in set(joint.rope_thetas)
+        }
+        keys, values = [], []
+        for k, v in kv_cache:  # (B, KV, C, hd) -> room for the H action keys after them
+            batch, kv_heads, cached, head_dim = k.shape
+            keys.append(k.new_empty(batch, kv_heads, cached + horizon, head_dim))
+            values.append(v.new_empty(batch, kv_heads, cached + horizon, head_dim))
+            keys[-1][:, :, :cached] = k
+            values[-1][:, :, :cached] = v
+        times = flow_times(steps)
+        state_tokens = None
+        if prefix.state is not None:
+            assert model.state_proj is not None
+            state_tokens = model.state_proj(prefix.state.to(dtype))[:, None]  # (B, 1, De)
+        return cls(
+            times=times,
+            bias=bias,
+            rope=[tables[theta] for theta in joint.rope_thetas],
+            keys=keys,
+            values=values,
+            modulation=_modulation(model, times, prefix.tokens.shape[0], dtype),
+            state_tokens=state_tokens,
+        )
+
+
+def _modulation(
+    model: TacVLAPolicyModel, times: list[float], batch: int, dtype: torch.dtype
+) -> list[list[Modulation]]:
+    """Every adaRMS norm's (1 + scale, shift, gate) at every step: [step][norm]."""
+    steps, device = len(times), model.device
+    time = torch.tensor(times, device=device).repeat_interleave(batch)  # (steps * B,)
+    embedding = sincos_time_embedding(time, model.config.expert.width).to(dtype)
+    cond = F.silu(model.time_mlp_out(F.silu(model.time_mlp_in(embedding))))  # (steps * B, De)
+    expert = model.paligemma_with_expert.gemma_expert.model
+    norms: list[AdaRMSNorm] = []
+    for layer in expert.layers:
+        norms += [layer.input_layernorm, layer.post_attention_layernorm]
+    norms.append(expert.norm)
+    per_norm = []
+    for norm in norms:
+        params = norm.dense(cond).view(steps, batch, 3, 1, -1)  # AdaRMSNorm's (k d) split
+        scale, shift, gate = params.unbind(2)  # (steps, B, 1, De) each
+        per_norm.append(
+            list(zip((1 + scale).unbind(0), shift.unbind(0), gate.unbind(0), strict=True))
+        )
+    return [[mods[step] for mods in per_norm] for step in range(steps)]
+
+
+def _expert_layer(
+    layer: ExpertLayer,
+    h: torch.Tensor,
+    attention_mod: Modulation,
+    mlp_mod: Modulation,
+    plan: SuffixPlan,
+    index: int,
+) -> torch.Tensor:
+    """One expert layer on the (B, H, De) action tokens against the cached prefix: what
+    `joint_layer` with only the suffix stream computes."""
+    cos, sin = plan.rope[index]
+    keys, values = plan.keys[index], plan.values[index]
+    start = keys.shape[2] - h.shape[1]  # the cached prefix length
+    scale, shift, gate = attention_mod
+    normed = modulated_rms_norm(h, layer.input_layernorm.eps, scale, shift)
+    q = apply_rotary(project_q(layer, normed), cos, sin)  # (B, Hq, H, hd)
+    k, v = project_kv(layer, normed)  # (B, KV, H, hd)
+    keys[:, :, start:] = apply_rotary(k, cos, sin)
+    values[:, :, start:] = v
+    attended = F.scaled_dot_product_attention(q, keys, values, attn_mask=plan.bias, enable_gqa=True)
+    h = torch.addcmul(h, layer.self_attn.o_proj(merge_heads(attended)), gate)
+    scale, shift, gate = mlp_mod
+    normed = modulated_rms_norm(h, layer.post_attention_layernorm.eps, scale, shift)
+    return torch.addcmul(h, layer.mlp(normed), gate)
+
+
+def velocity(
+    model: TacVLAPolicyModel, plan: SuffixPlan, x: torch.Tensor, mods: list[Modulation]
+) -> torch.Tensor:
+    """(B, H, A_max) float32 noisy actions at the time of `mods` (one step's modulation,
+    `plan.modulation[step]`) -> velocity (B, H, A_max)."""
+    expert = model.paligemma_with_expert.gemma_expert.model
+    h = model.action_in_proj(x.to(compute_dtype(model)))  # (B, H, De)
+    if plan.state_tokens is not None:
+        h = h + plan.state_tokens
+    for i, layer in enumerate(expert.layers):
+        h = _expert_layer(layer, h, mods[2 * i], mods[2 * i + 1], plan, i)
+    scale, shift, _ = mods[-1]
+    return model.action_out_proj(modulated_rms_norm(h, expert.norm.eps, scale, shift))
+
+
+@torch.no_grad()
+def denoise(
+    model: TacVLAPolicyModel, prefix: Prefix, noise: torch.Tensor, steps: int
+) -> torch.Tensor:
+    """(B, H, A_max) noise at t = 1 -> normalized (B, H, A_max) float32 actions at t = 0."""
+    plan = SuffixPlan.build(model, prefix, fill_kv_cache(model, prefix), steps)
+    x = noise.float()
+    dt = -1.0 / steps
+    for mods in plan.modulation:
+        x = x + dt * velocity(model, plan, x, mods).float()
+    return x

@@ -1,0 +1,84 @@
+"""The planned sampler (`tacvla.model.sampler`) computes what stepping through
+`predict_velocity` computes, with and without the KV cache, for every prefix layout."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tacvla import keys
+from tacvla.model import sampler
+
+CASES = {
+    "gated": ("tiny", {}),
+    "graded": ("tiny", {"tactile_mode": "graded"}),
+    "no-tactile": ("tiny", {"tactile_mode": "none"}),
+    "state-token": ("tiny", {"state_input": "token"}),
+    "state-expert": ("tiny", {"state_input": "expert"}),
+    "gemma3": ("gemma3-270m", {}),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.parametrize("touching", [False, True])
+def test_planned_sampling_equals_stepping_through_predict_velocity(
+    case, touching, make_model, make_batch
+):
+    name, overrides = CASES[case]
+    model = make_model(name, **overrides)
+    batch = make_batch(model, 2, touching=touching)
+    # Prompts of different lengths: padding inside the prefix, masked keys in every step.
+    batch[keys.PROMPT] = ["Pick.", "Press the clip and pull the object out."]
+    obs = model.make_observation(batch)
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    planned = model.sample(obs, noise=noise).actions
+    stepped = model.sample(obs, noise=noise, fast=False).actions
+    recomputed = model.sample(obs, noise=noise, use_kv_cache=False).actions
+    torch.testing.assert_close(planned, stepped, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(planned, recomputed, atol=1e-5, rtol=1e-4)
+    # The comparison can fail: a different noise moves the actions far beyond the tolerance.
+    other = model.sample(obs, noise=noise + 0.5).actions
+    assert (other - planned).abs().max() > 1e-2
+
+
+def test_dropped_closed_tactile_tokens_give_the_masked_actions(make_model, make_batch):
+    model = make_model()
+    obs = model.make_observation(make_batch(model, 2, touching=False))
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    dropped = model.sample(obs, noise=noise, drop_closed_tactile=True).actions
+    masked = model.sample(obs, noise=noise, fast=False).actions
+    torch.testing.assert_close(dropped, masked, atol=1e-5, rtol=1e-4)
+
+
+def test_plan_precomputes_one_modulation_per_norm_and_step(make_model, make_batch):
+    model = make_model()
+    obs = model.make_observation(make_batch(model, 2))
+    prefix = model.embed_prefix(obs)
+    cache = sampler.fill_kv_cache(model, prefix)
+    plan = sampler.SuffixPlan.build(model, prefix, cache, steps=4)
+    depth, horizon = model.config.expert.depth, model.config.action_horizon
+    assert plan.times == [1.0, 0.75, 0.5, 0.25]
+    assert len(plan.modulation) == 4 and all(len(m) == 2 * depth + 1 for m in plan.modulation)
+    assert plan.bias.shape == (2, 1, horizon, prefix.tokens.shape[1] + horizon)
+    # The buffers start with the cache: the prefix's keys are not recomputed per step.
+    for (k, v), keys_, values in zip(cache, plan.keys, plan.values, strict=True):
+        torch.testing.assert_close(keys_[:, :, : k.shape[2]], k)
+        torch.testing.assert_close(values[:, :, : v.shape[2]], v)
+    # The modulation of a step is its norm's dense layer applied to that step's time.
+    cond_dim = model.config.expert.width
+    time = torch.full((2,), plan.times[1])
+    _, cond = model.embed_suffix(torch.zeros(2, horizon, model.config.max_action_dim), time)
+    norm = model.paligemma_with_expert.gemma_expert.model.layers[0].input_layernorm
+    scale, shift, gate = norm.dense(cond).view(2, 3, 1, cond_dim).unbind(1)
+    for expected, got in zip((1 + scale, shift, gate), plan.modulation[1][0], strict=True):
+        torch.testing.assert_close(got, expected)
+
+
+def test_kv_cache_fill_skips_only_what_nothing_reads(make_model, make_batch):
+    model = make_model()
+    prefix = model.embed_prefix(model.make_observation(make_batch(model, 2)))
+    mask = sampler.attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+    _, _, full = model.paligemma_with_expert(prefix.tokens, None, mask, prefix.positions)
+    for (k, v), (k_full, v_full) in zip(sampler.fill_kv_cache(model, prefix), full, strict=True):
+        torch.testing.assert_close(k, k_full)
+        torch.testing.assert_close(v, v_full)
