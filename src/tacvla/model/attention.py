@@ -107,7 +107,7 @@ def merge_heads(x: torch.Tensor) -> torch.Tensor:
     return x.transpose(1, 2).reshape(batch, length, -1)
 
 
-def project_kv(layer: JointLayer, normed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def project_kv(layer: Any, normed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, T, D) normed input -> k, v (B, KV, T, hd) before RoPE."""
     attn: Any = layer.self_attn
     k = split_heads(attn.k_proj(normed), attn.head_dim)  # (B, KV, T, hd)
@@ -117,7 +117,7 @@ def project_kv(layer: JointLayer, normed: torch.Tensor) -> tuple[torch.Tensor, t
     return k, v
 
 
-def project_q(layer: JointLayer, normed: torch.Tensor) -> torch.Tensor:
+def project_q(layer: Any, normed: torch.Tensor) -> torch.Tensor:
     """(B, T, D) normed input -> q (B, H, T, hd) before RoPE."""
     attn: Any = layer.self_attn
     q = split_heads(attn.q_proj(normed), attn.head_dim)  # (B, H, T, hd)

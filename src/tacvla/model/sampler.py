@@ -21,7 +21,7 @@ float32.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import torch
 import torch.nn.functional as F
@@ -54,6 +54,10 @@ def flow_times(steps: int) -> list[float]:
     """t of each Euler step, from 1 (noise) down by dt = -1 / steps."""
     dt = -1.0 / steps
     return [1.0 + i * dt for i in range(steps)]
+
+
+def expert_layers(model: TacVLAPolicyModel) -> list[ExpertLayer]:
+    return cast(list[ExpertLayer], list(model.paligemma_with_expert.gemma_expert.model.layers))
 
 
 def fill_kv_cache(model: TacVLAPolicyModel, prefix: Prefix) -> KVCache:
@@ -148,8 +152,10 @@ def _modulation(
     cond = F.silu(model.time_mlp_out(F.silu(model.time_mlp_in(embedding))))  # (steps * B, De)
     expert = model.paligemma_with_expert.gemma_expert.model
     norms: list[AdaRMSNorm] = []
-    for layer in expert.layers:
-        norms += [layer.input_layernorm, layer.post_attention_layernorm]
+    for layer in expert_layers(model):
+        norms += [
+            cast(AdaRMSNorm, n) for n in (layer.input_layernorm, layer.post_attention_layernorm)
+        ]
     norms.append(expert.norm)
     per_norm = []
     for norm in norms:
@@ -196,7 +202,7 @@ def velocity(
     h = model.action_in_proj(x.to(compute_dtype(model)))  # (B, H, De)
     if plan.state_tokens is not None:
         h = h + plan.state_tokens
-    for i, layer in enumerate(expert.layers):
+    for i, layer in enumerate(expert_layers(model)):
         h = _expert_layer(layer, h, mods[2 * i], mods[2 * i + 1], plan, i)
     scale, shift, _ = mods[-1]
     return model.action_out_proj(modulated_rms_norm(h, expert.norm.eps, scale, shift))
