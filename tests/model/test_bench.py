@@ -1,4 +1,5 @@
-"""The latency benchmark runs end to end and writes the ratios the README quotes."""
+"""The latency benchmark runs end to end, writes spreads and verdicts, and can measure
+another commit's code beside this one."""
 
 from __future__ import annotations
 
@@ -6,23 +7,65 @@ import json
 
 import pytest
 
-from tacvla.model.bench import LatencyArgs, latency, main
+from tacvla.model.bench import LatencyArgs, latency, main, ratio, spread, verdict
 
 
-def test_latency_smoke_writes_ratios(tmp_path, capsys):
+def test_latency_smoke_writes_spreads_and_ratios(tmp_path, capsys):
     out = tmp_path / "latency.json"
-    latency(LatencyArgs(repeats=1, warmup=0, num_steps=1, kv=False, json=out))
+    latency(LatencyArgs(repeats=2, warmup=0, num_steps=1, kv=False, threads=1, json=out))
     results = json.loads(out.read_text())
-    for key in ("tactile_overhead", "gate_closed_skip_ratio", "gate_closed_masked_ratio"):
-        assert results[key] > 0
-    assert set(results["median_ms"]) == {
+    assert set(results["wall_ms"]["current"]) == {
         "no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked",
     }  # fmt: skip
+    for kind in ("wall_ms", "cpu_ms"):
+        row = results[kind]["current"]["gate-open"]
+        assert 0 < row["min"] <= row["median"] <= row["p90"]
+    ratios = results["ratios"]["current"]
+    for key in ("tactile_overhead", "gate_closed_skip_ratio", "gate_closed_masked_ratio"):
+        assert ratios[key]["value"] > 0
+    assert ratios["tactile_overhead"]["verdict"] in ("met", "missed", "unclear")
+    assert set(results["chunk_target"]["current"]) >= {"gate-open", "no-tactile"}
+    assert "provenance" in results and results["machine"]["cpu_count"] >= 1
     assert "gate_closed_skip_ratio" in capsys.readouterr().out
+
+
+def test_spread_and_ratio_verdicts():
+    assert spread([3.0, 1.0, 2.0]) == {
+        "min": 1.0,
+        "p10": 1.2,
+        "median": 2.0,
+        "p90": 2.8,
+        "max": 3.0,
+    }
+    # per-round ratios 1.0, 1.1, 1.2: p10 1.02, p90 1.18
+    entry = ratio([10.0, 11.0, 12.0], [10.0, 10.0, 10.0], "<=", 1.05)
+    assert entry["value"] == pytest.approx(1.1) and entry["verdict"] == "unclear"
+    assert verdict(1.02, 1.18, "<=", 1.2) == "met"
+    assert verdict(1.02, 1.18, "<=", 1.0) == "missed"
+    assert verdict(4.0, 6.0, ">=", 5.0) == "unclear"
+    assert verdict(5.1, 6.0, ">=", 5.0) == "met"
+    assert verdict(4.0, 4.9, ">=", 5.0) == "missed"
+    assert verdict(0.0, 9.0, "<=", None) is None
+
+
+@pytest.mark.slow
+def test_baseline_runs_in_workers_and_matches_its_own_actions(tmp_path):
+    out = tmp_path / "latency.json"
+    args = LatencyArgs(
+        repeats=1, warmup=0, num_steps=1, kv=False, threads=1, baseline="HEAD", json=out
+    )
+    latency(args)
+    results = json.loads(out.read_text())
+    assert set(results["wall_ms"]) == {"current", "baseline"}
+    assert results["versions"]["baseline"]["package"] != results["versions"]["current"]["package"]
+    assert set(results["speedup_vs_baseline"]) == set(results["wall_ms"]["current"])
+    differences = results["max_action_difference_vs_baseline"]
+    assert "gated-contact-cached" in differences
+    assert max(differences.values()) < 1e-4  # uncommitted edits aside, HEAD is this code
 
 
 def test_cli_parses_the_latency_subcommand(capsys):
     with pytest.raises(SystemExit) as exit_:
         main(["latency", "--help"])
     assert exit_.value.code == 0
-    assert "--config" in capsys.readouterr().out
+    assert "--baseline" in capsys.readouterr().out
