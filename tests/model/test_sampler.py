@@ -8,6 +8,7 @@ import torch
 
 from tacvla import keys
 from tacvla.model import sampler
+from tacvla.model.lora import apply_lora, merge_lora
 
 CASES = {
     "gated": ("tiny", {}),
@@ -82,3 +83,18 @@ def test_kv_cache_fill_skips_only_what_nothing_reads(make_model, make_batch):
     for (k, v), (k_full, v_full) in zip(sampler.fill_kv_cache(model, prefix), full, strict=True):
         torch.testing.assert_close(k, k_full)
         torch.testing.assert_close(v, v_full)
+
+
+def test_planned_sampling_goes_through_lora_adapters(make_model, make_batch):
+    model = apply_lora(make_model("pi05")).eval()  # adapters on the backbone and the expert
+    with torch.no_grad():  # lora_B starts at zero: make the adapters change the outputs
+        for name, param in model.named_parameters():
+            if ".lora_B." in name:
+                param.normal_(0.0, 0.1)
+    obs = model.make_observation(make_batch(model, 2, touching=True))
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    planned = model.sample(obs, noise=noise).actions
+    torch.testing.assert_close(
+        planned, model.sample(obs, noise=noise, fast=False).actions, atol=1e-5, rtol=1e-4
+    )
+    assert (planned - merge_lora(model).sample(obs, noise=noise).actions).abs().max() < 1e-4

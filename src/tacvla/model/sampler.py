@@ -21,10 +21,11 @@ float32.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from tacvla.model.attention import (
     KVCache,
@@ -32,9 +33,8 @@ from tacvla.model.attention import (
     attention_mask,
     mask_to_bias,
     merge_heads,
-    project_kv,
-    project_q,
     rotary_for_heads,
+    split_heads,
 )
 from tacvla.model.expert import AdaRMSNorm, ExpertLayer, sincos_time_embedding
 
@@ -67,6 +67,20 @@ def fill_kv_cache(model: TacVLAPolicyModel, prefix: Prefix) -> KVCache:
         prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias, prefix_output=False
     )
     return cache
+
+
+def linear(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """`module(x)`; a plain `nn.Linear` is applied directly (its module call costs a fifth
+    of a small projection on CPU). LoRA-wrapped projections go through their own forward."""
+    if type(module) is nn.Linear:
+        return F.linear(x, module.weight, module.bias)
+    return module(x)
+
+
+def _mlp(mlp: Any, x: torch.Tensor) -> torch.Tensor:
+    """Gemma's gated MLP, down(act(gate(x)) * up(x)), through `linear`."""
+    hidden = mlp.act_fn(linear(mlp.gate_proj, x)) * linear(mlp.up_proj, x)
+    return linear(mlp.down_proj, hidden)
 
 
 def modulated_rms_norm(
@@ -182,15 +196,19 @@ def _expert_layer(
     start = keys.shape[2] - h.shape[1]  # the cached prefix length
     scale, shift, gate = attention_mod
     normed = modulated_rms_norm(h, layer.input_layernorm.eps, scale, shift)
-    q = apply_rotary(project_q(layer, normed), cos, sin)  # (B, Hq, H, hd)
-    k, v = project_kv(layer, normed)  # (B, KV, H, hd)
+    # Expert layers are plain Gemma layers (no q/k norms, unlike a Gemma 3 backbone).
+    attn, head_dim = layer.self_attn, layer.self_attn.head_dim
+    q = split_heads(linear(attn.q_proj, normed), head_dim)  # (B, Hq, H, hd)
+    k = split_heads(linear(attn.k_proj, normed), head_dim)  # (B, KV, H, hd)
     keys[:, :, start:] = apply_rotary(k, cos, sin)
-    values[:, :, start:] = v
-    attended = F.scaled_dot_product_attention(q, keys, values, attn_mask=plan.bias, enable_gqa=True)
-    h = torch.addcmul(h, layer.self_attn.o_proj(merge_heads(attended)), gate)
+    values[:, :, start:] = split_heads(linear(attn.v_proj, normed), head_dim)
+    attended = F.scaled_dot_product_attention(
+        apply_rotary(q, cos, sin), keys, values, attn_mask=plan.bias, enable_gqa=True
+    )
+    h = torch.addcmul(h, linear(attn.o_proj, merge_heads(attended)), gate)
     scale, shift, gate = mlp_mod
     normed = modulated_rms_norm(h, layer.post_attention_layernorm.eps, scale, shift)
-    return torch.addcmul(h, layer.mlp(normed), gate)
+    return torch.addcmul(h, _mlp(layer.mlp, normed), gate)
 
 
 def velocity(
@@ -199,13 +217,13 @@ def velocity(
     """(B, H, A_max) float32 noisy actions at the time of `mods` (one step's modulation,
     `plan.modulation[step]`) -> velocity (B, H, A_max)."""
     expert = model.paligemma_with_expert.gemma_expert.model
-    h = model.action_in_proj(x.to(compute_dtype(model)))  # (B, H, De)
+    h = linear(model.action_in_proj, x.to(compute_dtype(model)))  # (B, H, De)
     if plan.state_tokens is not None:
         h = h + plan.state_tokens
     for i, layer in enumerate(expert_layers(model)):
         h = _expert_layer(layer, h, mods[2 * i], mods[2 * i + 1], plan, i)
     scale, shift, _ = mods[-1]
-    return model.action_out_proj(modulated_rms_norm(h, expert.norm.eps, scale, shift))
+    return linear(model.action_out_proj, modulated_rms_norm(h, expert.norm.eps, scale, shift))
 
 
 @torch.no_grad()
