@@ -240,12 +240,13 @@ class TacVLAPolicyModel(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, H, A) noisy actions, (B,) time -> action tokens (B, H, De), adaRMS cond (B, De);
         `state` (B, S) is added to every action token (`state_input="expert"`)."""
-        time_emb = sincos_time_embedding(time, self.config.expert.width).to(noisy_actions.dtype)
+        dtype = self.action_in_proj.weight.dtype  # float32 actions enter bf16 weights too
+        time_emb = sincos_time_embedding(time, self.config.expert.width).to(dtype)
         cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
-        tokens = self.action_in_proj(noisy_actions)  # (B, H, De)
+        tokens = self.action_in_proj(noisy_actions.to(dtype))  # (B, H, De)
         if state is not None:
             assert self.state_proj is not None
-            tokens = tokens + self.state_proj(state)[:, None]
+            tokens = tokens + self.state_proj(state.to(dtype))[:, None]
         return tokens, cond
 
     def _suffix_layout(self, prefix: Prefix) -> tuple[torch.Tensor, torch.Tensor]:
