@@ -85,7 +85,9 @@ def test_a_good_frame_survives_a_long_partial_line_in_the_same_read():
 
 
 def test_a_spliced_frame_is_a_documented_limit():
-    # a lost blank line: the first 10 rows of one frame, the last 5 of the next
+    # Bytes lost from row 10 of one frame to row 10 of the next: the first 10 rows of one
+    # frame, the last 5 of the next. No statistic tells it from a real frame at an acceptable
+    # false-alarm rate (benchmarks/tactile_splice.py), so it is neither dropped nor counted.
     first, second = _frames(2)
     wire = b"".join(FakeTactileDevice.encode(f) for f in (first, second))
     lines = wire.split(b"\n")

@@ -15,12 +15,17 @@ tokens, values above 255, short or long rows, too few or too many rows (a frame 
 the middle is one of those), lines longer than any valid row. `PadLayout` then maps the
 device grid onto the pad (15 x 8 by default) with an optional taxel remapping.
 
-Known limit: the format has no frame counter or checksum, so a lost blank line between the
-first k rows of one frame and the last `rows - k` rows of the next yields one frame of the
-right size, spliced from two instants, and it is accepted and not counted. A row-to-row
-discontinuity test could flag some; it is not used because its false-alarm rate on real
-presses (whose edges are discontinuities too) has not been measured on recorded pad data.
-The next frame is whole again. Firmware that numbered its frames would end this.
+Known limit: the format has no frame counter or checksum, so bytes lost from row k of one
+frame to row k of a later one (the blank line between them included) yield one frame of the
+right size, spliced from two instants; it is accepted and not counted. The next frame is
+whole again. No discontinuity test tells such frames from real ones on the simulated pad:
+`benchmarks/tactile_splice.py` (results/bench/tactile_splice.json) measured a row-to-row
+step test and a step-not-in-either-neighbour test; at thresholds with at most 0.1% false
+alarms on every recorded source (10 fps datasets and the pad read at 100 Hz), each flags
+under 1% of the splices that change a taxel by more than 20 counts, because contacts make
+and break straight, row-wide edges from one frame to the next. Rerun it with
+`--recordings` on a real pad's recordings before counting anything; firmware that numbered
+its frames would end this.
 
 A device that disappears (unplugged, `EIO` on the port): the reader closes the port and tries
 to reopen the same path for `reconnect_timeout_s`; if it comes back the partial frame is
