@@ -151,10 +151,18 @@ def register(method: Method) -> Method:
     return method
 
 
+class UnknownMethodError(KeyError, ValueError):
+    """A method id that is not registered: a lookup miss (KeyError) and bad user input
+    (ValueError, which `tacvla` reports as one line)."""
+
+    def __str__(self) -> str:  # KeyError's own would quote the message
+        return str(self.args[0])
+
+
 def get_method(name: str) -> Method:
     """The registered method called `name`; the error lists the known ones."""
     if name not in _REGISTRY:
-        raise KeyError(f"unknown method {name!r}; known methods: {sorted(_REGISTRY)}")
+        raise UnknownMethodError(f"unknown method {name!r}; known methods: {sorted(_REGISTRY)}")
     return _REGISTRY[name]
 
 

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
+from tacvla.config_fields import config_from_dict
 from tacvla.contact_rule import VITAC_PAD, ContactRule
 
 
@@ -74,6 +75,9 @@ def resolve_config(
     resolved = registry[config] if isinstance(config, str) else config
     for name, value in overrides.items():
         resolved = _replace_path(resolved, name.split("."), value, name)
+    if overrides:  # checked field by field, as a saved config is (one line naming the field)
+        fields = dataclasses.asdict(resolved)  # type: ignore[call-overload]
+        resolved = config_from_dict(type(resolved), fields, "override")
     return resolved
 
 

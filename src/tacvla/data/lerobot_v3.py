@@ -57,6 +57,14 @@ DECODE_CACHE_DIR = ".tacvla_cache"  # decoded frames; outside LeRobot's data/ an
 _TMP_SUFFIX = ".partial"
 
 
+def _read_json(path: Path) -> Any:
+    """`path` parsed; a damaged file is a ValueError that names it (json's own does not)."""
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+
+
 def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     """Write through a temporary sibling and rename, so readers never see a partial file.
     A failed write removes its temporary (on a full disk that gives the space back) and an
@@ -134,10 +142,15 @@ class LeRobotV3Dataset:
         info_path = self.root / INFO_PATH
         if not info_path.exists():
             raise FileNotFoundError(f"{self.root} is not a LeRobot dataset: no {INFO_PATH}")
-        self.info: dict[str, Any] = json.loads(info_path.read_text())
+        self.info: dict[str, Any] = _read_json(info_path)
+        if not isinstance(self.info, dict):
+            raise ValueError(f"{info_path}: expected a JSON object, got {type(self.info).__name__}")
         version = self.info.get("codebase_version")
         if version != CODEBASE_VERSION:
             raise ValueError(f"{info_path}: codebase_version {version!r}, expected 'v3.0'")
+        missing = [key for key in ("fps", "features", "data_path") if key not in self.info]
+        if missing or not isinstance(self.info["features"], dict):
+            raise ValueError(f"{info_path}: expected fps, features (an object) and data_path")
         self.fps: int = int(self.info["fps"])
         self.features: dict[str, dict[str, Any]] = self.info["features"]
         for feature in self.features.values():
@@ -156,7 +169,7 @@ class LeRobotV3Dataset:
         ]
         stats_path = self.root / STATS_PATH
         self.stats: Stats | None = (
-            stats_from_json(json.loads(stats_path.read_text())) if stats_path.exists() else None
+            stats_from_json(_read_json(stats_path)) if stats_path.exists() else None
         )
         lengths = [int(ep["length"]) for ep in self.episodes]
         self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)

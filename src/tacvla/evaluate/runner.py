@@ -129,26 +129,31 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     jobs = [(t, c, s) for t, c in plan.cell_list() for s in plan.seeds]
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
+    if todo and plan.workers <= 1:  # before the progress bar: a bad policy is one line alone
+        _init_worker(source, plan, output, limit_threads=False)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
-    if todo:
-        if plan.workers <= 1:
-            _init_worker(source, plan, output, limit_threads=False)
-            results: Iterator[EpisodeRecord] = map(_run_job, todo)
-        else:
-            context = multiprocessing.get_context("spawn")
-            pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))
-            results = pool.imap_unordered(_run_job, todo)
-        successes = sum(r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs)
-        for record in results:
-            append_record(path, record)
-            done[(record.task, record.condition, record.seed)] = record
-            successes += record.success
-            bar.update(1)
-            bar.set_postfix(success=f"{successes}/{bar.n}")
-        if plan.workers > 1:
-            pool.close()
-            pool.join()
-    bar.close()
+    try:
+        if todo:
+            if plan.workers <= 1:
+                results: Iterator[EpisodeRecord] = map(_run_job, todo)
+            else:
+                context = multiprocessing.get_context("spawn")
+                pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))
+                results = pool.imap_unordered(_run_job, todo)
+            successes = sum(
+                r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs
+            )
+            for record in results:
+                append_record(path, record)
+                done[(record.task, record.condition, record.seed)] = record
+                successes += record.success
+                bar.update(1)
+                bar.set_postfix(success=f"{successes}/{bar.n}")
+            if plan.workers > 1:
+                pool.close()
+                pool.join()
+    finally:  # an error during the episodes then starts on a line of its own
+        bar.close()
     return [done[job] for job in jobs]
 
 

@@ -51,7 +51,11 @@ def apply_overrides(config: ModelConfig, overrides: Mapping[str, Any]) -> ModelC
                 raise ValueError(f"override {name!r}: {head} has no field {rest!r}")
             value = dataclasses.replace(inner, **{rest: value})  # type: ignore[type-var]
         changes[head] = value
-    return config.replace(**changes)
+    if not changes:
+        return config
+    # Checked as a checkpoint's config.json is: `action_horizon=abc` is one line here, not a
+    # TypeError deep inside the model; lists from JSON come back as tuples.
+    return config_from_dict(ModelConfig, dataclasses.asdict(config.replace(**changes)), "override")
 
 
 def build_policy_model(

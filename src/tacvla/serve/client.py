@@ -46,7 +46,10 @@ class RemotePolicy:
         from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
         self.url = parse_url(url)
-        self._client = WebsocketClientPolicy(self.url, api_key=api_key)
+        try:
+            self._client = WebsocketClientPolicy(self.url, api_key=api_key)
+        except OSError as exc:  # refused, unreachable, unknown host
+            raise ConnectionError(f"cannot reach policy server {self.url}: {exc}") from exc
         self._metadata = dict(self._client.get_server_metadata())
 
     @property

@@ -108,6 +108,19 @@ class ServerStats:
     memory_releases: int = 0  # times freed memory was handed back (clients leaving)
 
 
+def check_settings(port: int, max_message_bytes: int, max_queued_bytes: int, max_batch: int):
+    """`PolicyServer`'s settings, checked (`tacvla serve` calls it before loading a model)."""
+    if not 0 <= port <= 65535:
+        raise ValueError(f"port must be in 0..65535 (0 picks a free one), got {port}")
+    if max_batch < 1:
+        raise ValueError(f"max_batch must be >= 1, got {max_batch}")
+    if max_queued_bytes < max_message_bytes:
+        raise ValueError(
+            f"max_queued_bytes ({max_queued_bytes}) must hold at least one message of "
+            f"max_message_bytes ({max_message_bytes})"
+        )
+
+
 class PolicyServer:
     """Serves one `ChunkPolicy` to any number of openpi clients.
 
@@ -144,13 +157,7 @@ class PolicyServer:
         missing = [name for name in REQUIRED_METADATA if name not in metadata]
         if missing:
             raise ValueError(f"policy metadata lacks {missing}; it has {sorted(metadata)}")
-        if max_batch < 1:
-            raise ValueError(f"max_batch must be >= 1, got {max_batch}")
-        if max_queued_bytes < max_message_bytes:
-            raise ValueError(
-                f"max_queued_bytes ({max_queued_bytes}) must hold at least one message of "
-                f"max_message_bytes ({max_message_bytes})"
-            )
+        check_settings(port, max_message_bytes, max_queued_bytes, max_batch)
         self._policy = policy
         self._metadata = metadata
         self._metadata_frame = pack(metadata)
@@ -542,14 +549,19 @@ def main(argv: list[str]) -> None:
     api_key = resolve_api_key(args.api_key, args.api_key_file)
     if api_key is None and args.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("binding %s without an API key: anyone on the network can connect", args.host)
+    max_message_bytes = int(args.max_message_mib * 2**20)
+    max_queued_bytes = int(args.max_queued_mib * 2**20)
+    check_settings(
+        args.port, max_message_bytes, max_queued_bytes, args.max_batch
+    )  # before the model loads
     policy = _load_policy(args)
     server = PolicyServer(
         policy,
         host=args.host,
         port=args.port,
         api_key=api_key,
-        max_message_bytes=int(args.max_message_mib * 2**20),
-        max_queued_bytes=int(args.max_queued_mib * 2**20),
+        max_message_bytes=max_message_bytes,
+        max_queued_bytes=max_queued_bytes,
         max_batch=args.max_batch,
         batch_window_ms=args.batch_window_ms,
     )
