@@ -37,6 +37,24 @@ def test_profiles_plan_the_papers_cells():
     assert "dp3" in plan and "estimated total" in plan
 
 
+def test_the_plan_evaluates_on_every_core_at_the_measured_pool_cost():
+    from tacvla.benchmark.costs import pool_key
+    from tacvla.threads import available_cores
+
+    full = dataclasses.replace(PROFILES["full"], methods=("tacvla",))
+    cores = available_cores()
+    assert f"evaluation in {cores} worker process" in format_plan(full, {}, [])
+    two = dataclasses.replace(full, eval_workers=2)
+    single = {"eval_step/tacvla": 0.02}
+    estimated = format_plan(two, single, [])
+    measured = format_plan(two, {**single, pool_key("tacvla", 2): 0.01}, [])
+    # 10 cells x 20 episodes x 150 steps: 0.01 s per step of the pool is 5.0 min; one
+    # worker's 0.02 s over a pool of two is more than that (the pool is not free).
+    assert "eval 10 cells x 20 ~5.0 min" in measured
+    minutes = float(estimated.split("eval 10 cells x 20 ~")[1].split(" min")[0])
+    assert 5.0 < minutes < 10.0
+
+
 def test_task_and_method_overrides_shape_the_plan(capsys):
     from tacvla.benchmark import main
 

@@ -2,6 +2,9 @@
 and is imported only when called, so `tacvla serve` never imports MuJoCo and
 `tacvla sim` never imports transformers.
 
+Every command starts with `tacvla.threads.process_defaults()`: numpy's BLAS and the software
+renderer single-threaded, torch on every core (environment variables the user set win).
+
 Expected failures (a damaged checkpoint, a bad config or dataset, a missing file, a full
 disk) end as one line on stderr and exit status 1; `--debug` (anywhere on the command line)
 shows the traceback instead. Any other exception is a bug and keeps its traceback."""
@@ -12,6 +15,7 @@ import importlib
 import sys
 
 from tacvla.interface import NonFiniteActionError
+from tacvla.threads import limit_process_threads, process_defaults
 
 # name -> ("module:function", one-line help). Each function takes argv (list[str]).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -49,6 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     if name not in COMMANDS:
         print(f"tacvla: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
+    limit_process_threads(process_defaults())  # before a command loads a thread pool
     module_name, function_name = COMMANDS[name][0].split(":")
     command = getattr(importlib.import_module(module_name), function_name)
     try:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -111,3 +114,40 @@ SCRIPTED = register(
         chunking=lambda config: Chunking(n_obs_steps=1, action_horizon=HORIZON, execute_steps=3),
     )
 )
+
+
+CENSUS_DIR_VARIABLE = "TACVLA_TEST_CENSUS_DIR"
+
+
+class CensusEnv:
+    """The real simulated task; after every reset it writes which threads its process runs
+    (names, OpenBLAS's and torch's counts) to `$TACVLA_TEST_CENSUS_DIR/<pid>.json`."""
+
+    def __init__(self, env):
+        self.env = env
+        self.contact_rule = env.contact_rule
+
+    def reset(self, seed: int):
+        import torch
+
+        from tacvla.threads import openblas_threads, thread_names
+
+        observation, info = self.env.reset(seed=seed)
+        census = {
+            "threads": dict(thread_names()),
+            "openblas": openblas_threads(),
+            "torch": torch.get_num_threads(),
+        }
+        path = Path(os.environ[CENSUS_DIR_VARIABLE]) / f"{os.getpid()}.json"
+        path.write_text(json.dumps(census))
+        return observation, info
+
+    def step(self, action):
+        return self.env.step(action)
+
+
+def census_sim_env(task: str, condition: str, image_size: int, needs):
+    from tacvla.evaluate.runner import sim_env
+
+    env, _ = sim_env(task, condition, image_size, needs)
+    return CensusEnv(env), "reach (the simulated task)"

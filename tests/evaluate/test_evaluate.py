@@ -1,5 +1,6 @@
 import json
 import logging
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -10,6 +11,7 @@ from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_
 from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
+from tacvla.task_facts import TASK_IDS
 
 
 def test_episode_counts_steps_contact_and_replans():
@@ -151,6 +153,8 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     with pytest.raises(SystemExit):
         tacvla.evaluate.main([exported, "--episodes", "3"])
     assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)
+    # One worker per core by default, never more than there are episodes.
+    assert plans[0].workers == min(len(os.sched_getaffinity(0)), 3 * len(TASK_IDS))
 
 
 def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():

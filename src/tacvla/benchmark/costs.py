@@ -7,13 +7,28 @@ from pathlib import Path
 
 from tacvla.benchmark.cache import read_json, write_json
 from tacvla.benchmark.profiles import Profile
+from tacvla.threads import available_cores
 
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
 # Used until a run on this machine has measured its own (REFERENCE section 7 and the first
 # runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per
-# control step of an evaluation episode.
-DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.1}
+# control step of an evaluation episode in one process (`results/full/episodes.jsonl`:
+# 0.010-0.036 s per method, median 0.012).
+DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.015}
+# Episodes/s of a pool of W single-threaded workers over one process's, per worker, until a
+# run has measured its own: `results/bench/eval_throughput.json` (2 workers on 2 cores).
+DEFAULT_EVAL_EFFICIENCY = 0.9
 LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
+
+
+def eval_workers(profile: Profile) -> int:
+    """The evaluation processes a run of `profile` uses (one per core unless it says)."""
+    return profile.eval_workers or available_cores()
+
+
+def pool_key(method: str, workers: int) -> str:
+    """The costs.json key of a whole evaluation stage's seconds per control step."""
+    return f"eval_pool_step/{method}/workers{workers}"
 
 
 def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -> str:
@@ -43,12 +58,16 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
     )
     train_s = {m: units * profile.train_steps * step_cost(m) for m in profile.methods}
     steps = profile.max_steps or LONGEST_EPISODE
-    eval_s = {
-        m: len(cells) * profile.episodes * steps
-        * mean_cost(f"eval_step/{m}", DEFAULT_COSTS["eval_step"])
-        / max(1, profile.eval_workers)
-        for m in profile.methods
-    }  # fmt: skip
+    workers = eval_workers(profile)
+
+    def eval_step_cost(method: str) -> float:
+        # A stage measured with this many workers, else one worker's cost over the pool.
+        if pool_key(method, workers) in costs:
+            return costs[pool_key(method, workers)]
+        single = mean_cost(f"eval_step/{method}", DEFAULT_COSTS["eval_step"])
+        return single / (1 + (workers - 1) * DEFAULT_EVAL_EFFICIENCY)
+
+    eval_s = {m: len(cells) * profile.episodes * steps * eval_step_cost(m) for m in profile.methods}
     total = collect_s + sum(train_s.values()) + sum(eval_s.values())
     lines = [
         f"benchmark `{profile.name}`: {profile.protocol_text()}",
@@ -62,6 +81,7 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
             f"  {m:<17} train {units} x {profile.train_steps} steps ~{train_s[m] / 60:.1f} min, "
             f"eval {len(cells)} cells x {profile.episodes} ~{eval_s[m] / 60:.1f} min"
         )
+    lines.append(f"  evaluation in {workers} worker process{'es' if workers > 1 else ''}")
     lines.append(f"  estimated total ~{total / 60:.0f} min (finished stages are skipped)")
     return "\n".join(lines)
 

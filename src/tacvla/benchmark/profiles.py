@@ -48,10 +48,10 @@ class Profile:
     model_overrides: dict[str, tuple[str, ...]] = field(
         default_factory=lambda: dict(MODEL_OVERRIDES)
     )  # method -> KEY=VALUE overrides
-    # One evaluation process by default: a spawned pool of 2 stalled twice on this 2-core
-    # machine (a worker and a parent thread spinning for minutes, cause not found yet),
-    # while one process runs an episode in about a second. `--eval-workers 2` opts in.
-    eval_workers: int = 1
+    # Evaluation processes; None: one per core (`tacvla.evaluate.runner.default_workers`).
+    # The pool once stalled here: its workers' numpy BLAS threads spun on each other (see
+    # `tacvla.threads`); with one thread per pool per worker it scales with the cores.
+    eval_workers: int | None = None
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
     validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
 

@@ -17,7 +17,7 @@ from tacvla.benchmark.cache import (
     stage_clock,
     write_json,
 )
-from tacvla.benchmark.costs import format_plan, read_costs, record_cost
+from tacvla.benchmark.costs import eval_workers, format_plan, pool_key, read_costs, record_cost
 from tacvla.benchmark.profiles import Profile
 from tacvla.benchmark.report import write_results
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
@@ -139,17 +139,20 @@ def _evaluate(
         seeds=eval_seeds(profile.episodes),
         max_steps=profile.max_steps,
         image_size=profile.image_size,
-        workers=profile.eval_workers,
+        workers=eval_workers(profile),
         method_label=method,
         videos=2,  # the first seed of the first two nominal cells
     )
     before = len(read_records(output / EPISODES_FILE))
+    started = time.perf_counter()
     with stage_clock(cache, f"eval/{method}/{unit}"):
         evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+    stage_s = time.perf_counter() - started
     new = read_records(output / EPISODES_FILE)[before:]
-    if new:  # a worker's seconds per control step (policy + simulation)
-        seconds = sum(r.wall_s for r in new) / max(1, sum(r.steps for r in new))
-        record_cost(root, f"eval_step/{method}", seconds)
+    steps = sum(r.steps for r in new)
+    if steps > 0:  # seconds per control step: one worker's (policy + simulation), the pool's
+        record_cost(root, f"eval_step/{method}", sum(r.wall_s for r in new) / steps)
+        record_cost(root, pool_key(method, plan.workers), stage_s / steps)
     mark_done(marker)
 
 

@@ -29,6 +29,7 @@ from tacvla import keys
 from tacvla.contact_rule import ContactRule
 from tacvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from tacvla.data.seeds import DEMO_SEED_START, check_demo_seed
+from tacvla.threads import ThreadLimits, limit_process_threads
 
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
 ROBOT_TYPE = "panda"
@@ -135,6 +136,10 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     if config.task not in sim.TASKS:
         raise ValueError(f"task: expected one of {sorted(sim.TASKS)}, got {config.task!r}")
     prompt = sim.TASKS[config.task].prompt
+    # Before the env's renderer starts: numpy's BLAS and the renderer single-threaded (the
+    # controller's tiny solves and 96 px frames gain nothing from threads and lose much
+    # when the cores are shared; `tacvla.threads`). torch keeps its setting.
+    limit_process_threads(ThreadLimits(torch=None))
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.

@@ -16,6 +16,8 @@ from typing import Any, cast
 import av
 import numpy as np
 
+from tacvla.threads import cpu_budget
+
 # SVT-AV1 prints its whole configuration to stderr for every file unless told otherwise
 # (1 = errors only). A user's explicit setting wins.
 os.environ.setdefault("SVT_LOG", "1")
@@ -65,6 +67,9 @@ def decode_video(path: Path) -> tuple[np.ndarray, np.ndarray]:
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
+        # FFmpeg's default is a thread per core; in a data-loading worker that is one
+        # thread too many per worker (`tacvla.threads`).
+        stream.codec_context.thread_count = cpu_budget()
         time_base = _time_base(stream)
         for frame in container.decode(stream):
             if frame.pts is None:

@@ -1,7 +1,7 @@
 """`tacvla eval`: success rates of one policy on the simulated tasks, per condition.
 
     tacvla eval outputs/train/policy --tasks tight_shaft in_box \\
-        --conditions nominal block_camera --episodes 20 --workers 2
+        --conditions nominal block_camera --episodes 20
     tacvla eval --remote ws://robot-pc:8000 --tasks in_box --conditions human_disturbance
     tacvla eval outputs/train/policy --open-loop data/in_box    # fit on recorded frames
 
@@ -23,7 +23,7 @@ import tyro
 
 from tacvla.evaluate.report import Cell, cells_from_records, plot_condition_bars, success_table
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
-from tacvla.evaluate.runner import EvalPlan, PolicySource, evaluate
+from tacvla.evaluate.runner import EvalPlan, PolicySource, default_workers, evaluate
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.task_facts import TASK_IDS
 
@@ -61,7 +61,8 @@ class EvalArgs:
     """First evaluation seed; None: `tacvla.data.seeds.EVAL_SEED_START` (disjoint from demos)."""
     execute_steps: int | None = None
     max_steps: int | None = None
-    workers: int = 1
+    workers: int | None = None
+    """Evaluation processes; None: one per core for a policy folder, 1 for --remote."""
     videos: int = 2
     """Rollout videos (with the tactile overlay): the first seed of the first N cells."""
     image_size: int = 96
@@ -108,14 +109,17 @@ def main(argv: list[str] | None = None) -> None:
 
     api_key = resolve_api_key(args.api_key, args.api_key_file)
     source = PolicySource(checkpoint=args.policy, remote=args.remote, api_key=api_key)
+    seeds = eval_seeds(args.episodes, args.seed_start)
+    jobs = len(args.tasks) * len(args.conditions) * len(seeds)
+    workers = args.workers or (1 if args.remote else default_workers(jobs))
     plan = EvalPlan(
         tasks=args.tasks,
         conditions=args.conditions,
-        seeds=eval_seeds(args.episodes, args.seed_start),
+        seeds=seeds,
         execute_steps=args.execute_steps,
         max_steps=args.max_steps,
         image_size=args.image_size,
-        workers=args.workers,
+        workers=workers,
         videos=args.videos,
     )
     output = Path(args.output_dir)

@@ -2,19 +2,20 @@
 
 Each (task, condition, seed) is one job. Finished jobs are appended to `episodes.jsonl` as
 they complete, and a rerun skips the ones already there, so a killed evaluation continues
-per episode. With `workers > 1` jobs run in spawned processes (one torch thread each), each
-loading the policy once.
+per episode. With `workers > 1` jobs run in spawned processes, each loading the policy once
+and each with one thread for torch, one for numpy's BLAS and none for the renderer
+(`tacvla.threads`: without these limits the pool stalled, its workers' BLAS threads
+spinning on each other). `default_workers` is one worker per core.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import torch
 from tqdm import tqdm
 
 from tacvla import keys
@@ -24,6 +25,7 @@ from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.broker import BrokerStep
 from tacvla.task_facts import TASK_FACTS, TASK_IDS
+from tacvla.threads import ThreadLimits, available_cores, child_environment, limit_process_threads
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -97,6 +99,8 @@ class EvalPlan:
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
+    # Each worker's threads; None pools leave a library's default (benchmarks measure that).
+    worker_threads: ThreadLimits = field(default_factory=ThreadLimits)
     method_label: str | None = None  # the id written in the records; None: the policy's
     videos: int = 0  # render the lowest-seed episode of the first N cells as mp4
 
@@ -118,11 +122,18 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
     if todo:
         if plan.workers <= 1:
-            _init_worker(source, plan, output, limit_threads=False)
+            # In this process: torch keeps its threads (the policy has the cores to itself);
+            # numpy's BLAS and the renderer get the workers' limits.
+            _init_worker(source, plan, output, replace(plan.worker_threads, torch=None))
             results: Iterator[EpisodeRecord] = map(_run_job, todo)
         else:
             context = multiprocessing.get_context("spawn")
-            pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))
+            # The limits are in the environment before a worker imports numpy or torch, and
+            # set again at runtime by its initializer.
+            with child_environment(plan.worker_threads):
+                pool = context.Pool(
+                    plan.workers, _init_worker, (source, plan, output, plan.worker_threads)
+                )
             results = pool.imap_unordered(_run_job, todo)
         successes = sum(r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs)
         for record in results:
@@ -143,9 +154,14 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, limit_threads: bool):
-    if limit_threads:
-        torch.set_num_threads(1)  # workers share the cores; one thread each avoids thrashing
+def default_workers(jobs: int | None = None) -> int:
+    """Evaluation processes for `jobs` episodes: one per core (each single-threaded), never
+    more than there are jobs."""
+    return max(1, min(available_cores(), jobs if jobs is not None else available_cores()))
+
+
+def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits):
+    limit_process_threads(threads)  # before the policy or an env starts a thread pool
     policy, method, execute_steps, needs = source.open()
     _WORKER.clear()
     _WORKER.update(

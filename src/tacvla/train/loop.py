@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from tacvla.checkpoint import recover_interrupted_save
 from tacvla.methods import Method, get_method
+from tacvla.threads import ThreadLimits, limit_process_threads
 from tacvla.train.config import TrainConfig, learning_rate
 from tacvla.train.distributed import (
     DistContext,
@@ -261,11 +262,18 @@ def _epoch_loader(
         sampler=order,
         collate_fn=collate_fn,
         num_workers=config.num_workers,
+        # Each loading worker single-threaded (torch, numpy's BLAS, video decoding): the
+        # workers share the cores with the training process (`tacvla.threads`).
+        worker_init_fn=_limit_loader_threads if config.num_workers > 0 else None,
         drop_last=True,
         # A private generator: creating a loader must not draw from the global RNG,
         # or a resumed run (new loader mid-epoch) would shift every later noise sample.
         generator=torch.Generator().manual_seed(config.seed + epoch),
     )
+
+
+def _limit_loader_threads(worker_id: int) -> None:
+    limit_process_threads(ThreadLimits(torch=1, blas=1, render=0))
 
 
 def snapshot_dir(step: int) -> str:
