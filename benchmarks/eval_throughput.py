@@ -6,9 +6,8 @@ time goes.
 Every variant evaluates the same policy on the same seeds (tight_shaft, nominal, 96 px
 cameras), in interleaved rounds so that load from other processes hits all alike:
 
-- `1 worker`: `tacvla.evaluate` in this process (torch on every core, numpy's BLAS and the
-  renderer single-threaded, as `tacvla eval --workers 1` runs; `1 worker, torch 1 thread`
-  on request);
+- `1 worker`: `tacvla.evaluate` in this process, one thread per pool as `tacvla eval
+  --workers 1` runs (`1 worker, torch on every core`, on request, is how it ran before);
 - `2 workers`: the spawned pool, each worker single-threaded (`tacvla.threads`);
 - `2 workers, before`: the same pool with the thread pools the workers had before the fix
   (torch 1 thread, OpenBLAS and llvmpipe at their defaults: one thread per core).
@@ -54,12 +53,12 @@ from tacvla.threads import ThreadLimits, available_cores, limit_process_threads,
 BEFORE = ThreadLimits(torch=1, blas=available_cores(), render=None)  # the pre-fix workers
 # name -> (workers, each worker's limits, torch threads of this process when it runs alone)
 VARIANTS: dict[str, tuple[int, ThreadLimits, int]] = {
-    "1 worker": (1, ThreadLimits(), available_cores()),
-    "1 worker, torch 1 thread": (1, ThreadLimits(), 1),
+    "1 worker": (1, ThreadLimits(), 1),
+    "1 worker, torch on every core": (1, ThreadLimits(torch=None), available_cores()),
     "2 workers": (2, ThreadLimits(), 1),
     "2 workers, before": (2, BEFORE, 1),
 }
-DEFAULT_VARIANTS = ("1 worker", "1 worker, torch 1 thread", "2 workers", "2 workers, before")
+DEFAULT_VARIANTS = ("1 worker", "2 workers", "2 workers, before")
 LOAD_CODE = "import torch\nx = torch.randn(512, 512)\nwhile True: x @ x"
 
 

@@ -5,14 +5,15 @@ they complete, and a rerun skips the ones already there, so a killed evaluation 
 per episode. With `workers > 1` jobs run in spawned processes, each loading the policy once
 and each with one thread for torch, one for numpy's BLAS and none for the renderer
 (`tacvla.threads`: without these limits the pool stalled, its workers' BLAS threads
-spinning on each other). `default_workers` is one worker per core.
+spinning on each other). One worker runs in this process, with the same limits.
+`default_workers` is one worker per core.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -122,9 +123,10 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
     if todo:
         if plan.workers <= 1:
-            # In this process: torch keeps its threads (the policy has the cores to itself);
-            # numpy's BLAS and the renderer get the workers' limits.
-            _init_worker(source, plan, output, replace(plan.worker_threads, torch=None))
+            # In this process, with the workers' limits: torch on every core spun in its
+            # OpenMP barriers whenever another process shared the cores (22 s episodes
+            # instead of 1 s in benchmarks/eval_throughput.py).
+            _init_worker(source, plan, output, plan.worker_threads)
             results: Iterator[EpisodeRecord] = map(_run_job, todo)
         else:
             context = multiprocessing.get_context("spawn")
