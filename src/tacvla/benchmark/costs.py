@@ -15,8 +15,9 @@ COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for e
 # control step of an evaluation episode in one process (`results/full/episodes.jsonl`:
 # 0.010-0.036 s per method, median 0.012).
 DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.015}
-# Episodes/s of a pool of W single-threaded workers over one process's, per worker, until a
-# run has measured its own: `results/bench/eval_throughput.json` (2 workers on 2 cores).
+# Each extra worker's share of one process's episodes/s, until a stage has measured its
+# pool (`pool_key`). An assumption for free cores: `results/bench/eval_throughput.json`
+# measured only 0.05 (1.05x with 2 workers) while another job held part of the 2 cores.
 DEFAULT_EVAL_EFFICIENCY = 0.9
 LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
 
