@@ -104,6 +104,7 @@ RECIPES: dict[str, Recipe] = {
         "privileged_tacvla trained 3x longer (9,000 steps, about 105 epochs of one task)",
         steps=9000,
         lr=3e-4,
+        eval_noise_scales=(0.0,),
     ),
     "pixels_state_prompt": Recipe(
         "tacvla",
@@ -131,6 +132,7 @@ RECIPES: dict[str, Recipe] = {
         model_config="tiny-effnet",
         steps=9000,
         lr=3e-4,
+        eval_noise_scales=(0.0,),
     ),
     "effnet_pose_aux": Recipe(
         "tacvla",
@@ -303,8 +305,8 @@ def report(args: Args) -> None:
         f"# Recipes on validation rollouts (`{out.name}`)",
         "",
         f"Command: `{command}`. Commit `{commit}`. Per task: 50 demonstrations (seeds 0-49), "
-        f"rollouts on {args.episodes} validation seeds from {SELECTION_SEED_START:,} "
-        "(never the evaluation seeds). Cells: k/N, rate, [95% Wilson interval].",
+        f"rollouts on the first N validation seeds from {SELECTION_SEED_START:,} (never the "
+        "evaluation seeds; N per cell). Cells: k/N, rate, [95% Wilson interval].",
         "",
         "| recipe | what it is | method | model config | overrides | steps | batch | EMA |",
         "|---|---|---|---|---|---|---|---|",

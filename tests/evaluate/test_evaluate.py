@@ -1,5 +1,6 @@
 import json
 import logging
+import os
 import subprocess
 import sys
 from dataclasses import replace
@@ -10,6 +11,7 @@ from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_
 from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
+from tacvla.task_facts import TASK_IDS
 
 
 def test_episode_counts_steps_contact_and_replans():
@@ -151,6 +153,8 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     with pytest.raises(SystemExit):
         tacvla.evaluate.main([exported, "--episodes", "3"])
     assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)
+    # One worker per core by default, never more than there are episodes.
+    assert plans[0].workers == min(len(os.sched_getaffinity(0)), 3 * len(TASK_IDS))
 
 
 def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():
@@ -186,3 +190,15 @@ def test_the_sampling_noise_scale_can_be_chosen_at_evaluation(tmp_path, exported
         PolicySource(checkpoint=exported, sampling_noise_scale=0.0).open()
     with pytest.raises(ValueError, match="must be >= 0"):
         PolicySource(checkpoint=str(folder), sampling_noise_scale=-1.0).open()
+
+
+def test_a_pool_worker_that_cannot_open_the_policy_fails_its_jobs(tmp_path):
+    # A pool re-spawns a worker whose initializer raises, forever: the error must reach the
+    # parent through the jobs instead.
+    from tacvla.evaluate import runner
+
+    missing = PolicySource(checkpoint=str(tmp_path / "nowhere"))
+    untouched = runner.ThreadLimits(torch=None, blas=None, render=None)
+    runner._init_pool_worker(missing, _plan(), tmp_path, untouched)
+    with pytest.raises(FileNotFoundError):
+        runner._run_job(("tight_shaft", "nominal", 100))

@@ -2,8 +2,11 @@
 
 Each (task, condition, seed) is one job. Finished jobs are appended to `episodes.jsonl` as
 they complete, and a rerun skips the ones already there, so a killed evaluation continues
-per episode. With `workers > 1` jobs run in spawned processes (one torch thread each), each
-loading the policy once.
+per episode. With `workers > 1` jobs run in spawned processes, each loading the policy once
+and each with one thread for torch, one for numpy's BLAS and none for the renderer
+(`tacvla.threads`: without these limits the pool stalled, its workers' BLAS threads
+spinning on each other). One worker runs in this process, with the same limits.
+`default_workers` is one worker per core.
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from tqdm import tqdm
 
 from tacvla import keys
@@ -24,6 +26,7 @@ from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
 from tacvla.serve.broker import BrokerStep
 from tacvla.task_facts import TASK_FACTS, TASK_IDS
+from tacvla.threads import ThreadLimits, available_cores, child_environment, limit_process_threads
 
 EPISODES_FILE = "episodes.jsonl"
 
@@ -111,6 +114,8 @@ class EvalPlan:
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
+    # Each worker's threads; None pools leave a library's default (benchmarks measure that).
+    worker_threads: ThreadLimits = field(default_factory=ThreadLimits)
     method_label: str | None = None  # the id written in the records; None: the policy's
     videos: int = 0  # render the lowest-seed episode of the first N cells as mp4
 
@@ -130,15 +135,28 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
     if todo and plan.workers <= 1:  # before the progress bar: a bad policy is one line alone
-        _init_worker(source, plan, output, limit_threads=False)
+        # In this process, with the workers' limits: torch on every core spun in its OpenMP
+        # barriers whenever another process shared the cores (22 s episodes instead of 1 s
+        # in benchmarks/eval_throughput.py).
+        _init_worker(source, plan, output, plan.worker_threads)
+    elif todo:  # a policy that cannot open fails here, in one line, before any worker starts
+        source.open()
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
+    pool = None
     try:
         if todo:
             if plan.workers <= 1:
                 results: Iterator[EpisodeRecord] = map(_run_job, todo)
             else:
                 context = multiprocessing.get_context("spawn")
-                pool = context.Pool(plan.workers, _init_worker, (source, plan, output, True))
+                # The limits are in the environment before a worker imports numpy or torch,
+                # and set again at runtime by its initializer.
+                with child_environment(plan.worker_threads):
+                    pool = context.Pool(
+                        plan.workers,
+                        _init_pool_worker,
+                        (source, plan, output, plan.worker_threads),
+                    )
                 results = pool.imap_unordered(_run_job, todo)
             successes = sum(
                 r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs
@@ -149,11 +167,13 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
                 successes += record.success
                 bar.update(1)
                 bar.set_postfix(success=f"{successes}/{bar.n}")
-            if plan.workers > 1:
+            if pool is not None:
                 pool.close()
                 pool.join()
     finally:  # an error during the episodes then starts on a line of its own
         bar.close()
+        if pool is not None:  # after an error: no worker outlives the evaluation
+            pool.terminate()
     return [done[job] for job in jobs]
 
 
@@ -162,9 +182,14 @@ def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> li
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, limit_threads: bool):
-    if limit_threads:
-        torch.set_num_threads(1)  # workers share the cores; one thread each avoids thrashing
+def default_workers(jobs: int | None = None) -> int:
+    """Evaluation processes for `jobs` episodes: one per core (each single-threaded), never
+    more than there are jobs."""
+    return max(1, min(available_cores(), jobs if jobs is not None else available_cores()))
+
+
+def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits):
+    limit_process_threads(threads)  # before the policy or an env starts a thread pool
     policy, method, execute_steps, needs = source.open()
     _WORKER.clear()
     _WORKER.update(
@@ -178,7 +203,22 @@ def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, limit_threa
     )
 
 
+def _init_pool_worker(
+    source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits
+) -> None:
+    """`_init_worker` for a pool: a pool replaces a worker whose initializer raises, forever
+    (a damaged policy hung `tacvla eval --workers 2`), so the error is kept and raised by
+    the first job instead, which the parent re-raises."""
+    try:
+        _init_worker(source, plan, output, threads)
+    except Exception as error:
+        _WORKER.clear()
+        _WORKER["error"] = error
+
+
 def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
+    if "error" in _WORKER:
+        raise _WORKER["error"]
     task, condition, seed = job
     plan: EvalPlan = _WORKER["plan"]
     envs: dict[tuple[str, str], tuple[Any, str]] = _WORKER["envs"]
