@@ -144,6 +144,16 @@ RECIPES: dict[str, Recipe] = {
         lr=3e-4,
         eval_noise_scales=(0.0,),
     ),
+    "effnet_pose_values": Recipe(
+        "tacvla",
+        (*TINY, "state_input=token", "pose_auxiliary_weight=1.0", "pose_auxiliary_source=values"),
+        "effnet_pose_aux with the pose regressed from the state token's last-layer attention "
+        "values (what the action expert reads), not its output (which it never reads)",
+        model_config="tiny-effnet",
+        steps=6000,
+        lr=3e-4,
+        eval_noise_scales=(0.0,),
+    ),
     "pixels_pose_aux": Recipe(
         "tacvla",
         (*TINY, "state_input=token", "pose_auxiliary_weight=1.0"),

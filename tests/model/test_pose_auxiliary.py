@@ -37,17 +37,23 @@ def _fixed_noise_and_time(model):
     return torch.randn(shape, generator=generator), torch.tensor([0.3, 0.8])
 
 
-def _pair(make_model):
+def _pair(make_model, source="output"):
     """The same weights with and without the auxiliary loss."""
     plain = make_model(stats=_stats(), state_input="token")
-    auxiliary = make_model(stats=_stats(), state_input="token", pose_auxiliary_weight=WEIGHT)
+    auxiliary = make_model(
+        stats=_stats(),
+        state_input="token",
+        pose_auxiliary_weight=WEIGHT,
+        pose_auxiliary_source=source,
+    )
     missing, unexpected = auxiliary.load_state_dict(plain.state_dict(), strict=False)
     assert unexpected == [] and all(name.startswith("pose_") for name in missing)
     return plain, auxiliary
 
 
-def test_loss_adds_the_weighted_pose_regression(make_model, make_batch):
-    plain, auxiliary = _pair(make_model)
+@pytest.mark.parametrize("source", ["output", "values"])
+def test_loss_adds_the_weighted_pose_regression(make_model, make_batch, source):
+    plain, auxiliary = _pair(make_model, source)
     batch = _with_pose(make_batch(plain))
     noise, time = _fixed_noise_and_time(plain)
     flow = plain.compute_loss(batch, noise, time)
@@ -56,22 +62,25 @@ def test_loss_adds_the_weighted_pose_regression(make_model, make_batch):
     observation = auxiliary.make_observation(batch)
     prefix = auxiliary.embed_prefix(observation)
     mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
-    prefix_out, _, _ = auxiliary.paligemma_with_expert(
+    prefix_out, _, layers_kv = auxiliary.paligemma_with_expert(
         prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias
     )
-    state_token = prefix_out[:, prefix.state_token_index]
+    state_token = prefix_out[:, prefix.state_token_index]  # (B, D)
+    if source == "values":  # its last layer's attention values, (B, KV * hd)
+        state_token = layers_kv[-1][1][:, :, prefix.state_token_index].flatten(1)
     target = batch[keys.ENVIRONMENT_STATE] / 2  # quantile [-2, 2] -> [-1, 1]
     by_hand = ((auxiliary.pose_head(state_token) - target) ** 2).mean()
     torch.testing.assert_close(total, flow + WEIGHT * by_hand, rtol=1e-4, atol=1e-5)
 
 
-def test_pose_gradient_reaches_the_vision_tower(make_model, make_batch):
-    _, auxiliary = _pair(make_model)
+@pytest.mark.parametrize("source", ["output", "values"])
+def test_pose_gradient_reaches_the_vision_tower(make_model, make_batch, source):
+    _, auxiliary = _pair(make_model, source)
     batch = _with_pose(make_batch(auxiliary))
     noise, time = _fixed_noise_and_time(auxiliary)
     prefix = auxiliary.embed_prefix(auxiliary.make_observation(batch))
-    _, prefix_out = auxiliary._forward(prefix, noise, time)
-    auxiliary.pose_loss(batch, prefix_out[:, prefix.state_token_index]).backward()
+    _, pose_features = auxiliary._forward(prefix, noise, time)
+    auxiliary.pose_loss(batch, pose_features).backward()
     vision = auxiliary.paligemma_with_expert.paligemma.model.vision_tower
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision.parameters())
     assert auxiliary.pose_head.weight.grad.abs().sum() > 0

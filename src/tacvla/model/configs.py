@@ -29,6 +29,7 @@ GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
 StateInput = Literal["prompt", "token", "expert"]
+PoseSource = Literal["output", "values"]
 VisionEncoder = Literal["siglip", "efficientnet_lite0"]
 
 # The projections LoRA wraps in both transformers (REFERENCE section 2).
@@ -180,6 +181,11 @@ class ModelConfig:
     # gives a weak one. Needs `state_input="token"` (the token that gathers the pose from the
     # images, and whose keys and values the action expert reads); 0 turns it off.
     pose_auxiliary_weight: float = field(default=0.0, metadata=NON_NEGATIVE)
+    # What the pose head reads of the state token: "output", its last-layer output, which
+    # the action expert never reads; "values", its last-layer attention values, which the
+    # expert reads directly (so the pose must already be in the state token one layer
+    # earlier).
+    pose_auxiliary_source: PoseSource = "output"
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False

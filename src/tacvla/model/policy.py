@@ -122,7 +122,10 @@ class TacVLAPolicyModel(nn.Module):
         self.pose_head: nn.Linear | None = None
         if config.pose_auxiliary_weight > 0:
             self.pose_normalizer = Normalizer(keys.ENVIRONMENT_STATE, stats, mode)
-            self.pose_head = nn.Linear(width, self.pose_normalizer.dim)
+            features = width  # "output": the state token's last-layer output
+            if config.pose_auxiliary_source == "values":
+                features = config.language.num_kv_heads * config.language.head_dim
+            self.pose_head = nn.Linear(features, self.pose_normalizer.dim)
 
         tac = config.tactile
         self.contact_detector = ContactDetector(tac.contact_rule)
@@ -287,8 +290,8 @@ class TacVLAPolicyModel(nn.Module):
         time: torch.Tensor,
         kv_cache: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(velocity (B, H, A), the prefix's last-layer output (B, P, D) or None when
-        `kv_cache` holds the prefix)."""
+        """(velocity (B, H, A), the state token's features the pose head reads (B, F), or
+        None without a pose head or when `kv_cache` holds the prefix)."""
         suffix_tokens, cond = self.embed_suffix(noisy_actions, time, prefix.state)
         suffix_mask, suffix_positions = self._suffix_layout(prefix)
         key_bias = prefix.padded_key_bias(suffix_tokens.shape[1])  # (B, P + H) or None
@@ -302,9 +305,19 @@ class TacVLAPolicyModel(nn.Module):
             prefix_mask = F.pad(prefix_mask, (0, suffix_tokens.shape[1]), value=False)
             mask = torch.cat([prefix_mask, suffix_mask], dim=1)  # (B, P + H, P + H)
             positions = torch.cat([prefix.positions, suffix_positions], dim=1)
-            prefix_out, out, _ = self.paligemma_with_expert(
+            prefix_out, out, layers_kv = self.paligemma_with_expert(
                 prefix.tokens, suffix_tokens, mask, positions, cond, key_bias=key_bias
             )
+            if self.pose_head is not None:
+                assert prefix_out is not None and prefix.state_token_index is not None
+                index = prefix.state_token_index
+                if self.config.pose_auxiliary_source == "values":
+                    # What the action expert reads of the state token: its last-layer values.
+                    prefix_out = layers_kv[-1][1][:, :, index].flatten(1)  # (B, KV * hd)
+                else:
+                    prefix_out = prefix_out[:, index]  # (B, D)
+            else:
+                prefix_out = None
         assert out is not None
         return self.action_out_proj(out), prefix_out
 
@@ -350,21 +363,20 @@ class TacVLAPolicyModel(nn.Module):
         noisy = t * noise + (1 - t) * actions
         target = noise - actions
         prefix = self.embed_prefix(observation)
-        velocity, prefix_out = self._forward(prefix, noisy, time)
+        velocity, pose_features = self._forward(prefix, noisy, time)
 
         dims = torch.arange(self.config.max_action_dim, device=self.device) < self.action_dim
         weight = (valid_steps[:, :, None] & dims).float()  # (B, H, A_max)
         loss = ((velocity - target) ** 2 * weight).sum() / weight.sum().clamp_min(1.0)
         if self.pose_head is not None:
-            assert prefix_out is not None and prefix.state_token_index is not None
-            loss = loss + self.config.pose_auxiliary_weight * self.pose_loss(
-                batch, prefix_out[:, prefix.state_token_index]
-            )
+            assert pose_features is not None
+            loss = loss + self.config.pose_auxiliary_weight * self.pose_loss(batch, pose_features)
         return loss
 
     def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
-        """MSE of the normalized object pose regressed from the state token's last-layer
-        output (B, D); the batch must hold `keys.ENVIRONMENT_STATE` (B, E)."""
+        """MSE of the normalized object pose regressed from the state token's features
+        (B, F) (`config.pose_auxiliary_source`); the batch must hold
+        `keys.ENVIRONMENT_STATE` (B, E)."""
         assert self.pose_head is not None and self.pose_normalizer is not None
         if keys.ENVIRONMENT_STATE not in batch:
             raise ValueError(
