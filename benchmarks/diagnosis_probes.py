@@ -13,6 +13,11 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
 - `grip_modes`: the gripper command while the pad touches, demonstrations vs a policy, in
   three bins (open < 0.05 <= between < 0.55 <= closed): an MSE regressor averages the
   expert's open and closed modes into commands the expert never gives.
+- `pose_readout`: how well a policy trained with the auxiliary pose loss
+  (`pose_auxiliary_weight`) reads the object's position from pixels, on frames of held-out
+  demonstrations (seeds from `seeds.VALIDATION_SEED_START`, never trained on: record them
+  with `tacvla collect --task TASK --episodes 8 --seed-start 500000 --out
+  cache/heldout_pose/TASK`): RMSE per axis in cm against the spread of the truth.
 """
 
 from __future__ import annotations
@@ -56,6 +61,9 @@ class Args:
     )
     noise_scales: tuple[float, ...] = (0.0, 0.5, 1.0)
     grip_policy: str = "privileged_mlp"
+    pose_policies: tuple[str, ...] = ("effnet_pose_aux", "effnet_pose_values")
+    heldout_dir: str = "cache/heldout_pose"
+    pose_frames: int = 256
     probes: tuple[str, ...] = ("replay", "execute_steps", "noise_scale", "grip_modes")
 
 
@@ -156,6 +164,41 @@ def grip_modes(args: Args, task: str) -> dict[str, Any]:
             "rollout_steps": len(commands)}  # fmt: skip
 
 
+def pose_readout(args: Args, task: str) -> list[dict[str, Any]]:
+    from tacvla.data.dataset import ChunkDataset, collate
+
+    results = []
+    for recipe in args.pose_policies:
+        method, model = load_exported(_policy_dir(args, recipe, task))
+        config = model.config
+        dataset = ChunkDataset(
+            [str(Path(args.heldout_dir) / task)],
+            action_horizon=config.action_horizon,
+            n_obs_steps=1,
+            include_environment_state=True,
+            frame_encoder=method.data_frame_encoder(config),
+        )
+        rng = np.random.default_rng(0)
+        picked = rng.choice(len(dataset), min(args.pose_frames, len(dataset)), replace=False)
+        batch = collate([dataset[int(i)] for i in picked])
+        with torch.no_grad():
+            prefix = model.embed_prefix(model.make_observation(batch))
+            shape = (len(picked), config.action_horizon, config.max_action_dim)
+            time = torch.full((len(picked),), 0.5)  # the prefix does not depend on it
+            _, features = model._forward(prefix, torch.zeros(shape), time)
+            predicted = model.pose_normalizer.unnormalize(model.pose_head(features))
+        truth = torch.as_tensor(batch[keys.ENVIRONMENT_STATE])
+        error_cm = (predicted - truth)[:, :3] * 100  # (N, 3) object position
+        results.append({
+            "policy": recipe,
+            "frames": len(picked),
+            "rmse_cm_xyz": error_cm.pow(2).mean(0).sqrt().round(decimals=2).tolist(),
+            "truth_std_cm_xyz": (truth[:, :3].std(0) * 100).round(decimals=2).tolist(),
+            "within_1cm_xy": round(float((error_cm[:, :2].norm(dim=1) < 1).float().mean()), 3),
+        })  # fmt: skip
+    return results
+
+
 def main() -> None:
     args = tyro.cli(Args)
     torch.set_num_threads(1)
@@ -165,6 +208,7 @@ def main() -> None:
         "execute_steps": lambda task: execute_steps(args, task),
         "noise_scale": lambda task: [noise_scale(args, task, r) for r in args.noise_policies],
         "grip_modes": lambda task: grip_modes(args, task),
+        "pose_readout": lambda task: pose_readout(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:
