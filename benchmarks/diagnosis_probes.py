@@ -192,8 +192,8 @@ def pose_readout(args: Args, task: str) -> list[dict[str, Any]]:
         results.append({
             "policy": recipe,
             "frames": len(picked),
-            "rmse_cm_xyz": error_cm.pow(2).mean(0).sqrt().round(decimals=2).tolist(),
-            "truth_std_cm_xyz": (truth[:, :3].std(0) * 100).round(decimals=2).tolist(),
+            "rmse_cm_xyz": [round(float(v), 2) for v in error_cm.pow(2).mean(0).sqrt()],
+            "truth_std_cm_xyz": [round(float(v), 2) for v in truth[:, :3].std(0) * 100],
             "within_1cm_xy": round(float((error_cm[:, :2].norm(dim=1) < 1).float().mean()), 3),
         })  # fmt: skip
     return results
