@@ -16,9 +16,9 @@ COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for e
 # 0.010-0.036 s per method, median 0.012).
 DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.015}
 # Each extra worker's share of one process's episodes/s, until a stage has measured its
-# pool (`pool_key`). An assumption for free cores: `results/bench/eval_throughput.json`
-# measured only 0.05 (1.05x with 2 workers) while another job held part of the 2 cores.
-DEFAULT_EVAL_EFFICIENCY = 0.9
+# pool (`pool_key`): `results/bench/eval_throughput.json` measured 2 workers at 1.50x one
+# after start-up on the quiet 2-core machine.
+DEFAULT_EVAL_EFFICIENCY = 0.5
 LONGEST_EPISODE = 150  # steps; failed episodes run to their task's time limit
 
 
