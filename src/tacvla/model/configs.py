@@ -173,13 +173,12 @@ class ModelConfig:
     # (`keys.ENVIRONMENT_STATE`) is appended to the state, which isolates perception from
     # control. No benchmarked method uses it.
     privileged_state: bool = False
-    # Beyond the paper (results/learning/): the weight of an auxiliary loss, the MSE of the
-    # normalized object pose (`keys.ENVIRONMENT_STATE`) regressed from the state token's
-    # last-layer output (`pose_head`). Training only: the pose comes from the recorded
-    # demonstrations and is never read at inference, so the policy still acts from pixels,
-    # state and touch. It gives the backbone a dense localization signal where flow matching
-    # gives a weak one. Needs `state_input="token"` (the token that gathers the pose from the
-    # images, and whose keys and values the action expert reads); 0 turns it off.
+    # Beyond the paper (results/diagnosis/): the weight of an auxiliary loss, the MSE of the
+    # normalized object pose (`keys.ENVIRONMENT_STATE`) regressed from the state token
+    # (`pose_head`, reading `pose_auxiliary_source`). Training only: the pose comes from the
+    # recorded demonstrations and is never read at inference, so the policy still acts from
+    # pixels, state and touch. Measured: the tower then reads the object's position to a few
+    # mm, yet success did not rise. Needs `state_input="token"`; 0 turns it off.
     pose_auxiliary_weight: float = field(default=0.0, metadata=NON_NEGATIVE)
     # What the pose head reads of the state token: "output", its last-layer output, which
     # the action expert never reads; "values", its last-layer attention values, which the
