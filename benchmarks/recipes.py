@@ -338,7 +338,7 @@ def report(args: Args) -> None:
         "curves": {f"{n}/{t}": v for (n, t), v in curves.items()},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=list) + "\n")
-    figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks), 3.6))
+    figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks) + 2.5, 3.8))
     axes = [axes] if len(args.tasks) == 1 else list(axes)
     for axis, task in zip(axes, args.tasks, strict=True):
         for index, (name, scale) in enumerate(labels):
@@ -349,12 +349,12 @@ def report(args: Args) -> None:
                     [100 * p["successes"] / p["episodes"] for p in points],
                     marker="o",
                     label=_label(name, scale),
-                    color=f"C{index % 10}",
+                    color=plt.cm.tab20(index % 20),
                 )
         axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")
         axis.set_ylim(-5, 105)
         axis.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
     figure.tight_layout()
     figure.savefig(out / "learning_curves.png", dpi=120)
     print((out / "results.md").read_text())
