@@ -354,7 +354,13 @@ def report(args: Args) -> None:
         axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")
         axis.set_ylim(-5, 105)
         axis.grid(alpha=0.3)
-    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1))
+    legend = {}  # every curve of every panel, once
+    for axis in axes:
+        for handle, label in zip(*axis.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    axes[-1].legend(
+        legend.values(), legend.keys(), fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1)
+    )
     figure.tight_layout()
     figure.savefig(out / "learning_curves.png", dpi=120)
     print((out / "results.md").read_text())
