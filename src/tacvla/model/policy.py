@@ -295,7 +295,7 @@ class TacVLAPolicyModel(nn.Module):
         suffix_tokens, cond = self.embed_suffix(noisy_actions, time, prefix.state)
         suffix_mask, suffix_positions = self._suffix_layout(prefix)
         key_bias = prefix.padded_key_bias(suffix_tokens.shape[1])  # (B, P + H) or None
-        prefix_out = None
+        pose_features = None
         if kv_cache is not None:
             _, out, _ = self.paligemma_with_expert(
                 None, suffix_tokens, suffix_mask, suffix_positions, cond, kv_cache, key_bias
@@ -309,17 +309,22 @@ class TacVLAPolicyModel(nn.Module):
                 prefix.tokens, suffix_tokens, mask, positions, cond, key_bias=key_bias
             )
             if self.pose_head is not None:
-                assert prefix_out is not None and prefix.state_token_index is not None
-                index = prefix.state_token_index
-                if self.config.pose_auxiliary_source == "values":
-                    # What the action expert reads of the state token: its last-layer values.
-                    prefix_out = layers_kv[-1][1][:, :, index].flatten(1)  # (B, KV * hd)
-                else:
-                    prefix_out = prefix_out[:, index]  # (B, D)
-            else:
-                prefix_out = None
+                pose_features = self._pose_features(prefix, prefix_out, layers_kv)
         assert out is not None
-        return self.action_out_proj(out), prefix_out
+        return self.action_out_proj(out), pose_features
+
+    def _pose_features(
+        self,
+        prefix: Prefix,
+        prefix_out: torch.Tensor | None,
+        layers_kv: list[tuple[torch.Tensor, torch.Tensor]],
+    ) -> torch.Tensor:
+        """(B, F): what the pose head reads of the state token (`pose_auxiliary_source`)."""
+        index = prefix.state_token_index
+        assert prefix_out is not None and index is not None
+        if self.config.pose_auxiliary_source == "values":  # what the action expert reads of it
+            return layers_kv[-1][1][:, :, index].flatten(1)  # (B, KV * hd)
+        return prefix_out[:, index]  # (B, D)
 
     # --- training --------------------------------------------------------------------------
 
