@@ -30,6 +30,7 @@ from pathlib import Path
 
 import tyro
 
+from tacvla.benchmark.profiles import PROFILES, TACVLA_FAMILY
 from tacvla.data.seeds import SELECTION_SEED_START
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
 from tacvla.evaluate.report import read_records
@@ -172,6 +173,29 @@ RECIPES: dict[str, Recipe] = {
         ema_decay=0.99,
     ),
 }
+
+
+def _full_profile_recipes() -> dict[str, Recipe]:
+    # The full benchmark's TacVLA-family runs under their method names, so that
+    # `eval tacvla no_tactile --cache-dir cache/benchmark/full/train` draws the validation
+    # learning curves of the very models the benchmark reports (from their exported
+    # snapshots); `train` with these names trains the same recipe here.
+    full = PROFILES["full"]
+    return {
+        m: Recipe(
+            m,
+            full.model_overrides[m],
+            f"the full benchmark profile's {m}",
+            steps=full.train_steps,
+            batch_size=full.batch_size,
+            lr=full.learning_rates.get(m),
+            model_config=full.model_configs.get(m),
+        )
+        for m in TACVLA_FAMILY
+    }
+
+
+RECIPES |= _full_profile_recipes()
 
 
 @dataclass(frozen=True)

@@ -68,12 +68,13 @@ def test_task_and_method_overrides_shape_the_plan(capsys):
 def test_a_cache_refuses_other_settings_but_shares_per_task_subsets(tmp_path):
     from tacvla.benchmark.cache import check_cache
 
-    full = PROFILES["full"]
-    check_cache(full, tmp_path / "multi")
-    check_cache(dataclasses.replace(full, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
+    per_task = PROFILES["full"]
+    assert per_task.protocol == "per_task"
+    multi = dataclasses.replace(per_task, protocol="multi_task")
+    check_cache(multi, tmp_path / "multi")
+    check_cache(dataclasses.replace(multi, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
     with pytest.raises(SystemExit, match="different `full` configuration"):
-        check_cache(dataclasses.replace(full, tasks=("in_box",)), tmp_path / "multi")
-    per_task = dataclasses.replace(full, protocol="per_task")
+        check_cache(dataclasses.replace(multi, tasks=("in_box",)), tmp_path / "multi")
     check_cache(dataclasses.replace(per_task, tasks=("in_box",)), tmp_path / "per_task")
     check_cache(dataclasses.replace(per_task, tasks=("tight_shaft",)), tmp_path / "per_task")
     with pytest.raises(SystemExit, match="different `full` configuration"):
@@ -226,3 +227,28 @@ def test_micro_profile_per_task_protocol(tmp_path):
     for method in profile.methods:  # one model per task
         for task in profile.tasks:
             assert (tmp_path / "cache" / "micro" / "train" / method / task / "policy").is_dir()
+
+
+def _add_keys(path: str, prefix: str, count: int) -> None:
+    from tacvla.benchmark.cache import update_json
+
+    for i in range(count):
+        update_json(Path(path), lambda data, key=f"{prefix}{i}": data.update({key: 0}))
+
+
+def test_two_processes_updating_one_ledger_lose_nothing(tmp_path):
+    # Two benchmark runs over disjoint methods share a cache: their ledger updates
+    # (read, change, write) must not overwrite each other's.
+    import multiprocessing
+
+    ledger = tmp_path / "stage_seconds.json"
+    context = multiprocessing.get_context("fork")
+    workers = [
+        context.Process(target=_add_keys, args=(str(ledger), prefix, 150)) for prefix in "ab"
+    ]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join(60)
+    assert [w.exitcode for w in workers] == [0, 0]
+    assert len(json.loads(ledger.read_text())) == 300

@@ -5,9 +5,10 @@ refuses a cache written by other settings."""
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -111,6 +112,18 @@ def write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+def update_json(path: Path, change: Callable[[dict], None]) -> None:
+    """Read `path`, `change` the dict in place and write it back, under an exclusive lock:
+    two benchmark processes over disjoint methods may share a cache (and the costs file)
+    without losing each other's ledger entries."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(f".{path.name}.lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        data = read_json(path)
+        change(data)
+        write_json(path, data)
+
+
 @contextmanager
 def stage_clock(cache: Path, stage: str) -> Iterator[None]:
     # Adds the stage's seconds to the ledger even when it is interrupted, so a stage resumed
@@ -119,13 +132,17 @@ def stage_clock(cache: Path, stage: str) -> Iterator[None]:
     try:
         yield
     finally:
-        ledger = read_json(cache / STAGE_SECONDS_FILE)
-        ledger[stage] = round(ledger.get(stage, 0.0) + time.perf_counter() - started, 1)
-        write_json(cache / STAGE_SECONDS_FILE, ledger)
-        commits, commit = read_json(cache / STAGE_COMMITS_FILE), provenance.git_commit()
-        if commit not in commits.setdefault(stage, []):
-            commits[stage].append(commit)
-        write_json(cache / STAGE_COMMITS_FILE, commits)
+        seconds, commit = time.perf_counter() - started, provenance.git_commit()
+
+        def add_seconds(ledger: dict) -> None:
+            ledger[stage] = round(ledger.get(stage, 0.0) + seconds, 1)
+
+        def add_commit(commits: dict) -> None:
+            if commit not in commits.setdefault(stage, []):
+                commits[stage].append(commit)
+
+        update_json(cache / STAGE_SECONDS_FILE, add_seconds)
+        update_json(cache / STAGE_COMMITS_FILE, add_commit)
 
 
 def _marker(path: Path) -> Path:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tacvla.benchmark.cache import read_json, write_json
+from tacvla.benchmark.cache import read_json, update_json
 from tacvla.benchmark.profiles import Profile
 from tacvla.threads import available_cores
 
@@ -92,8 +92,9 @@ def read_costs(root: Path) -> dict[str, float]:
 
 
 def record_cost(root: Path, key: str, seconds: float) -> None:
-    costs = read_costs(root)
     # Keep the best measurement: a run sharing the cores with other jobs measures the load,
     # not the work, and would inflate every later estimate.
-    costs[key] = round(min(seconds, costs.get(key, seconds)), 4)
-    write_json(root / COSTS_FILE, costs)
+    def keep_best(costs: dict) -> None:
+        costs[key] = round(min(seconds, costs.get(key, seconds)), 4)
+
+    update_json(root / COSTS_FILE, keep_best)

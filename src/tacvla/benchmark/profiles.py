@@ -10,14 +10,21 @@ from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_IDS
 
 ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
+# The paper's ablations plus the graded gate (beyond the paper): the TacVLA model family.
+TACVLA_FAMILY = (*ABLATION_METHODS, "tacvla_graded")
 # Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
 # trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
 # afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
 # The simulator's state is 17-D; TacVLA's padded state width must hold it.
 MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
     "diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10"),
-    **{m: ("max_state_dim=32",) for m in ("tacvla", "no_gating", "no_tactile")},
+    **{m: ("max_state_dim=32",) for m in TACVLA_FAMILY},
 }
+# The full profile's TacVLA recipe, chosen on validation rollouts (`benchmarks/recipes.py`,
+# `results/learning/`: `effnet_long` on in_box, 17/20 from zero noise at 6,000 steps): the
+# frozen ImageNet EfficientNet-Lite0 tower, the state as one projected token instead of
+# digits in the prompt, and the flow sampled from zero noise instead of N(0, I).
+FULL_TACVLA = ("state_input=token", "sampling_noise_scale=0")
 
 
 @dataclass(frozen=True)
@@ -36,7 +43,7 @@ class Profile:
     # The TacVLA family trains from scratch here (no pi05_base offline), so it needs a higher
     # peak than pi0.5's fine-tuning 2.5e-5; the baselines keep their published 1e-4.
     learning_rates: dict[str, float] = field(
-        default_factory=lambda: {m: 3e-4 for m in ABLATION_METHODS}
+        default_factory=lambda: {m: 3e-4 for m in TACVLA_FAMILY}
     )
     ema_decay: float | None = None  # None: each method's default (EMA for the baselines)
     episodes: int = 20
@@ -52,6 +59,9 @@ class Profile:
     # The pool once stalled here: its workers' numpy BLAS threads spun on each other (see
     # `tacvla.threads`); with one thread per pool per worker it scales with the cores.
     eval_workers: int | None = None
+    # Also export the policy every this many training steps (`policy_step<N>/`), so that
+    # `benchmarks/recipes.py eval` can draw each model's validation learning curve.
+    export_every: int | None = None
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
     validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
 
@@ -120,9 +130,20 @@ PROFILES: dict[str, Profile] = {
         Profile(
             name="full",
             note=(
-                "50 demonstrations per task, one multi-task model per method, 20 episodes "
-                "per cell on evaluation seeds disjoint from the demonstrations."
+                "50 demonstrations per task, one model per method and task trained 6,000 "
+                "steps (about 64 epochs), 20 episodes per cell on evaluation seeds disjoint "
+                "from the demonstrations and from the validation seeds the recipe was "
+                "chosen on."
             ),
+            methods=(*ALL_METHODS, "tacvla_graded"),
+            protocol="per_task",
+            train_steps=6000,
+            model_configs={m: "tiny-effnet" for m in TACVLA_FAMILY},
+            model_overrides={
+                **MODEL_OVERRIDES,
+                **{m: (*MODEL_OVERRIDES[m], *FULL_TACVLA) for m in TACVLA_FAMILY},
+            },
+            export_every=1500,
         ),
     )
 }

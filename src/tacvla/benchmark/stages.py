@@ -114,6 +114,7 @@ def _train(
             warmup_steps=profile.warmup_steps,
             ema_decay=profile.ema_decay,
             save_every=max(1, min(500, profile.train_steps // 4)),
+            export_every=profile.export_every,
             log_every=max(1, min(10, profile.train_steps // 10)),
             resume=True,
         )
