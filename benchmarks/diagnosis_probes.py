@@ -18,6 +18,12 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
   demonstrations (seeds from `seeds.VALIDATION_SEED_START`, never trained on: record them
   with `tacvla collect --task TASK --episodes 8 --seed-start 500000 --out
   cache/heldout_pose/TASK`): RMSE per axis in cm against the spread of the truth.
+- `pose_replay`: the same reading at the held-out demonstrations' own states, from the
+  recorded (AV1-decoded) images and from the images the simulator renders when their
+  actions are replayed: whether training and evaluation images differ for the model.
+- `pose_rollout`: the same reading on the frames where those policies re-plan in their own
+  rollouts (validation seeds, zero noise), split by outcome and by contact: whether
+  localization survives the states the policy itself drives into.
 """
 
 from __future__ import annotations
@@ -164,6 +170,51 @@ def grip_modes(args: Args, task: str) -> dict[str, Any]:
             "rollout_steps": len(commands)}  # fmt: skip
 
 
+def _predicted_pose(model: Any, batch: dict[str, Any]) -> torch.Tensor:
+    # (B, 9): the auxiliary pose head's reading of the object pose from a batch of frames.
+    with torch.no_grad():
+        prefix = model.embed_prefix(model.make_observation(batch))
+        batch_size = prefix.tokens.shape[0]
+        shape = (batch_size, model.config.action_horizon, model.config.max_action_dim)
+        time = torch.full((batch_size,), 0.5)  # the prefix does not depend on it
+        _, features = model._forward(prefix, torch.zeros(shape), time)
+        return model.pose_normalizer.unnormalize(model.pose_head(features))
+
+
+def _frame_batch(observation: dict[str, Any]) -> dict[str, Any]:
+    # One env observation as a batch of one, without the privileged pose it carries here.
+    batch = {k: np.asarray(v)[None] for k, v in observation.items()
+             if k not in (keys.PROMPT, keys.ENVIRONMENT_STATE)}  # fmt: skip
+    batch[keys.PROMPT] = [observation[keys.PROMPT]]
+    return batch
+
+
+def _pose_errors(
+    predicted: torch.Tensor, truth: torch.Tensor, gripper: torch.Tensor | None = None
+) -> dict[str, Any]:
+    # Object-position errors in cm. With `gripper` (N, 3) positions: the per-axis correlation
+    # of the error with the gripper's offset from the object, high when the reading follows
+    # the arm (which approaches the object in every demonstration) rather than the object.
+    def cm(values: torch.Tensor) -> list[float]:
+        return [round(float(v), 2) for v in values * 100]
+
+    error = (predicted - truth)[:, :3]  # (N, 3) object position
+    errors = {
+        "frames": len(truth),
+        "rmse_cm_xyz": cm(error.pow(2).mean(0).sqrt()),
+        "truth_std_cm_xyz": cm(truth[:, :3].std(0)),
+        "predicted_std_cm_xyz": cm(predicted[:, :3].std(0)),
+        "within_1cm_xy": round(float((error[:, :2].norm(dim=1) < 0.01).float().mean()), 3),
+    }
+    if gripper is not None:
+        offset = gripper - truth[:, :3]
+        errors["error_vs_gripper_offset_corr_xyz"] = [
+            round(float(torch.corrcoef(torch.stack([error[:, i], offset[:, i]]))[0, 1]), 2)
+            for i in range(3)
+        ]
+    return errors
+
+
 def pose_readout(args: Args, task: str) -> list[dict[str, Any]]:
     from tacvla.data.dataset import ChunkDataset, collate
 
@@ -181,21 +232,108 @@ def pose_readout(args: Args, task: str) -> list[dict[str, Any]]:
         rng = np.random.default_rng(0)
         picked = rng.choice(len(dataset), min(args.pose_frames, len(dataset)), replace=False)
         batch = collate([dataset[int(i)] for i in picked])
-        with torch.no_grad():
-            prefix = model.embed_prefix(model.make_observation(batch))
-            shape = (len(picked), config.action_horizon, config.max_action_dim)
-            time = torch.full((len(picked),), 0.5)  # the prefix does not depend on it
-            _, features = model._forward(prefix, torch.zeros(shape), time)
-            predicted = model.pose_normalizer.unnormalize(model.pose_head(features))
         truth = torch.as_tensor(batch[keys.ENVIRONMENT_STATE])
-        error_cm = (predicted - truth)[:, :3] * 100  # (N, 3) object position
+        predicted = _predicted_pose(model, batch)
+        # How far the reading moves when only the proprioceptive gripper position moves
+        # (1 cm along each axis, images unchanged), on frames before the pad touches (the
+        # object rests, so the truth does not move): 0 if it reads the object off the images,
+        # 1 if off the arm's state.
+        free = ~model.contact_detector(torch.as_tensor(batch[keys.TACTILE]))[0]
+        sensitivity = []
+        for axis in range(3):
+            shifted = {**batch, keys.STATE: np.array(batch[keys.STATE], copy=True)}
+            shifted[keys.STATE][:, axis] += 0.01
+            moved = _predicted_pose(model, shifted)[:, axis] - predicted[:, axis]
+            sensitivity.append(round(float(moved[free].mean() / 0.01), 2))
+        results.append({"policy": recipe, **_pose_errors(predicted, truth),
+                        "contact_free_frames": int(free.sum()),
+                        "state_sensitivity_xyz": sensitivity})  # fmt: skip
+    return results
+
+
+def pose_replay(args: Args, task: str) -> list[dict[str, Any]]:
+    """The pose head's reading at the very states of held-out demonstrations, from two
+    images of each: the recorded one (AV1-decoded, as every training frame) and the one the
+    simulator renders when the demonstration's actions are replayed from its seed (as the
+    policy sees at evaluation). Same states, same model: any gap is the images'."""
+    dataset = LeRobotV3Dataset(Path(args.heldout_dir) / task)
+    actions = dataset.frames()[keys.ACTION]
+    results = []
+    for recipe in args.pose_policies:
+        _, model = load_exported(_policy_dir(args, recipe, task))
+        cameras = model.config.cameras
+        recorded, rendered, truth, pixel_gap = [], [], [], []
+        for index in range(dataset.num_episodes):
+            start, stop = dataset.episode_range(index)
+            decoded = {c: dataset.episode_video(keys.image_key(c), index) for c in cameras}
+            env = make_env(task, image_size=96, privileged=True)
+            obs, _ = env.reset(seed=int(dataset.episodes[index]["tacvla/seed"]))
+            for t, action in enumerate(actions[start:stop]):
+                if t % 3 == 0:
+                    raw = _frame_batch(obs)
+                    video = {**raw, **{keys.image_key(c): decoded[c][t][None] for c in cameras}}
+                    rendered.append(_predicted_pose(model, raw)[0])
+                    recorded.append(_predicted_pose(model, video)[0])
+                    truth.append(obs[keys.ENVIRONMENT_STATE])
+                    for key in map(keys.image_key, cameras):
+                        pixel_gap.append(np.abs(raw[key].astype(float) - video[key]).mean())
+                obs, *_ = env.step(action)
+            env.close()
+        target = torch.as_tensor(np.stack(truth))
         results.append({
             "policy": recipe,
-            "frames": len(picked),
-            "rmse_cm_xyz": [round(float(v), 2) for v in error_cm.pow(2).mean(0).sqrt()],
-            "truth_std_cm_xyz": [round(float(v), 2) for v in truth[:, :3].std(0) * 100],
-            "within_1cm_xy": round(float((error_cm[:, :2].norm(dim=1) < 1).float().mean()), 3),
+            "mean_abs_pixel_gap": round(float(np.mean(pixel_gap)), 2),
+            "recorded_images": _pose_errors(torch.stack(recorded), target),
+            "rendered_images": _pose_errors(torch.stack(rendered), target),
         })  # fmt: skip
+    return results
+
+
+def _read_pose(model: Any, into: list, observation: dict[str, Any], step: dict[str, Any]) -> None:
+    # A rollout hook: at each re-planning frame, (gate open, the head's pose, the true pose,
+    # the gripper's position).
+    if step["chunk_step"] == 0:
+        predicted = _predicted_pose(model, _frame_batch(observation))[0]
+        truth = observation[keys.ENVIRONMENT_STATE]
+        into.append((bool(step["contact"]), predicted, truth, observation[keys.STATE][:3]))
+
+
+def pose_rollout(args: Args, task: str) -> list[dict[str, Any]]:
+    """The pose head's reading on the frames of the policy's own rollouts (validation seeds,
+    sampled from zero noise, as the recipes were measured), where the policy re-plans: does
+    localization that holds on held-out demonstrations hold off the demonstrations' states?
+    Split by the episode's outcome and by whether the pad touches."""
+    results = []
+    for recipe in args.pose_policies:
+        method, model = load_exported(_policy_dir(args, recipe, task))
+        model.config = model.config.replace(sampling_noise_scale=0.0)
+        policy = method.wrap(model)
+        env, prompt = sim_env(task, "nominal", 96, EnvNeeds(environment_state=True))
+        frames: list[tuple[bool, bool, torch.Tensor, np.ndarray, np.ndarray]] = []
+        outcomes = []
+        for seed in range(SELECTION_SEED_START, SELECTION_SEED_START + args.episodes):
+            episode: list[tuple[bool, torch.Tensor, np.ndarray, np.ndarray]] = []
+            record = run_episode(policy, env, seed, model.config.action_horizon, prompt,
+                                 on_step=functools.partial(_read_pose, model, episode))  # fmt: skip
+            outcomes.append(bool(record["success"]))
+            frames += [(record["success"], *frame) for frame in episode]
+        env.close()
+        splits: dict[str, Any] = {"policy": recipe, "successes": sum(outcomes),
+                                  "episodes": len(outcomes)}  # fmt: skip
+        for name, keep in (
+            ("all", lambda f: True),
+            ("succeeded", lambda f: f[0]),
+            ("failed", lambda f: not f[0]),
+            ("no_contact", lambda f: not f[1]),
+            ("contact", lambda f: f[1]),
+        ):
+            chosen = [f for f in frames if keep(f)]
+            if len(chosen) > 1:
+                predicted = torch.stack([f[2] for f in chosen])
+                truth = torch.as_tensor(np.stack([f[3] for f in chosen]))
+                gripper = torch.as_tensor(np.stack([f[4] for f in chosen]))
+                splits[name] = _pose_errors(predicted, truth, gripper)
+        results.append(splits)
     return results
 
 
@@ -209,6 +347,8 @@ def main() -> None:
         "noise_scale": lambda task: [noise_scale(args, task, r) for r in args.noise_policies],
         "grip_modes": lambda task: grip_modes(args, task),
         "pose_readout": lambda task: pose_readout(args, task),
+        "pose_rollout": lambda task: pose_rollout(args, task),
+        "pose_replay": lambda task: pose_replay(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -196,6 +196,20 @@ def _full_profile_recipes() -> dict[str, Recipe]:
 
 
 RECIPES |= _full_profile_recipes()
+# Against the proprioceptive shortcut the pose probes measured (results/diagnosis/): the
+# full profile's TacVLA recipe with training-only noise on the normalized state.
+RECIPES |= {
+    f"state_noise_{std:g}": Recipe(
+        "tacvla",
+        (*RECIPES["tacvla"].overrides, f"state_noise_std={std}"),
+        f"the full profile's tacvla with training-only N(0, {std:g}^2) noise on the "
+        "normalized state",
+        steps=RECIPES["tacvla"].steps,
+        lr=RECIPES["tacvla"].lr,
+        model_config=RECIPES["tacvla"].model_config,
+    )
+    for std in (0.2, 1.0)
+}
 
 
 @dataclass(frozen=True)

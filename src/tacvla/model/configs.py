@@ -185,6 +185,15 @@ class ModelConfig:
     # expert reads directly (so the pose must already be in the state token one layer
     # earlier).
     pose_auxiliary_source: PoseSource = "output"
+    # Beyond the paper (results/diagnosis/): training-only Gaussian noise of this standard
+    # deviation on the normalized proprioceptive state (its real dims; the privileged pose
+    # of diagnostic models is never noised). Against a shortcut the diagnosis measured: in
+    # demonstrations the arm's position predicts the object's (the expert always approaches
+    # it), so a policy can read where the object is from its own state, which fails once
+    # its rollouts leave the demonstrations' states. Noise makes the state a worse witness
+    # of position than the cameras. Needs state_input "token" or "expert" (the prompt's
+    # digits are written before it); 0 turns it off. Inference never adds noise.
+    state_noise_std: float = field(default=0.0, metadata=NON_NEGATIVE)
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False
@@ -214,6 +223,11 @@ class ModelConfig:
             raise ValueError(
                 f"config {self.name!r}: pose_auxiliary_weight reads the state token's output; "
                 f"set state_input='token' (got {self.state_input!r})"
+            )
+        if self.state_noise_std > 0 and self.state_input == "prompt":
+            raise ValueError(
+                f"config {self.name!r}: state_noise_std noises the projected state; set "
+                "state_input='token' or 'expert' (the prompt's digits are written before it)"
             )
         rows, cols = self.tactile.token_grid
         if rows * cols != self.tactile.num_tokens:

@@ -18,6 +18,7 @@ under `*_normalizer`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -346,7 +347,7 @@ class TacVLAPolicyModel(nn.Module):
         `config.pose_auxiliary_weight` times the pose regression's MSE when it is on.
         `noise` (B, H, A_max) and `time` (B,) are drawn when None; fixing them gives a
         deterministic loss."""
-        observation = self.make_observation(batch)
+        observation = self._noised_state(self.make_observation(batch))
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
         if tuple(actions.shape) != expected:
@@ -377,6 +378,16 @@ class TacVLAPolicyModel(nn.Module):
             assert pose_features is not None
             loss = loss + self.config.pose_auxiliary_weight * self.pose_loss(batch, pose_features)
         return loss
+
+    def _noised_state(self, observation: Observation) -> Observation:
+        """`observation` with `config.state_noise_std` * N(0, I) added to the normalized
+        proprioceptive state's real dims (training only; unchanged when it is 0)."""
+        std = self.config.state_noise_std
+        if std == 0:
+            return observation
+        dims = torch.arange(observation.state.shape[-1], device=self.device) < self.state_dim
+        noise = std * torch.randn_like(observation.state) * dims
+        return dataclasses.replace(observation, state=observation.state + noise)
 
     def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
         """MSE of the normalized object pose regressed from the state token's features
