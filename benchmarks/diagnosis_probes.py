@@ -313,7 +313,7 @@ def pose_rollout(args: Args, task: str) -> list[dict[str, Any]]:
         outcomes = []
         for seed in range(SELECTION_SEED_START, SELECTION_SEED_START + args.episodes):
             episode: list[tuple[bool, torch.Tensor, np.ndarray, np.ndarray]] = []
-            record = run_episode(policy, env, seed, model.config.action_horizon, prompt,
+            record = run_episode(policy, env, seed, method.execute_steps(model.config), prompt,
                                  on_step=functools.partial(_read_pose, model, episode))  # fmt: skip
             outcomes.append(bool(record["success"]))
             frames += [(record["success"], *frame) for frame in episode]
