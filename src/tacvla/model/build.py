@@ -79,7 +79,8 @@ def frame_encoder(config: ModelConfig) -> FrameEncoder | None:
     resolution = config.vision.image_size
 
     def encode(frames: np.ndarray) -> np.ndarray:
-        pixels = resize_with_pad(torch.from_numpy(np.ascontiguousarray(frames)), resolution)
+        # A copy: the decoded frames may be a read-only memory map, which torch warns about.
+        pixels = resize_with_pad(torch.from_numpy(np.array(frames)), resolution)
         return tower.features(pixels).numpy()  # (n, h, w, C)
 
     return FrameEncoder(f"efficientnet_lite0-{resolution}px", encode)
