@@ -41,6 +41,11 @@ def hf_text_config(g: GemmaConfig, vocab_size: int = 1) -> Any:
         head_dim=g.head_dim,
         vocab_size=vocab_size,
         rms_norm_eps=g.rms_norm_eps,
+        # The layers never read token ids; transformers' defaults (bos 2, eos 1) fall outside
+        # the action expert's vocabulary of 1 and made it warn on every model built.
+        pad_token_id=None,
+        bos_token_id=None,
+        eos_token_id=None,
     )
     if g.family == "gemma3":
         return transformers.Gemma3TextConfig(
