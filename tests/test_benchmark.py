@@ -184,6 +184,8 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
             assert fit[split]["frames"] == PROFILES["micro"].fit_frames
             assert len(fit[split]["relative_mse"]) == 7  # the simulator's action dims
         assert fit["held_out"]["datasets"] == [str(cache / "micro" / "validation" / "tight_shaft")]
+        snapshot = cache / "micro" / "train" / method / "all" / "policy_step000002"
+        assert (snapshot / "method.json").is_file()  # the profile's export_every
     from tacvla.data.collect import SEED_COLUMN
     from tacvla.data.lerobot_v3 import LeRobotV3Dataset
     from tacvla.data.seeds import VALIDATION_SEED_START

@@ -108,6 +108,7 @@ PROFILES: dict[str, Profile] = {
             eval_workers=1,
             fit_frames=2,
             validation_demos=1,
+            export_every=2,  # the snapshot path, tested
         ),
         Profile(
             name="quick",
