@@ -21,9 +21,11 @@ MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
     **{m: ("max_state_dim=32",) for m in TACVLA_FAMILY},
 }
 # The full profile's TacVLA recipe, chosen on validation rollouts (`benchmarks/recipes.py`,
-# `results/learning/`: `effnet_long` on in_box, 17/20 from zero noise at 6,000 steps): the
-# frozen ImageNet EfficientNet-Lite0 tower, the state as one projected token instead of
-# digits in the prompt, and the flow sampled from zero noise instead of N(0, I).
+# `results/learning/`: `effnet_long` on in_box, 17/20 from zero noise at step 6,000 of a
+# 9,000-step schedule): the frozen ImageNet EfficientNet-Lite0 tower, the state as one
+# projected token instead of digits in the prompt, and the flow sampled from zero noise
+# instead of N(0, I). With its own 6,000-step schedule the same recipe reached 11/20 on
+# those validation seeds (`results/learning/full_in_box/`).
 FULL_TACVLA = ("state_input=token", "sampling_noise_scale=0")
 
 
