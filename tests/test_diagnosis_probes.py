@@ -1,0 +1,39 @@
+"""The pose probes' error summary (`benchmarks/diagnosis_probes.py`): it must tell a reading
+that follows the arm from one that reads the object."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import torch
+
+_SCRIPT = Path(__file__).parents[1] / "benchmarks" / "diagnosis_probes.py"
+
+
+def _probes():
+    spec = importlib.util.spec_from_file_location("diagnosis_probes", _SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_reading_that_follows_the_gripper_correlates_with_its_offset():
+    probes = _probes()
+    generator = torch.Generator().manual_seed(0)
+    truth = torch.rand(200, 9, generator=generator) * 0.1  # m
+    gripper = torch.rand(200, 3, generator=generator) * 0.1
+    follows_arm = truth.clone()
+    follows_arm[:, :3] = gripper
+    arm = probes._pose_errors(follows_arm, truth, gripper)
+    assert all(c > 0.99 for c in arm["error_vs_gripper_offset_corr_xyz"])
+    assert arm["within_1cm_xy"] < 0.1
+
+    reads_object = truth + 0.001 * torch.randn(200, 9, generator=generator)
+    good = probes._pose_errors(reads_object, truth, gripper)
+    assert all(abs(c) < 0.3 for c in good["error_vs_gripper_offset_corr_xyz"])
+    assert good["within_1cm_xy"] == 1.0 and max(good["rmse_cm_xyz"]) < 0.2
+    assert good["truth_std_cm_xyz"] == [round(float(v) * 100, 2) for v in truth[:, :3].std(0)]
