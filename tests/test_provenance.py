@@ -21,3 +21,23 @@ def test_result_json_carries_command_and_commit(tmp_path, monkeypatch):
     assert written["provenance"]["command"] == "tacvla bench latency --json 'x y'"
     assert written["provenance"]["commit"] == git_commit()
     assert provenance("cmd")["command"] == "cmd"
+
+
+def test_changed_results_do_not_make_the_code_dirty(tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                       cwd=tmp_path, check=True, capture_output=True)  # fmt: skip
+
+    (tmp_path / "src").mkdir()
+    (tmp_path / "results").mkdir()
+    (tmp_path / "src" / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "r.json").write_text("{}\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "one")
+    head = git_commit(tmp_path / "src")
+    assert len(head) == 40 and not head.endswith("-dirty")
+    (tmp_path / "results" / "r.json").write_text('{"a": 1}\n')  # a report rewritten
+    assert git_commit(tmp_path / "src") == head
+    (tmp_path / "src" / "code.py").write_text("x = 2\n")  # the code changed
+    assert git_commit(tmp_path / "src") == head + "-dirty"

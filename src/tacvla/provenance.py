@@ -14,18 +14,23 @@ from typing import Any
 _REPO = Path(__file__).resolve().parent
 
 
-def git_commit() -> str:
-    """HEAD of the checkout this package runs from, `-dirty` when tracked files differ from
-    it (the numbers then come from uncommitted code), or "unknown" outside git."""
+def git_commit(repo: Path = _REPO) -> str:
+    """HEAD of the checkout `repo` belongs to (by default the one this package runs from),
+    `-dirty` when tracked files outside `results/` differ from it (the numbers then come
+    from uncommitted code), or "unknown" outside git. Changed results files do not count:
+    a benchmark that has written its own report must not mark its later stages dirty."""
 
     def git(*args: str) -> str:
-        result = subprocess.run(["git", *args], capture_output=True, text=True, cwd=_REPO)
+        result = subprocess.run(["git", *args], capture_output=True, text=True, cwd=repo)
         return result.stdout.strip() if result.returncode == 0 else ""
 
     commit = git("rev-parse", "HEAD")
     if not commit:
         return "unknown"
-    return commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+    changed = git(
+        "status", "--porcelain", "--untracked-files=no", "--", ":(top)", ":(top,exclude)results"
+    )
+    return commit + ("-dirty" if changed else "")
 
 
 def provenance(command: str | None = None) -> dict[str, str]:
