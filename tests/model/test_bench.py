@@ -8,6 +8,7 @@ import json
 import pytest
 
 from tacvla.model.bench import LatencyArgs, latency, main, ratio, spread, verdict
+from tacvla.model.bench_worker import TRAIN_STEP
 
 
 def test_latency_smoke_writes_spreads_and_ratios(tmp_path, capsys):
@@ -15,7 +16,7 @@ def test_latency_smoke_writes_spreads_and_ratios(tmp_path, capsys):
     latency(LatencyArgs(repeats=2, warmup=0, num_steps=1, kv=False, threads=1, json=out))
     results = json.loads(out.read_text())
     assert set(results["wall_ms"]["current"]) == {
-        "no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked",
+        "no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked", TRAIN_STEP,
     }  # fmt: skip
     for kind in ("wall_ms", "cpu_ms"):
         row = results[kind]["current"]["gate-open"]

@@ -124,61 +124,59 @@ def project_q(layer: Any, normed: torch.Tensor) -> torch.Tensor:
     return attn.q_norm(q) if hasattr(attn, "q_norm") else q
 
 
-def _project_qkv(
-    layer: JointLayer, normed: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    return (project_q(layer, normed), *project_kv(layer, normed))
-
-
 def joint_layer(
     streams: list[tuple[JointLayer, torch.Tensor, torch.Tensor | None]],
     bias: torch.Tensor,
     cos: torch.Tensor,
     sin: torch.Tensor,
     cached: tuple[torch.Tensor, torch.Tensor] | None,
-) -> tuple[list[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    keys_only: int = 0,
+) -> tuple[list[torch.Tensor | None], tuple[torch.Tensor, torch.Tensor]]:
     """Run one layer over the present streams [(layer, x (B, T_i, D_i), cond)].
 
     bias: (B, 1, sum T_i, P + sum T_i) additive mask, P = cached length (0 without a cache).
     cos, sin: (B, 1, sum T_i, hd), sin as `signed_sin` makes it. Returns the new hidden
     states and this layer's (k, v) over the cached keys and the streams' keys, for a KV
     cache.
+
+    The first `keys_only` streams give only their keys and values: no queries, attention or
+    MLP, and None for their new states. That is the last layer of a call whose prefix output
+    nothing reads (a KV-cache fill; training, where only the action expert's output counts),
+    and it leaves every other stream's output unchanged.
     """
     normed_gates = [layer.attention_input(x, cond) for layer, x, cond in streams]
-    qkvs = [
-        _project_qkv(layer, n) for (layer, _, _), (n, _) in zip(streams, normed_gates, strict=True)
+    kvs = [
+        project_kv(layer, n) for (layer, _, _), (n, _) in zip(streams, normed_gates, strict=True)
     ]
-    q = torch.cat([t[0] for t in qkvs], dim=2)  # (B, H, T, hd)
-    k = torch.cat([t[1] for t in qkvs], dim=2)  # (B, KV, T, hd)
-    v = torch.cat([t[2] for t in qkvs], dim=2)
-    q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+    k = apply_rotary(torch.cat([kv[0] for kv in kvs], dim=2), cos, sin)  # (B, KV, T, hd)
+    v = torch.cat([kv[1] for kv in kvs], dim=2)
     if cached is not None:
         k = torch.cat([cached[0], k], dim=2)  # (B, KV, P + T, hd)
         v = torch.cat([cached[1], v], dim=2)
+    new_states: list[torch.Tensor | None] = [None] * keys_only
+    queried = streams[keys_only:]
+    if not queried:
+        return new_states, (k, v)
+    first = sum(x.shape[1] for _, x, _ in streams[:keys_only])  # the first query's row
+    q = torch.cat(
+        [
+            project_q(layer, n)
+            for (layer, _, _), (n, _) in zip(queried, normed_gates[keys_only:], strict=True)
+        ],
+        dim=2,
+    )  # (B, H, T - first, hd)
+    q = apply_rotary(q, cos[:, :, first:], sin[:, :, first:])
     # Gemma scales by head_dim ** -0.5 (Gemma 3's query_pre_attn_scalar equals head_dim here).
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, enable_gqa=True)
-    out = merge_heads(out)  # (B, T, H * hd)
-    lengths = [x.shape[1] for _, x, _ in streams]
-    new_states = [
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, :, first:], enable_gqa=True)
+    out = merge_heads(out)  # (B, T - first, H * hd)
+    lengths = [x.shape[1] for _, x, _ in queried]
+    new_states += [
         layer.attention_output(x, part, gate, cond)
         for (layer, x, cond), part, (_, gate) in zip(
-            streams, out.split(lengths, dim=1), normed_gates, strict=True
+            queried, out.split(lengths, dim=1), normed_gates[keys_only:], strict=True
         )
     ]
     return new_states, (k, v)
-
-
-def keys_values_only(
-    streams: list[tuple[JointLayer, torch.Tensor, torch.Tensor | None]],
-    cos: torch.Tensor,
-    sin: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The (k, v) a `joint_layer` call would return, without its queries, attention or MLP:
-    for the last layer of a KV-cache fill, whose outputs nothing reads."""
-    kvs = [project_kv(layer, layer.attention_input(x, cond)[0]) for layer, x, cond in streams]
-    k = torch.cat([kv[0] for kv in kvs], dim=2)  # (B, KV, T, hd)
-    v = torch.cat([kv[1] for kv in kvs], dim=2)
-    return apply_rotary(k, cos, sin), v
 
 
 def mask_to_bias(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:

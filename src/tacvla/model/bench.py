@@ -7,7 +7,10 @@ Variants (each one call per round):
 - `kv-cached` / `kv-recompute`: sampling at pi0.5's token proportions (2 images x 256 tokens,
   ~200 prompt tokens, 36 tactile tokens, H = 50 action tokens) at the config's widths, with
   the prefix in a KV cache vs recomputed at every Euler step; `kv-cached-no-tactile` the
-  same without tactile tokens.
+  same without tactile tokens;
+- `train-step`: one training step (loss, backward, AdamW) of the full benchmark profile's
+  TacVLA model at batch 32 (`bench_worker.training_step`; the step the benchmark's
+  training stages repeat 6,000 times per model).
 
 Every round runs every variant once, in an order rotated from round to round, so background
 load hits them alike. Each call records wall time and CPU time (all threads of the process).
@@ -50,7 +53,7 @@ import tyro
 from tqdm import tqdm
 
 from tacvla import keys
-from tacvla.model.bench_worker import REPLY_TAG, timed_call
+from tacvla.model.bench_worker import REPLY_TAG, TRAIN_STEP, timed_call, training_step
 from tacvla.model.configs import get_config
 from tacvla.model.fakes import fake_batch
 from tacvla.model.inference import random_policy
@@ -71,7 +74,7 @@ RATIOS: dict[str, tuple[str, str, Literal["<=", ">="], float | None]] = {
     "tactile_overhead_pi05_proportions": ("kv-cached", "kv-cached-no-tactile", "<=", 1.05),
 }
 CHUNK_TARGET_MS = 10.0  # median wall time per chunk of each `tiny` variant at 1 thread
-PROFILED = ("gate-open", "kv-cached")
+PROFILED = ("gate-open", "kv-cached", TRAIN_STEP)
 WORKER = Path(__file__).with_name("bench_worker.py")
 
 
@@ -87,6 +90,7 @@ class LatencyArgs:
     action_dim: int = 7
     threads: int | None = None  # torch intra-op threads (default: torch's choice)
     kv: bool = True  # also measure the KV cache at pi0.5 token proportions
+    train: bool = True  # also time one training step of the full profile's TacVLA model
     baseline: str | None = None  # a git revision measured beside this code in the same run
     profile: bool = False  # print torch profiler tables of the current code's main variants
     note: str | None = None  # recorded in the JSON (e.g. how the machine was kept quiet)
@@ -149,6 +153,8 @@ class InProcess:
 
     def __init__(self, args: LatencyArgs) -> None:
         self.variants = _variants(args)
+        if args.train:
+            self.variants[TRAIN_STEP] = training_step()
         self.names = list(self.variants)
 
     def time(self, name: str) -> dict[str, float]:
@@ -168,6 +174,7 @@ class Worker:
             state_dim=args.state_dim,
             action_dim=args.action_dim,
             kv=args.kv,
+            train=args.train,
             threads=torch.get_num_threads(),
         )
         env = {**os.environ, "PYTHONPATH": str(src)}

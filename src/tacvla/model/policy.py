@@ -306,8 +306,18 @@ class TacVLAPolicyModel(nn.Module):
             prefix_mask = F.pad(prefix_mask, (0, suffix_tokens.shape[1]), value=False)
             mask = torch.cat([prefix_mask, suffix_mask], dim=1)  # (B, P + H, P + H)
             positions = torch.cat([prefix.positions, suffix_positions], dim=1)
+            # Only the pose head (reading the state token's output) needs the prefix output.
+            reads_prefix = (
+                self.pose_head is not None and self.config.pose_auxiliary_source != "values"
+            )
             prefix_out, out, layers_kv = self.paligemma_with_expert(
-                prefix.tokens, suffix_tokens, mask, positions, cond, key_bias=key_bias
+                prefix.tokens,
+                suffix_tokens,
+                mask,
+                positions,
+                cond,
+                key_bias=key_bias,
+                prefix_output=reads_prefix,
             )
             if self.pose_head is not None:
                 pose_features = self._pose_features(prefix, prefix_out, layers_kv)
@@ -322,9 +332,10 @@ class TacVLAPolicyModel(nn.Module):
     ) -> torch.Tensor:
         """(B, F): what the pose head reads of the state token (`pose_auxiliary_source`)."""
         index = prefix.state_token_index
-        assert prefix_out is not None and index is not None
+        assert index is not None
         if self.config.pose_auxiliary_source == "values":  # what the action expert reads of it
             return layers_kv[-1][1][:, :, index].flatten(1)  # (B, KV * hd)
+        assert prefix_out is not None
         return prefix_out[:, index]  # (B, D)
 
     # --- training --------------------------------------------------------------------------

@@ -11,7 +11,6 @@ from torch import nn
 from tacvla.model.attention import (
     KVCache,
     joint_layer,
-    keys_values_only,
     mask_to_bias,
     rotary_for_heads,
 )
@@ -48,8 +47,9 @@ class PaliGemmaWithExpert(nn.Module):
         positions: (B, P + S). cond: (B, De) time embedding (needed with a suffix).
         key_bias: (B, C + P + S) additive logits per key, for every query (the graded gate's
         log g on the tactile keys), or None.
-        prefix_output=False (a prefix-only KV-cache fill): the last layer computes only its
-        keys and values, and the prefix output is None (pi0.5 reads only the cache).
+        prefix_output=False: the prefix's last layer computes only its keys and values, and
+        the prefix output is None. A KV-cache fill reads only the cache (as pi0.5), and
+        training only the suffix output, which this leaves unchanged.
         Returns (prefix out, suffix out after the adaptive final norm, per-layer (k, v) of
         everything attended: a prefix-only call's result is the KV cache for later calls).
         """
@@ -67,22 +67,28 @@ class PaliGemmaWithExpert(nn.Module):
             for theta in set(self.rope_thetas)
         }
         new_cache: KVCache = []
-        kv_only = suffix is None and not prefix_output
+        states: list[torch.Tensor | None] = list(hidden)
+        last = len(self.rope_thetas) - 1
         for i, theta in enumerate(self.rope_thetas):
             streams: list[tuple[Any, torch.Tensor, torch.Tensor | None]] = []
             if prefix is not None:
-                streams.append((backbone_layers[i], hidden[0], None))
+                streams.append((backbone_layers[i], _present(states[0]), None))
             if suffix is not None:
-                streams.append((expert_layers[i], hidden[-1], cond))
+                streams.append((expert_layers[i], _present(states[-1]), cond))
             cached = None if kv_cache is None else kv_cache[i]
-            if kv_only and i == len(self.rope_thetas) - 1:
-                new_cache.append(keys_values_only(streams, *tables[theta]))
-                return None, None, new_cache
-            hidden, kv = joint_layer(streams, bias, *tables[theta], cached)
+            # Without a prefix output, the prefix's last layer gives only keys and values.
+            keys_only = int(prefix is not None and not prefix_output and i == last)
+            states, kv = joint_layer(streams, bias, *tables[theta], cached, keys_only)
             new_cache.append(kv)
-        prefix_out = hidden[0] if prefix is not None else None
+        prefix_out = states[0] if prefix is not None else None
         suffix_out = None
         if suffix is not None:
             assert cond is not None
-            suffix_out, _ = self.gemma_expert.model.norm(hidden[-1], cond)
+            suffix_out, _ = self.gemma_expert.model.norm(_present(states[-1]), cond)
         return prefix_out, suffix_out, new_cache
+
+
+def _present(state: torch.Tensor | None) -> torch.Tensor:
+    # A stream's hidden state: None only after its keys-only last layer, read by nothing.
+    assert state is not None
+    return state
