@@ -48,7 +48,7 @@ def training_step() -> Any:
     from tacvla.task_facts import IN_BOX
 
     torch.manual_seed(0)
-    model = get_method("tacvla").build_model(
+    model: Any = get_method("tacvla").build_model(
         fake_stats(17, 7), "tiny-effnet", TRAIN_STEP_OVERRIDES
     )  # in-box's 17 state and 7 action dims
     config = model.config
