@@ -224,7 +224,7 @@ def _tacvla_chunking(config: Any) -> Chunking:
 def _tacvla_frame_encoder(config: Any) -> Any:
     from tacvla.model.build import frame_encoder
 
-    return frame_encoder(config)
+    return frame_encoder(config.vision)
 
 
 def _tacvla_trains_on_pose(config: Any) -> bool:
@@ -315,6 +315,16 @@ def _dp3_config(config_name: str, overrides: Mapping[str, Any]) -> Any:
     return resolve_config(DP3_CONFIGS, config_name, overrides)
 
 
+def _diffusion_policy_frame_encoder(config: Any) -> Any:
+    # `dp_effnet`: the frozen tower's cells, cached per frame as for tiny-effnet.
+    if config.vision != "efficientnet_lite0":
+        return None
+    from tacvla.model.build import frame_encoder
+    from tacvla.model.configs import EFFICIENTNET_VISION
+
+    return frame_encoder(EFFICIENTNET_VISION)
+
+
 def _baseline_chunking(config: Any) -> Chunking:
     return Chunking(config.n_obs_steps, config.horizon, config.execute_steps)
 
@@ -356,6 +366,7 @@ register(
         wrap=_wrap_baseline,
         resolve_config=_diffusion_policy_config,
         chunking=_baseline_chunking,
+        frame_encoder=_diffusion_policy_frame_encoder,
     )
 )
 register(

@@ -56,14 +56,12 @@ def test_tower_is_frozen_and_keeps_its_batch_norm_statistics(effnet_model, make_
 
 
 def test_cached_cells_give_the_model_what_it_computes_from_frames(effnet_model, make_batch):
-    encoder = frame_encoder(effnet_model.config)
-    assert encoder is not None and frame_encoder(get_config("tiny")) is None
+    encoder = frame_encoder(effnet_model.config.vision)
+    assert encoder is not None and frame_encoder(get_config("tiny").vision) is None
     batch = make_batch(effnet_model)
     cached = dict(batch)
     for cam in effnet_model.config.cameras:
-        frames = (
-            batch.pop(keys.image_key(cam)).numpy() if False else cached.pop(keys.image_key(cam))
-        )
+        frames = cached.pop(keys.image_key(cam))
         cells = encoder.encode(frames.numpy()).astype(np.float16)  # as the cache stores them
         cached[keys.image_feature_key(cam)] = torch.from_numpy(cells)
     noise = torch.randn(2, effnet_model.config.action_horizon, effnet_model.config.max_action_dim)

@@ -4,13 +4,22 @@ Chi et al., "Diffusion Policy", RSS 2023, with the paper's tactile protocol: per
 step, each camera through its own ResNet18 (GroupNorm, spatial softmax), the normalized
 state, and the tactile map through `TactileEncoder` are concatenated; the T steps
 together are the U-Net's global (FiLM) condition.
+
+`vision="efficientnet_lite0"` (`dp_effnet`) replaces the ResNets, trained from scratch, by
+one frozen ImageNet EfficientNet-Lite0 read at its stride-16 map, with spatial-softmax
+keypoints per camera on top: the stand-in for the ImageNet-pretrained ResNet18 the public
+code offers, where no torchvision weights can be had. Frozen, its cells are computed once
+per recorded frame (`tacvla.data.features`, shared with `tiny-effnet`); training reads those
+(`keys.image_feature_key`), deployment the raw images. Cached cells cannot be randomly
+cropped, so this variant trains without Diffusion Policy's crop augmentation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from einops import rearrange
@@ -25,8 +34,11 @@ from tacvla.baselines.config import (
 )
 from tacvla.baselines.encoders import TactileEncoder
 from tacvla.baselines.normalize import MinMaxNormalizer, feature_size
-from tacvla.baselines.policy import DiffusionBaseline, FrameSpec
-from tacvla.baselines.vision import ImageEncoder
+from tacvla.baselines.policy import CachedSpec, DiffusionBaseline, FrameSpec
+from tacvla.baselines.vision import ImageEncoder, PretrainedCellsEncoder
+from tacvla.model.configs import EFFICIENTNET_VISION
+from tacvla.model.efficientnet_lite import EfficientNetLite0, load_efficientnet_lite0
+from tacvla.model.preprocess import resize_with_pad
 
 
 @dataclass(frozen=True)
@@ -39,6 +51,9 @@ class DiffusionPolicyConfig:
     n_obs_steps: int = 2
     execute_steps: int = 8
     cameras: tuple[str, ...] = keys.CAMERAS
+    # "efficientnet_lite0": the frozen pretrained tower; the image and crop sizes and the
+    # ResNet width are then unused (it reads `EFFICIENTNET_VISION`'s 96 px, uncropped).
+    vision: Literal["resnet18", "efficientnet_lite0"] = "resnet18"
     image_size: int = 84  # frames are resized to this square size (no-op when equal)...
     crop_size: int = 76  # ...then cropped (random in training, centred in eval)
     resnet_width: int = 64
@@ -63,6 +78,10 @@ CONFIGS: dict[str, DiffusionPolicyConfig] = {
         unet=UnetConfig(down_dims=(64, 128, 256), step_embed_dim=64),
     ),
 }
+# `dp_small` on the frozen ImageNet tower's cells, with 32 keypoints of its 112 channels.
+CONFIGS["dp_effnet"] = dataclasses.replace(
+    CONFIGS["dp_small"], vision="efficientnet_lite0", num_keypoints=32
+)
 
 
 class ImageTactileEncoder(nn.Module):
@@ -76,19 +95,23 @@ class ImageTactileEncoder(nn.Module):
         self.tactile_normalizer = MinMaxNormalizer.scalar_from_stats(
             stats, keys.TACTILE, config.tactile.default_range
         )
-        # one ResNet per camera, as the public code (share_rgb_model=False)
-        self.image_encoders = nn.ModuleDict(
-            {
-                camera: ImageEncoder(
+        self.image_encoders = nn.ModuleDict()
+        self.frozen_tower: EfficientNetLite0 | None = None
+        if config.vision == "efficientnet_lite0":
+            self.frozen_tower = load_efficientnet_lite0().requires_grad_(False)
+            for camera in config.cameras:
+                self.image_encoders[camera] = PretrainedCellsEncoder(
+                    EFFICIENTNET_VISION.width, config.num_keypoints, config.image_feature_dim
+                )
+        else:  # one ResNet per camera, as the public code (share_rgb_model=False)
+            for camera in config.cameras:
+                self.image_encoders[camera] = ImageEncoder(
                     config.image_size,
                     config.crop_size,
                     config.resnet_width,
                     config.num_keypoints,
                     config.image_feature_dim,
                 )
-                for camera in config.cameras
-            }
-        )
         self.tactile_encoder = TactileEncoder(config.tactile.channels, config.tactile.feature_dim)
         per_step = (
             len(config.cameras) * config.image_feature_dim
@@ -97,18 +120,33 @@ class ImageTactileEncoder(nn.Module):
         )
         self.cond_dim = config.n_obs_steps * per_step
 
+    def train(self, mode: bool = True) -> ImageTactileEncoder:
+        super().train(mode)
+        if self.frozen_tower is not None:
+            self.frozen_tower.eval()  # frozen: batch norm keeps the ImageNet statistics
+        return self
+
     def frame_spec(self) -> FrameSpec:
         spec: FrameSpec = {keys.image_key(c): ((None, None, 3), torch.uint8) for c in self.cameras}
         spec[keys.STATE] = ((self.state_dim,), torch.float32)
         spec[keys.TACTILE] = (keys.TACTILE_SHAPE, torch.float32)
         return spec
 
+    def cached_spec(self) -> CachedSpec:
+        if self.frozen_tower is None:
+            return {}
+        cells = EFFICIENTNET_VISION.image_size // EFFICIENTNET_VISION.patch_size
+        shape = (cells, cells, EFFICIENTNET_VISION.width)
+        return {
+            keys.image_key(c): (keys.image_feature_key(c), (shape, torch.float32))
+            for c in self.cameras
+        }
+
     def forward(self, observations: Mapping[str, Tensor]) -> Tensor:
         batch = observations[keys.STATE].shape[0]
         features = []
         for camera, encoder in self.image_encoders.items():
-            images = observations[keys.image_key(camera)].float() / 127.5 - 1.0  # [-1, 1]
-            features.append(encoder(rearrange(images, "b t h w c -> (b t) c h w")))
+            features.append(encoder(self._camera_input(observations, camera)))
         tactile = self.tactile_normalizer(observations[keys.TACTILE])
         features.append(self.tactile_encoder(rearrange(tactile, "b t r c -> (b t) r c")))
         state = self.state_normalizer(observations[keys.STATE])
@@ -116,15 +154,28 @@ class ImageTactileEncoder(nn.Module):
         per_step = torch.cat(features, dim=-1)  # (B*T, D)
         return rearrange(per_step, "(b t) d -> b (t d)", b=batch)
 
+    def _camera_input(self, observations: Mapping[str, Tensor], camera: str) -> Tensor:
+        # (B*T, 3, H, W) images in [-1, 1] for a ResNet; (B*T, C, h, w) frozen-tower cells,
+        # cached or computed here from the frames exactly as the cache computes them.
+        cached = observations.get(keys.image_feature_key(camera))
+        if cached is not None:
+            return rearrange(cached, "b t h w c -> (b t) c h w")
+        frames = rearrange(observations[keys.image_key(camera)], "b t h w c -> (b t) h w c")
+        if self.frozen_tower is None:
+            return rearrange(frames.float() / 127.5 - 1.0, "n h w c -> n c h w")
+        pixels = resize_with_pad(frames, EFFICIENTNET_VISION.image_size)
+        with torch.no_grad():
+            return self.frozen_tower.features(pixels, EFFICIENTNET_VISION.patch_size)
+
 
 def build_diffusion_policy(
     config: str | DiffusionPolicyConfig,
     stats: Mapping[str, Mapping[str, Any]],
     **overrides: Any,
 ) -> DiffusionBaseline:
-    """Diffusion Policy + tactile from a registry name (`dp_default`, `dp_small`) or config,
-    normalization `stats` ({key: {"min", "max", ...}} for action and state; tactile
-    optional) and field overrides."""
+    """Diffusion Policy + tactile from a registry name (`dp_default`, `dp_small`, `dp_effnet`)
+    or config, normalization `stats` ({key: {"min", "max", ...}} for action and state;
+    tactile optional) and field overrides."""
     config = resolve_config(CONFIGS, config, overrides)
     action_dim = feature_size(stats, keys.ACTION)
     return DiffusionBaseline(

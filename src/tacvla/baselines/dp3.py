@@ -26,7 +26,7 @@ from tacvla.baselines.config import (
 )
 from tacvla.baselines.encoders import PointCloudEncoder, TactileEncoder, mlp
 from tacvla.baselines.normalize import MinMaxNormalizer, feature_size
-from tacvla.baselines.policy import DiffusionBaseline, FrameSpec
+from tacvla.baselines.policy import CachedSpec, DiffusionBaseline, FrameSpec
 
 # DP3's public scheduler: DDIM, 100 train / 10 inference steps, predicting the clean sample.
 DP3_NOISE = NoiseConfig(scheduler="ddim", inference_steps=10, prediction_type="sample")
@@ -83,6 +83,9 @@ class PointTactileEncoder(nn.Module):
         self.tactile_encoder = TactileEncoder(config.tactile.channels, config.tactile.feature_dim)
         per_step = config.point_feature_dim + config.state_hidden[-1] + config.tactile.feature_dim
         self.cond_dim = config.n_obs_steps * per_step
+
+    def cached_spec(self) -> CachedSpec:
+        return {}  # no frozen tower: every input is read as recorded
 
     def frame_spec(self) -> FrameSpec:
         return {

@@ -32,6 +32,8 @@ FrameShape = tuple[int | None, ...]
 STATS_KEYS = (keys.ACTION, keys.STATE, keys.TACTILE, keys.POINT_CLOUD)
 BOUNDS = ("min", "max")
 FrameSpec = dict[str, tuple[FrameShape, torch.dtype]]
+# A frame key -> (the key of what stands in for it when cached, that frame's shape and dtype).
+CachedSpec = dict[str, tuple[str, tuple[FrameShape, torch.dtype]]]
 
 
 class ObservationEncoder(Protocol):
@@ -42,6 +44,11 @@ class ObservationEncoder(Protocol):
 
     def frame_spec(self) -> FrameSpec:
         """key -> (shape of one frame, dtype) for every observation key it reads."""
+        ...
+
+    def cached_spec(self) -> CachedSpec:
+        """The frame keys a batch may replace by cached features (a frozen image tower's
+        cells, `tacvla.data.features`): training reads those, deployment the frames."""
         ...
 
     def __call__(self, observations: Mapping[str, Tensor]) -> Tensor:
@@ -133,7 +140,10 @@ class DiffusionBaseline(nn.Module):
         device = next(self.parameters()).device
         observations: dict[str, Tensor] = {}
         batch_size = None
+        cached = self.encoder.cached_spec()
         for key, (frame, dtype) in self.frame_spec().items():
+            if key not in batch and key in cached and cached[key][0] in batch:
+                key, (frame, dtype) = cached[key]  # e.g. a camera's cached cells
             shape = (batch_size, self.n_obs_steps, *frame)
             observations[key] = checked_tensor(batch, key, shape, device, dtype)
             batch_size = observations[key].shape[0]

@@ -1,4 +1,6 @@
-"""Diffusion Policy's image encoder: a ResNet18 with GroupNorm and spatial-softmax keypoints.
+"""Diffusion Policy's image encoders: a ResNet18 with GroupNorm and spatial-softmax keypoints,
+or (`dp_effnet`) spatial-softmax keypoints over the cells of a frozen, ImageNet-pretrained
+EfficientNet-Lite0.
 
 Written here (torchvision cannot be installed beside this torch). As in the public
 robomimic-based encoder, BatchNorm is replaced by GroupNorm (channels // 16 groups), because
@@ -134,3 +136,18 @@ class ImageEncoder(nn.Module):
         batch = torch.arange(n, device=images.device)[:, None, None]
         # advanced indexing around the channel slice puts the indexed axes first
         return rearrange(images[batch, :, rows, cols], "n h w c -> n c h w")
+
+
+class PretrainedCellsEncoder(nn.Module):
+    """One camera's (N, C, h, w) cells of a frozen pretrained CNN -> (N, feature_dim): spatial
+    softmax keypoints, then linear, as `ImageEncoder` reads its ResNet's map (robomimic's
+    VisualCore on a pretrained trunk). The trunk itself is shared and frozen
+    (`ImageTactileEncoder`), so its cells can be cached once per recorded frame."""
+
+    def __init__(self, channels: int, num_keypoints: int, feature_dim: int) -> None:
+        super().__init__()
+        self.pool = SpatialSoftmax(channels, num_keypoints)
+        self.project = nn.Linear(2 * num_keypoints, feature_dim)
+
+    def forward(self, cells: Tensor) -> Tensor:
+        return self.project(self.pool(cells))

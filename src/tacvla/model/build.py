@@ -24,7 +24,7 @@ from tacvla.checkpoint import (
     save_checkpoint,
 )
 from tacvla.config_fields import config_from_dict
-from tacvla.model.configs import ModelConfig, get_config
+from tacvla.model.configs import ModelConfig, VisionConfig, get_config
 from tacvla.model.normalize import Stats
 from tacvla.model.policy import TacVLAPolicyModel
 
@@ -66,17 +66,17 @@ def build_policy_model(
     return TacVLAPolicyModel(apply_overrides(base, overrides), stats)
 
 
-def frame_encoder(config: ModelConfig) -> FrameEncoder | None:
-    """What `tacvla.data.features` caches per recorded frame for a config whose vision tower
-    is frozen (the tower's cells after the model's own resizing), or None (SigLIP trains)."""
-    if config.vision.encoder != "efficientnet_lite0":
+def frame_encoder(vision: VisionConfig) -> FrameEncoder | None:
+    """What `tacvla.data.features` caches per recorded frame for a frozen vision tower (the
+    tower's cells after the model's own resizing), or None (SigLIP trains)."""
+    if vision.encoder != "efficientnet_lite0":
         return None
     from tacvla.data.features import FrameEncoder
     from tacvla.model.backbone import FrozenCNNTower
     from tacvla.model.preprocess import resize_with_pad
 
-    tower = FrozenCNNTower(config.vision).eval()
-    resolution = config.vision.image_size
+    tower = FrozenCNNTower(vision).eval()
+    resolution = vision.image_size
 
     def encode(frames: np.ndarray) -> np.ndarray:
         # A copy: the decoded frames may be a read-only memory map, which torch warns about.

@@ -78,6 +78,20 @@ class VisionConfig:
         return (self.image_size // self.patch_size) ** 2
 
 
+# The frozen ImageNet EfficientNet-Lite0 on the simulator's 96 px frames (6 x 6 cells per
+# camera): `tiny-effnet`'s tower, and the Diffusion Policy baseline's pretrained encoder
+# (`dp_effnet`), so both read the same cached cells.
+EFFICIENTNET_VISION = VisionConfig(
+    width=CNN_CHANNELS,
+    depth=0,
+    mlp_dim=0,
+    num_heads=1,
+    image_size=96,
+    patch_size=CNN_STRIDE,
+    encoder="efficientnet_lite0",
+)
+
+
 @dataclass(frozen=True)
 class GemmaConfig:
     """One Gemma-style transformer (the language backbone or the action expert).
@@ -355,16 +369,8 @@ def _tiny() -> ModelConfig:
 
 def _tiny_effnet() -> ModelConfig:
     # `tiny` with a pretrained, frozen EfficientNet-Lite0 reading the 96 px frames the
-    # simulator records (6 x 6 cells per camera), features cached once per frame.
-    vision = VisionConfig(
-        width=CNN_CHANNELS,
-        depth=0,
-        mlp_dim=0,
-        num_heads=1,
-        image_size=96,
-        patch_size=CNN_STRIDE,
-        encoder="efficientnet_lite0",
-    )
+    # simulator records, features cached once per frame.
+    vision = EFFICIENTNET_VISION
     return _tiny().replace(name="tiny-effnet", vision=vision)
 
 
