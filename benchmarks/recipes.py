@@ -2,6 +2,7 @@
 
     python benchmarks/recipes.py train privileged_mlp pixels_state_token --tasks tight_shaft
     python benchmarks/recipes.py eval privileged_mlp pixels_state_token --follow
+    python benchmarks/recipes.py fit dp_effnet --tasks in_box
     python benchmarks/recipes.py report --out results/diagnosis privileged_mlp ...
 
 A recipe is a method, model overrides and a training budget, trained per task on the
@@ -13,7 +14,10 @@ here never looks at the benchmark's evaluation. Both stages resume (training fro
 checkpoint, rollouts per episode); `eval --follow` waits for snapshots as training writes
 them, so the two stages can run side by side on the two cores.
 
-`report` writes `results.md` (success per snapshot and task, k/N with 95% Wilson intervals),
+`fit` scores every snapshot's open-loop fit as the benchmark does (`tacvla.evaluate.open_loop`,
+64 frames): on the training demonstrations and on the held-out ones the benchmark's fit
+stage uses (`--held-out-dir`, seeds from 500,000). `report` writes `results.md` (success per
+snapshot and task, k/N with 95% Wilson intervals, and the fit where scored),
 `learning_curves.png` and `summary.json` (commit and command) to `--out`.
 """
 
@@ -191,11 +195,20 @@ def _full_profile_recipes() -> dict[str, Recipe]:
             lr=full.learning_rates.get(m),
             model_config=full.model_configs.get(m),
         )
-        for m in TACVLA_FAMILY
+        for m in (*TACVLA_FAMILY, "diffusion_policy")
     }
 
 
 RECIPES |= _full_profile_recipes()
+# Diffusion Policy on a pretrained encoder (the issue's alternative to its from-scratch
+# ResNets, which fit no better than the mean action): the full profile's budget and sampler.
+RECIPES["dp_effnet"] = Recipe(
+    "diffusion_policy",
+    RECIPES["diffusion_policy"].overrides,
+    "Diffusion Policy on the frozen ImageNet EfficientNet-Lite0's cached cells",
+    steps=RECIPES["diffusion_policy"].steps,
+    model_config="dp_effnet",
+)
 # Against the proprioceptive shortcut the pose probes measured (results/diagnosis/): the
 # full profile's TacVLA recipe with training-only noise on the normalized state.
 RECIPES |= {
@@ -215,12 +228,15 @@ RECIPES |= {
 @dataclass(frozen=True)
 class Args:
     stage: tyro.conf.Positional[str]
-    """train, eval or report."""
+    """train, eval, fit or report."""
     recipes: tyro.conf.Positional[tuple[str, ...]]
     tasks: tuple[str, ...] = ("tight_shaft", "in_box")
     episodes: int = 10
     export_every: int = 1000
     data_dir: str = "cache/benchmark/full/data"
+    held_out_dir: str = "cache/benchmark/full/validation"
+    """fit: the held-out demonstrations (the benchmark's fit stage's)."""
+    fit_frames: int = 64
     cache_dir: str = "cache/recipes"
     out: str = "results/learning"
     follow: bool = False
@@ -318,6 +334,42 @@ def evaluate_snapshots(args: Args) -> None:
         time.sleep(30)
 
 
+def fit_path(out: Path, step: int) -> Path:
+    return out / f"fit_step{step:06d}.json"
+
+
+def fit_snapshots(args: Args) -> None:
+    import torch
+
+    from tacvla.evaluate.open_loop import method_open_loop_fit
+    from tacvla.methods import load_exported
+
+    torch.set_num_threads(args.threads)
+    for name, task in itertools.product(args.recipes, args.tasks):
+        out = run_dir(args, name, task)
+        for step, policy in _snapshots(out):
+            target = fit_path(out, step)
+            if target.is_file():
+                continue
+            print(f"== fit {name} on {task} at step {step}", flush=True)
+            method, model = load_exported(policy)
+            record: dict[str, object] = {"frames": args.fit_frames, "commit": git_commit()}
+            for split, root in (("train", args.data_dir), ("held_out", args.held_out_dir)):
+                scored = method_open_loop_fit(
+                    method, model, Path(root) / task, frames=args.fit_frames
+                )
+                record[split] = scored.mean
+            target.write_text(json.dumps(record) + "\n")
+
+
+def _fit_cell(run: Path, step: int) -> str:
+    path = fit_path(run, step)
+    if not path.is_file():
+        return "-"
+    scored = json.loads(path.read_text())
+    return f"{scored['train']:.2f} / {scored['held_out']:.2f}"
+
+
 def report(args: Args) -> None:
     import matplotlib
 
@@ -337,10 +389,18 @@ def report(args: Args) -> None:
                 continue
             k, n = sum(r.success for r in records), len(records)
             low, high = wilson_interval(k, n)
-            points.append({"step": step, "successes": k, "episodes": n})
+            fit = fit_path(run, step)
+            points.append(
+                {
+                    "step": step,
+                    "successes": k,
+                    "episodes": n,
+                    "fit": json.loads(fit.read_text()) if fit.is_file() else None,
+                }
+            )
             rows.append(
                 f"| {_label(name, scale)} | {task} | {step} | {k}/{n} {100 * k / n:.0f}% "
-                f"[{100 * low:.0f}, {100 * high:.0f}] |"
+                f"[{100 * low:.0f}, {100 * high:.0f}] | {_fit_cell(run, step)} |"
             )
         seconds = run / "train_seconds.json"
         curves[(_label(name, scale), task)] = {
@@ -367,7 +427,16 @@ def report(args: Args) -> None:
             f"| {' '.join(r.overrides) or '-'} | {r.steps} "
             f"| {r.batch_size} | {r.ema_decay or '-'} |"
         )
-    lines += ["", "| recipe | task | step | success |", "|---|---|---|---|", *rows, ""]
+    lines += [
+        "",
+        "Fit: open-loop relative MSE on the training / held-out demonstrations (0 reproduces "
+        "them, 1 is the mean action), where `fit` scored it.",
+        "",
+        "| recipe | task | step | success | fit |",
+        "|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
     (out / "results.md").write_text("\n".join(lines) + "\n")
     summary = {
         "command": command,
@@ -409,7 +478,7 @@ def main() -> None:
     unknown = sorted(set(args.recipes) - set(RECIPES))
     if unknown:
         raise SystemExit(f"unknown recipes {unknown}; known: {sorted(RECIPES)}")
-    stages = {"train": train, "eval": evaluate_snapshots, "report": report}
+    stages = {"train": train, "eval": evaluate_snapshots, "fit": fit_snapshots, "report": report}
     if args.stage not in stages:
         raise SystemExit(f"unknown stage {args.stage!r}; expected one of {sorted(stages)}")
     stages[args.stage](args)
