@@ -24,6 +24,9 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
 - `pose_rollout`: the same reading on the frames where those policies re-plan in their own
   rollouts (validation seeds, zero noise), split by outcome and by contact: whether
   localization survives the states the policy itself drives into.
+- `dp_samplers`: a trained Diffusion Policy's open-loop fit (as the benchmark scores it) on
+  its training and held-out demonstrations, under each of `samplers` with the same
+  weights: what the sampler, not the training, costs the fit.
 """
 
 from __future__ import annotations
@@ -71,6 +74,11 @@ class Args:
     heldout_dir: str = "cache/heldout_pose"
     pose_frames: int = 256
     probes: tuple[str, ...] = ("replay", "execute_steps", "noise_scale", "grip_modes")
+    dp_policy: str = "cache/benchmark/full/train/diffusion_policy/{task}/policy"
+    dp_held_out_dir: str = "cache/benchmark/full/validation"
+    samplers: tuple[str, ...] = ("ddim:10", "ddpm:10", "ddpm:25", "ddpm:100")
+    """scheduler:steps for `dp_samplers`"""
+    fit_frames: int = 64
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -337,6 +345,38 @@ def pose_rollout(args: Args, task: str) -> list[dict[str, Any]]:
     return results
 
 
+def with_sampler(model: Any, sampler: str) -> Any:
+    """A diffusion baseline `model` sampling with `sampler` ("ddpm:10": scheduler:steps);
+    its weights are untouched (training noise is the same for both schedulers)."""
+    from tacvla.baselines.diffusion_head import make_scheduler
+
+    scheduler, steps = sampler.split(":")
+    head = model.head
+    head.noise_config = dataclasses.replace(
+        head.noise_config, scheduler=scheduler, inference_steps=int(steps)
+    )
+    head.scheduler = make_scheduler(head.noise_config)
+    return model
+
+
+def dp_samplers(args: Args, task: str) -> dict[str, Any]:
+    from tacvla.evaluate.open_loop import method_open_loop_fit
+
+    policy = args.dp_policy.format(task=task)
+    scores: dict[str, Any] = {"policy": policy}
+    for sampler in args.samplers:
+        method, model = load_exported(policy)
+        with_sampler(model, sampler)
+        scores[sampler] = {
+            split: round(method_open_loop_fit(method, model, root, frames=args.fit_frames).mean, 3)
+            for split, root in (
+                ("train", Path(args.data_dir) / task),
+                ("held_out", Path(args.dp_held_out_dir) / task),
+            )
+        }
+    return scores
+
+
 def main() -> None:
     args = tyro.cli(Args)
     torch.set_num_threads(1)
@@ -349,6 +389,7 @@ def main() -> None:
         "pose_readout": lambda task: pose_readout(args, task),
         "pose_rollout": lambda task: pose_rollout(args, task),
         "pose_replay": lambda task: pose_replay(args, task),
+        "dp_samplers": lambda task: dp_samplers(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -378,33 +378,33 @@ def report(args: Args) -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, curves = [], {}
+    rows, curves, fits = [], {}, {}
     labels = [(name, scale) for name in args.recipes for scale in _scales(name)]
     for (name, scale), task in itertools.product(labels, args.tasks):
         run = run_dir(args, name, task)
         points = []
         for step, _ in _snapshots(run):
             records = read_records(eval_dir(run, step, scale) / EPISODES_FILE)
-            if not records:
+            fit = fit_path(run, step)
+            if not records and not fit.is_file():
                 continue
             k, n = sum(r.success for r in records), len(records)
-            low, high = wilson_interval(k, n)
-            fit = fit_path(run, step)
-            points.append(
-                {
-                    "step": step,
-                    "successes": k,
-                    "episodes": n,
-                    "fit": json.loads(fit.read_text()) if fit.is_file() else None,
-                }
-            )
+            success = "-"
+            if records:
+                low, high = wilson_interval(k, n)
+                success = f"{k}/{n} {100 * k / n:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
+                points.append({"step": step, "successes": k, "episodes": n})
+            if fit.is_file():
+                fits.setdefault((_label(name, scale), task), []).append(
+                    {"step": step, **json.loads(fit.read_text())}
+                )
             rows.append(
-                f"| {_label(name, scale)} | {task} | {step} | {k}/{n} {100 * k / n:.0f}% "
-                f"[{100 * low:.0f}, {100 * high:.0f}] | {_fit_cell(run, step)} |"
+                f"| {_label(name, scale)} | {task} | {step} | {success} | {_fit_cell(run, step)} |"
             )
         seconds = run / "train_seconds.json"
         curves[(_label(name, scale), task)] = {
             "points": points,
+            "fit": fits.get((_label(name, scale), task), []),
             "train_seconds": json.loads(seconds.read_text()) if seconds.is_file() else None,
         }
     command = "python benchmarks/recipes.py " + shlex.join(sys.argv[1:])

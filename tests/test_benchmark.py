@@ -81,6 +81,52 @@ def test_a_cache_refuses_other_settings_but_shares_per_task_subsets(tmp_path):
         check_cache(dataclasses.replace(per_task, train_steps=10), tmp_path / "per_task")
 
 
+def test_a_methods_own_settings_may_change_until_it_has_stages(tmp_path):
+    import json
+
+    from tacvla.benchmark.cache import check_cache
+
+    profile = PROFILES["full"]
+    cache = tmp_path / "full"
+    check_cache(profile, cache)
+    changed = {**profile.model_overrides, "diffusion_policy": ("noise.inference_steps=25",)}
+    other = dataclasses.replace(profile, model_overrides=changed)
+    check_cache(other, cache)  # no Diffusion Policy stage yet: the new settings are stamped
+    (cache / "train" / "diffusion_policy" / "in_box").mkdir(parents=True)
+    check_cache(other, cache)  # the same settings again
+    with pytest.raises(SystemExit, match="holds diffusion_policy stages"):
+        check_cache(profile, cache)
+    (cache / "train" / "tacvla" / "in_box").mkdir(parents=True)
+    rates = {**profile.learning_rates, "no_tactile": 1e-3}  # a method without stages
+    check_cache(dataclasses.replace(other, learning_rates=rates), cache)
+    with pytest.raises(SystemExit, match="holds tacvla stages"):
+        configs = {**profile.model_configs, "tacvla": "tiny"}
+        check_cache(dataclasses.replace(other, model_configs=configs), cache)
+    stamp = json.loads((cache / "profile.json").read_text())
+    assert stamp["methods"]["no_tactile"]["learning_rate"] == 1e-3
+    assert stamp["methods"]["diffusion_policy"]["model_overrides"] == ["noise.inference_steps=25"]
+
+
+def test_a_stamp_of_the_earlier_flat_layout_still_reads(tmp_path):
+    import json
+
+    from tacvla.benchmark.cache import check_cache
+
+    profile = PROFILES["full"]
+    cache = tmp_path / "full"
+    ignored = ("methods", "eval_workers", "fit_frames", "validation_demos", "tasks")
+    flat = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
+    cache.mkdir()
+    (cache / "profile.json").write_text(json.dumps(flat, indent=2, sort_keys=True))
+    (cache / "train" / "tacvla" / "in_box").mkdir(parents=True)
+    check_cache(profile, cache)  # same settings: accepted, restamped in the new layout
+    assert "settings" in json.loads((cache / "profile.json").read_text())
+    (cache / "profile.json").write_text(json.dumps(flat, indent=2, sort_keys=True))
+    configs = {**profile.model_configs, "tacvla": "tiny"}
+    with pytest.raises(SystemExit, match="holds tacvla stages"):
+        check_cache(dataclasses.replace(profile, model_configs=configs), cache)
+
+
 def test_summary_and_tables_from_episode_records(tmp_path):
     profile = dataclasses.replace(PROFILES["micro"], tasks=("tight_shaft", "in_box"))
     cache = tmp_path / "cache"

@@ -1,5 +1,6 @@
-"""The pose probes' error summary (`benchmarks/diagnosis_probes.py`): it must tell a reading
-that follows the arm from one that reads the object."""
+"""The probes' helpers (`benchmarks/diagnosis_probes.py`): the pose error summary must tell a
+reading that follows the arm from one that reads the object, and the sampler swap must
+change how a diffusion baseline samples without touching its weights."""
 
 from __future__ import annotations
 
@@ -37,3 +38,21 @@ def test_a_reading_that_follows_the_gripper_correlates_with_its_offset():
     assert all(abs(c) < 0.3 for c in good["error_vs_gripper_offset_corr_xyz"])
     assert good["within_1cm_xy"] == 1.0 and max(good["rmse_cm_xyz"]) < 0.2
     assert good["truth_std_cm_xyz"] == [round(float(v) * 100, 2) for v in truth[:, :3].std(0)]
+
+
+def test_a_sampler_swap_changes_the_denoising_steps_not_the_weights():
+    sys.path.insert(0, str(Path(__file__).parent / "baselines"))
+    from baseline_fakes import build_tiny, fake_batch
+
+    probes = _probes()
+    model = build_tiny("diffusion_policy").eval()
+    weights = {k: v.clone() for k, v in model.state_dict().items()}
+    calls = []
+    model.head.unet.register_forward_hook(lambda *_: calls.append(1))
+    probes.with_sampler(model, "ddim:3")
+    model.sample_actions(fake_batch(1), torch.Generator().manual_seed(0))
+    assert len(calls) == 3 and type(model.head.scheduler).__name__ == "DDIMScheduler"
+    probes.with_sampler(model, "ddpm:5")
+    model.sample_actions(fake_batch(1), torch.Generator().manual_seed(0))
+    assert len(calls) == 3 + 5 and type(model.head.scheduler).__name__ == "DDPMScheduler"
+    assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())

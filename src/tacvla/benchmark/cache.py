@@ -20,26 +20,77 @@ STAGE_COMMITS_FILE = "stage_commits.json"  # per profile: the commits each stage
 NOT_RECORDED = "commit not recorded"  # a stage finished before markers held their commit
 
 
+# A method's own settings: a change to them concerns that method's stages alone.
+PER_METHOD_FIELDS = {
+    "model_configs": "model_config",
+    "model_overrides": "model_overrides",
+    "learning_rates": "learning_rate",
+}
+PROFILE_STAMP = "profile.json"
+
+
 def check_cache(profile: Profile, cache: Path) -> None:
-    # Stages are cached by name only: refuse a cache that a differently configured profile
-    # wrote rather than mix its stages with ours. Methods may differ (partial runs share), and
-    # so may the number of evaluation workers (it changes speed, not results) and the open-loop
-    # frame count and held-out demonstrations (they feed only the fit, which checks its own
-    # count). Under the per-task protocol every
-    # stage belongs to one task, so runs over different task subsets share a cache too.
-    ignored = ["methods", "eval_workers", "fit_frames", "validation_demos"]
+    """Refuse a cache that a differently configured profile wrote rather than mix its stages
+    with ours, and stamp it with our settings.
+
+    Stages are cached by name only. Settings that concern every stage must match. Methods
+    may differ (partial runs share), and so may the number of evaluation workers (it changes
+    speed, not results) and the open-loop frame count and held-out demonstrations (they feed
+    only the fit, which checks its own count); under the per-task protocol every stage
+    belongs to one task, so runs over different task subsets share a cache too. A method's
+    own settings (config, overrides, learning rate) may change as long as the cache holds
+    no stage of that method; otherwise the error names the folders to delete."""
+    ignored = {"methods", "eval_workers", "fit_frames", "validation_demos", *PER_METHOD_FIELDS}
     if profile.protocol == "per_task":
-        ignored.append("tasks")
+        ignored.add("tasks")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
-    stamp = cache / "profile.json"
-    text = json.dumps(settings, indent=2, sort_keys=True)
-    if stamp.is_file() and stamp.read_text() != text:
+    ours = _method_settings(dataclasses.asdict(profile), profile.methods)
+    path = cache / PROFILE_STAMP
+    stamp = _read_stamp(path, profile.methods)
+    if stamp is not None and stamp["settings"] != _jsonable(settings):
         raise SystemExit(
             f"{cache} was written by a different `{profile.name}` configuration (see "
-            f"{stamp}); delete it or pass another --cache-dir"
+            f"{path}); delete it or pass another --cache-dir"
         )
+    methods = dict(stamp["methods"]) if stamp is not None else {}
+    for method, entry in ours.items():
+        previous = methods.get(method)
+        stages = [cache / stage / method for stage in ("train", "eval", "fit")]
+        if previous not in (None, entry) and any(p.exists() for p in stages):
+            raise SystemExit(
+                f"{cache} holds {method} stages trained or evaluated with other settings "
+                f"({previous}, now {entry}): delete {', '.join(map(str, stages))} to rerun "
+                "them, or pass another --cache-dir"
+            )
+        methods[method] = entry
     cache.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(text)
+    text = json.dumps({"settings": settings, "methods": methods}, indent=2, sort_keys=True)
+    path.write_text(text + "\n")
+
+
+def _method_settings(fields: dict, methods: tuple[str, ...]) -> dict[str, object]:
+    # method -> its own settings (JSON values), from a profile's fields as a dict
+    return {
+        m: _jsonable({key: fields[name].get(m) for name, key in PER_METHOD_FIELDS.items()})
+        for m in methods
+    }
+
+
+def _read_stamp(path: Path, methods: tuple[str, ...]) -> dict | None:
+    # {"settings", "methods"}, or None without a stamp. A stamp of the earlier flat layout
+    # (every setting at the top, per-method dicts for every method of the profile) reads as
+    # if it named the settings of `methods`.
+    if not path.is_file():
+        return None
+    stamp = json.loads(path.read_text())
+    if "settings" in stamp:
+        return stamp
+    flat = {k: v for k, v in stamp.items() if k not in PER_METHOD_FIELDS}
+    return {"settings": flat, "methods": _method_settings(stamp, methods)}
+
+
+def _jsonable(value: object) -> object:
+    return json.loads(json.dumps(value))
 
 
 def stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:

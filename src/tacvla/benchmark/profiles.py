@@ -12,12 +12,15 @@ ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
 ABLATION_METHODS = ("tacvla", "no_gating", "no_tactile")
 # The paper's ablations plus the graded gate (beyond the paper): the TacVLA model family.
 TACVLA_FAMILY = (*ABLATION_METHODS, "tacvla_graded")
-# Diffusion Policy samples with DDIM in 10 steps instead of its published DDPM 100 (the same
-# trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU cores cannot
-# afford over hundreds of evaluation episodes. DP3 already samples with DDIM 10.
+# Diffusion Policy samples with its published DDPM scheduler strided to 10 steps instead of
+# 100 (the same trained model): 100 denoising steps cost ~10x more per chunk, which 2 CPU
+# cores cannot afford over hundreds of evaluation episodes. DDIM in 10 steps, used before,
+# scored the in-box model's open-loop fit 0.78 / 0.66 (training / held-out demonstrations)
+# where DDPM in 10 steps scores 0.40 / 0.46 and DDPM 100 0.44 / 0.34 (same weights;
+# `benchmarks/diagnosis_probes.py dp_samplers`). DP3 keeps its published DDIM 10.
 # The simulator's state is 17-D; TacVLA's padded state width must hold it.
 MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
-    "diffusion_policy": ("noise.scheduler=ddim", "noise.inference_steps=10"),
+    "diffusion_policy": ("noise.inference_steps=10",),
     **{m: ("max_state_dim=32",) for m in TACVLA_FAMILY},
 }
 # The full profile's TacVLA recipe, chosen on validation rollouts (`benchmarks/recipes.py`,

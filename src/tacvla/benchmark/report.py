@@ -61,8 +61,8 @@ def write_results(
         "is trained from scratch (no `pi05_base` weights offline) with the named model config "
         f"{profile.model_configs or '(method defaults: tiny, dp_small, dp3_small)'}, "
         f"learning rates {profile.learning_rates} (others: the method's own); "
-        "Diffusion Policy samples with DDIM in 10 steps instead of "
-        "DDPM 100. Overrides per method: "
+        "Diffusion Policy samples with DDPM strided to 10 steps instead of "
+        "100. Overrides per method: "
         + "; ".join(f"{m}: {' '.join(o)}" for m, o in profile.model_overrides.items())
         + ".",
         "",
