@@ -17,7 +17,7 @@ TACVLA_FAMILY = (*ABLATION_METHODS, "tacvla_graded")
 # cores cannot afford over hundreds of evaluation episodes. DDIM in 10 steps, used before,
 # scored the in-box model's open-loop fit 0.78 / 0.66 (training / held-out demonstrations)
 # where DDPM in 10 steps scores 0.40 / 0.46 and DDPM 100 0.44 / 0.34 (same weights;
-# `benchmarks/diagnosis_probes.py dp_samplers`). DP3 keeps its published DDIM 10.
+# `benchmarks/diagnosis_probes.py --probes dp_samplers`). DP3 keeps its published DDIM 10.
 # The simulator's state is 17-D; TacVLA's padded state width must hold it.
 MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
     "diffusion_policy": ("noise.inference_steps=10",),
