@@ -201,11 +201,12 @@ def _full_profile_recipes() -> dict[str, Recipe]:
 
 RECIPES |= _full_profile_recipes()
 # Diffusion Policy on a pretrained encoder (the issue's alternative to its from-scratch
-# ResNets, which fit no better than the mean action): the full profile's budget and sampler.
+# ResNets): the full profile's budget, sampled with DDIM 10 as the profile's Diffusion Policy
+# was when this ran (`results/learning/dp_effnet/`); the profile has since moved to DDPM 10.
 RECIPES["dp_effnet"] = Recipe(
     "diffusion_policy",
-    RECIPES["diffusion_policy"].overrides,
-    "Diffusion Policy on the frozen ImageNet EfficientNet-Lite0's cached cells",
+    ("noise.scheduler=ddim", "noise.inference_steps=10"),
+    "Diffusion Policy on the frozen ImageNet EfficientNet-Lite0's cached cells, DDIM 10",
     steps=RECIPES["diffusion_policy"].steps,
     model_config="dp_effnet",
 )
