@@ -119,11 +119,15 @@ def test_a_stamp_of_the_earlier_flat_layout_still_reads(tmp_path):
     cache.mkdir()
     (cache / "profile.json").write_text(json.dumps(flat, indent=2, sort_keys=True))
     (cache / "train" / "tacvla" / "in_box").mkdir(parents=True)
-    check_cache(profile, cache)  # same settings: accepted, restamped in the new layout
-    assert "settings" in json.loads((cache / "profile.json").read_text())
-    (cache / "profile.json").write_text(json.dumps(flat, indent=2, sort_keys=True))
+    # A partial run's restamp keeps the other methods' settings.
+    check_cache(dataclasses.replace(profile, methods=("dp3",)), cache)
+    stamp = json.loads((cache / "profile.json").read_text())
+    assert "settings" in stamp and {"dp3", "tacvla", "diffusion_policy"} <= set(stamp["methods"])
     configs = {**profile.model_configs, "tacvla": "tiny"}
     with pytest.raises(SystemExit, match="holds tacvla stages"):
+        check_cache(dataclasses.replace(profile, model_configs=configs), cache)
+    (cache / "profile.json").write_text(json.dumps(flat, indent=2, sort_keys=True))
+    with pytest.raises(SystemExit, match="holds tacvla stages"):  # read directly, too
         check_cache(dataclasses.replace(profile, model_configs=configs), cache)
 
 

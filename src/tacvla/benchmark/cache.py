@@ -78,15 +78,17 @@ def _method_settings(fields: dict, methods: tuple[str, ...]) -> dict[str, object
 
 def _read_stamp(path: Path, methods: tuple[str, ...]) -> dict | None:
     # {"settings", "methods"}, or None without a stamp. A stamp of the earlier flat layout
-    # (every setting at the top, per-method dicts for every method of the profile) reads as
-    # if it named the settings of `methods`.
+    # (every setting at the top, per-method dicts, methods not listed) reads as naming the
+    # settings of `methods` and of every method its dicts mention, so that a partial run's
+    # restamp keeps the other methods' settings.
     if not path.is_file():
         return None
     stamp = json.loads(path.read_text())
     if "settings" in stamp:
         return stamp
     flat = {k: v for k, v in stamp.items() if k not in PER_METHOD_FIELDS}
-    return {"settings": flat, "methods": _method_settings(stamp, methods)}
+    named = dict.fromkeys((*methods, *(m for f in PER_METHOD_FIELDS for m in stamp[f])))
+    return {"settings": flat, "methods": _method_settings(stamp, tuple(named))}
 
 
 def _jsonable(value: object) -> object:
