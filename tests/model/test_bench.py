@@ -58,7 +58,9 @@ def test_baseline_runs_in_workers_and_matches_its_own_actions(tmp_path):
     latency(args)
     results = json.loads(out.read_text())
     assert set(results["wall_ms"]) == {"current", "baseline"}
-    assert results["versions"]["baseline"]["package"] != results["versions"]["current"]["package"]
+    packages = {v: results["versions"][v]["package"] for v in ("baseline", "current")}
+    assert packages["current"] == "src/tacvla/__init__.py"  # no path of this machine
+    assert packages["baseline"].startswith("git archive ") and "/tmp" not in packages["baseline"]
     assert set(results["speedup_vs_baseline"]) == set(results["wall_ms"]["current"])
     differences = results["max_action_difference_vs_baseline"]
     assert "gated-contact-cached" in differences

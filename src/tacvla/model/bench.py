@@ -386,8 +386,13 @@ def latency(args: LatencyArgs) -> dict[str, Any]:
             versions["baseline"] = {"revision": args.baseline, "commit": commit}
             baseline = Worker(extract_source(commit, Path(tmp)), args)
             current = Worker(repository_root() / "src", args)
-            versions["baseline"]["package"] = baseline.package
-            versions["current"]["package"] = current.package
+            # Where each worker imported `tacvla` from, without this machine's paths: the
+            # baseline from its extracted tree, the current code from this checkout.
+            extracted = Path(baseline.package).relative_to(tmp)
+            versions["baseline"]["package"] = f"git archive {commit[:7]}: {extracted}"
+            versions["current"]["package"] = str(
+                Path(current.package).resolve().relative_to(repository_root())
+            )
             runners = {"baseline": baseline, "current": current}
         try:
             times = measure(runners, args)
