@@ -370,8 +370,7 @@ def _tiny() -> ModelConfig:
 def _tiny_effnet() -> ModelConfig:
     # `tiny` with a pretrained, frozen EfficientNet-Lite0 reading the 96 px frames the
     # simulator records, features cached once per frame.
-    vision = EFFICIENTNET_VISION
-    return _tiny().replace(name="tiny-effnet", vision=vision)
+    return _tiny().replace(name="tiny-effnet", vision=EFFICIENTNET_VISION)
 
 
 def _gemma3_270m() -> ModelConfig:
