@@ -98,3 +98,35 @@ def test_planned_sampling_goes_through_lora_adapters(make_model, make_batch):
         planned, model.sample(obs, noise=noise, fast=False).actions, atol=1e-5, rtol=1e-4
     )
     assert (planned - merge_lora(model).sample(obs, noise=noise).actions).abs().max() < 1e-4
+
+
+def _plan(model, obs):
+    prefix = model.embed_prefix(obs)
+    return sampler.SuffixPlan.build(model, prefix, sampler.fill_kv_cache(model, prefix), 2)
+
+
+def test_small_expert_layers_stack_their_projections_and_large_ones_do_not(
+    make_model, make_batch, monkeypatch
+):
+    model = make_model()
+    obs = model.make_observation(make_batch(model, 2, touching=True))
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    assert all(p.stacked is not None for p in _plan(model, obs).projections)
+    stacked = model.sample(obs, noise=noise).actions
+    monkeypatch.setattr(sampler, "STACK_MAX_ELEMENTS", 0)  # every layer "large"
+    assert all(p.stacked is None for p in _plan(model, obs).projections)
+    torch.testing.assert_close(model.sample(obs, noise=noise).actions, stacked)
+
+
+def test_a_weight_changed_between_chunks_reaches_the_next_chunk(make_model, make_batch):
+    # The stacks are rebuilt per chunk: an in-place write through `.data` (what peft's merge
+    # and some optimizers do, invisible to a tensor's version counter) is never missed.
+    model = make_model()
+    obs = model.make_observation(make_batch(model, 2, touching=True))
+    noise = torch.randn(2, model.config.action_horizon, model.config.max_action_dim)
+    before = model.sample(obs, noise=noise).actions
+    layer = sampler.expert_layers(model)[0]
+    layer.self_attn.v_proj.weight.data.normal_(0.0, 0.5)
+    after = model.sample(obs, noise=noise).actions
+    assert (after - before).abs().max() > 1e-3
+    torch.testing.assert_close(after, model.sample(obs, noise=noise, fast=False).actions)

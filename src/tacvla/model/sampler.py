@@ -8,7 +8,10 @@ MLP and every adaRMS norm's (scale, shift, gate) depend on the step index alone,
 `SuffixPlan` computes them once (the time-dependent ones for all steps in one batched call).
 Each step writes its action keys and values into buffers that already hold the prefix's,
 instead of concatenating them in every layer. The KV-cache fill skips the last backbone
-layer's queries, attention and MLP, whose outputs nothing reads.
+layer's queries, attention and MLP, whose outputs nothing reads. Each expert layer's q / k / v
+projections run as one matmul, and so do its MLP's gate and up (`ExpertProjections`): at the
+`tiny` size a step is a few dozen small kernels, and each call costs about as much as its
+arithmetic.
 
 `denoise` computes what `TacVLAPolicyModel.sample` computes when each step goes through
 `predict_velocity` (`fast=False`), to float rounding; tests compare the two.
@@ -21,7 +24,7 @@ float32.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, cast
 
 import torch
 import torch.nn.functional as F
@@ -77,10 +80,63 @@ def linear(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return module(x)
 
 
-def _mlp(mlp: Any, x: torch.Tensor) -> torch.Tensor:
-    """Gemma's gated MLP, down(act(gate(x)) * up(x)), through `linear`."""
-    hidden = mlp.act_fn(linear(mlp.gate_proj, x)) * linear(mlp.up_proj, x)
-    return linear(mlp.down_proj, hidden)
+# Stack a layer's projections only when their weights are this small (elements per group):
+# the stack is rebuilt for every chunk, so that no weight update can leave it stale, and the
+# copy must cost less than the ~6 kernel calls per step it saves. At pi0.5's size (~2.6 M
+# elements for q / k / v) the matmuls dominate and the copy would not pay.
+STACK_MAX_ELEMENTS = 1 << 18
+
+
+def _stackable(modules: tuple[nn.Module, ...]) -> bool:
+    """Plain bias-free `nn.Linear`s (Gemma's projections) small enough to stack per chunk."""
+    return all(type(m) is nn.Linear and m.bias is None for m in modules) and (
+        sum(cast(nn.Linear, m).weight.numel() for m in modules) <= STACK_MAX_ELEMENTS
+    )
+
+
+class ExpertProjections:
+    """One expert layer's projections for the denoising steps of one chunk.
+
+    When q / k / v and gate / up are plain bias-free `nn.Linear`s with small weights
+    (`STACK_MAX_ELEMENTS`), each group runs as one matmul over its weights stacked for this
+    chunk. Otherwise (LoRA-wrapped projections, pi0.5's size) each projection is one call.
+    """
+
+    def __init__(self, layer: ExpertLayer) -> None:
+        attn, mlp = layer.self_attn, layer.mlp
+        self.head_dim = attn.head_dim
+        self.attention_eps = layer.input_layernorm.eps
+        self.mlp_eps = layer.post_attention_layernorm.eps
+        self.o_proj, self.down_proj, self.act_fn = attn.o_proj, mlp.down_proj, mlp.act_fn
+        self._qkv = (attn.q_proj, attn.k_proj, attn.v_proj)
+        self._gate_up = (mlp.gate_proj, mlp.up_proj)
+        self._qkv_split = [m.out_features for m in self._qkv]
+        # (q / k / v weights, gate / up weights), each stacked along the outputs, or None
+        self.stacked: tuple[torch.Tensor, ...] | None = None
+        if _stackable(self._qkv) and _stackable(self._gate_up):
+            self.stacked = tuple(
+                torch.cat([m.weight for m in g]) for g in (self._qkv, self._gate_up)
+            )
+
+    def qkv(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, T, De) -> q (B, Hq, T, hd), k and v (B, KV, T, hd), before RoPE."""
+        if self.stacked is None:
+            q, k, v = (linear(m, x) for m in self._qkv)
+        else:
+            q, k, v = F.linear(x, self.stacked[0]).split(self._qkv_split, dim=-1)
+        return (
+            split_heads(q, self.head_dim),
+            split_heads(k, self.head_dim),
+            split_heads(v, self.head_dim),
+        )
+
+    def mlp(self, x: torch.Tensor) -> torch.Tensor:
+        """Gemma's gated MLP, down(act(gate(x)) * up(x))."""
+        if self.stacked is None:
+            gate, up = (linear(m, x) for m in self._gate_up)
+        else:
+            gate, up = F.linear(x, self.stacked[1]).chunk(2, dim=-1)
+        return linear(self.down_proj, self.act_fn(gate) * up)
 
 
 def modulated_rms_norm(
@@ -100,6 +156,7 @@ class SuffixPlan:
     bias: (B, 1, H, C + H) additive logits of the action queries (mask and graded key bias);
     rope: per layer (cos, signed sin), each (B, 1, H, hd); keys / values: per layer (B, KV, C + H,
     hd), the prefix's cache followed by the current step's action keys and values;
+    projections: per expert layer;
     modulation: [step][norm] for the norms in order (each layer's input and post-attention
     norm, then the final norm); state_tokens: (B, 1, De) (`state_input="expert"`) or None.
     """
@@ -109,6 +166,7 @@ class SuffixPlan:
     rope: list[tuple[torch.Tensor, torch.Tensor]]
     keys: list[torch.Tensor]
     values: list[torch.Tensor]
+    projections: list[ExpertProjections]
     modulation: list[list[Modulation]]
     state_tokens: torch.Tensor | None
 
@@ -151,6 +209,7 @@ class SuffixPlan:
             rope=[tables[theta] for theta in joint.rope_thetas],
             keys=keys,
             values=values,
+            projections=[ExpertProjections(layer) for layer in expert_layers(model)],
             modulation=_modulation(model, times, prefix.tokens.shape[0], dtype),
             state_tokens=state_tokens,
         )
@@ -182,33 +241,31 @@ def _modulation(
 
 
 def _expert_layer(
-    layer: ExpertLayer,
     h: torch.Tensor,
     attention_mod: Modulation,
     mlp_mod: Modulation,
     plan: SuffixPlan,
     index: int,
 ) -> torch.Tensor:
-    """One expert layer on the (B, H, De) action tokens against the cached prefix: what
+    """Expert layer `index` on the (B, H, De) action tokens against the cached prefix: what
     `joint_layer` with only the suffix stream computes."""
+    layer = plan.projections[index]
     cos, sin = plan.rope[index]
     keys, values = plan.keys[index], plan.values[index]
     start = keys.shape[2] - h.shape[1]  # the cached prefix length
     scale, shift, gate = attention_mod
-    normed = modulated_rms_norm(h, layer.input_layernorm.eps, scale, shift)
+    normed = modulated_rms_norm(h, layer.attention_eps, scale, shift)
     # Expert layers are plain Gemma layers (no q/k norms, unlike a Gemma 3 backbone).
-    attn, head_dim = layer.self_attn, layer.self_attn.head_dim
-    q = split_heads(linear(attn.q_proj, normed), head_dim)  # (B, Hq, H, hd)
-    k = split_heads(linear(attn.k_proj, normed), head_dim)  # (B, KV, H, hd)
+    q, k, v = layer.qkv(normed)
     keys[:, :, start:] = apply_rotary(k, cos, sin)
-    values[:, :, start:] = split_heads(linear(attn.v_proj, normed), head_dim)
+    values[:, :, start:] = v
     attended = F.scaled_dot_product_attention(
         apply_rotary(q, cos, sin), keys, values, attn_mask=plan.bias, enable_gqa=True
     )
-    h = torch.addcmul(h, linear(attn.o_proj, merge_heads(attended)), gate)
+    h = torch.addcmul(h, linear(layer.o_proj, merge_heads(attended)), gate)
     scale, shift, gate = mlp_mod
-    normed = modulated_rms_norm(h, layer.post_attention_layernorm.eps, scale, shift)
-    return torch.addcmul(h, _mlp(layer.mlp, normed), gate)
+    normed = modulated_rms_norm(h, layer.mlp_eps, scale, shift)
+    return torch.addcmul(h, layer.mlp(normed), gate)
 
 
 def velocity(
@@ -220,8 +277,8 @@ def velocity(
     h = linear(model.action_in_proj, x.to(compute_dtype(model)))  # (B, H, De)
     if plan.state_tokens is not None:
         h = h + plan.state_tokens
-    for i, layer in enumerate(expert_layers(model)):
-        h = _expert_layer(layer, h, mods[2 * i], mods[2 * i + 1], plan, i)
+    for i in range(len(plan.projections)):
+        h = _expert_layer(h, mods[2 * i], mods[2 * i + 1], plan, i)
     scale, shift, _ = mods[-1]
     return linear(model.action_out_proj, modulated_rms_norm(h, expert.norm.eps, scale, shift))
 
