@@ -17,7 +17,7 @@ Stages, each written to the JSON as soon as it finishes (a later failure keeps t
    and clipping as `tacvla.train` does; if batch 32 does not fit, micro-batches of 16, 8 or 4
    with gradient accumulation (the JSON says which);
 (with `--compile`, between 3 and 4) `compiled`: the planned sampler with its denoising step
-under `torch.compile`, and the time of the first (compiling) call.
+under `torch.compile` (`sample(compiled=True)`), and the time of the first (compiling) call.
 The prompt goes through the byte-level ascii tokenizer (the PaliGemma tokenizer needs files
 this machine may not have); prompts are then a few dozen tokens longer than PaliGemma's.
 """
@@ -200,17 +200,13 @@ def main(args: Args) -> dict[str, Any]:
     report.stage("latency", latency)
 
     def compiled() -> dict[str, Any]:
-        from tacvla.model import sampler
+        def chunk() -> Any:
+            return report.bf16.sample(obs, noise=noise, compiled=True)
 
-        eager = sampler.velocity
         start = time.perf_counter()
-        sampler.velocity = torch.compile(eager)  # type: ignore[assignment]
-        try:
-            report.bf16.sample(obs, noise=noise)
-            first = time.perf_counter() - start
-            planned = _times(lambda: report.bf16.sample(obs, noise=noise), device, args.repeats, 2)
-        finally:
-            sampler.velocity = eager  # type: ignore[assignment]
+        chunk()
+        first = time.perf_counter() - start
+        planned = _times(chunk, device, args.repeats, 2)
         return {"first_call_s": first, "planned_compiled_ms": planned}
 
     if args.compile:

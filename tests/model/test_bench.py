@@ -16,13 +16,19 @@ def test_latency_smoke_writes_spreads_and_ratios(tmp_path, capsys):
     latency(LatencyArgs(repeats=2, warmup=0, num_steps=1, kv=False, threads=1, json=out))
     results = json.loads(out.read_text())
     assert set(results["wall_ms"]["current"]) == {
-        "no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked", TRAIN_STEP,
+        "no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked",
+        "gate-open-compiled", TRAIN_STEP,
     }  # fmt: skip
     for kind in ("wall_ms", "cpu_ms"):
         row = results[kind]["current"]["gate-open"]
         assert 0 < row["min"] <= row["median"] <= row["p90"]
     ratios = results["ratios"]["current"]
-    for key in ("tactile_overhead", "gate_closed_skip_ratio", "gate_closed_masked_ratio"):
+    for key in (
+        "tactile_overhead",
+        "gate_closed_skip_ratio",
+        "gate_closed_masked_ratio",
+        "compiled_speedup",
+    ):
         assert ratios[key]["value"] > 0
     assert ratios["tactile_overhead"]["verdict"] in ("met", "missed", "unclear")
     assert set(results["chunk_target"]["current"]) >= {"gate-open", "no-tactile"}

@@ -3,12 +3,17 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
 
 from tacvla import keys
 from tacvla.model import sampler
+from tacvla.model.bench import _frame as bench_frame
+from tacvla.model.fakes import fake_batch
 from tacvla.model.lora import apply_lora, merge_lora
+from tacvla.serve.server import ServeArgs, _load_policy
 
 CASES = {
     "gated": ("tiny", {}),
@@ -130,3 +135,28 @@ def test_a_weight_changed_between_chunks_reaches_the_next_chunk(make_model, make
     after = model.sample(obs, noise=noise).actions
     assert (after - before).abs().max() > 1e-3
     torch.testing.assert_close(after, model.sample(obs, noise=noise, fast=False).actions)
+
+
+@pytest.mark.skipif(
+    shutil.which("g++") is None and shutil.which("c++") is None,
+    reason="torch.compile on CPU needs a C++ compiler",
+)
+def test_compiled_steps_give_the_eager_actions(make_model, make_batch, monkeypatch):
+    model = make_model()
+    obs = model.make_observation(make_batch(model, 1, touching=True))
+    noise = torch.randn(1, model.config.action_horizon, model.config.max_action_dim)
+    eager = model.sample(obs, noise=noise, num_steps=2).actions
+    compiled = model.sample(obs, noise=noise, num_steps=2, compiled=True).actions
+    torch.testing.assert_close(compiled, eager, atol=1e-5, rtol=1e-4)
+    assert (
+        model.sample(obs, noise=noise + 0.5, num_steps=2, compiled=True).actions - eager
+    ).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="compiled=True"):
+        model.sample(obs, noise=noise, compiled=True, fast=False)
+    # The server's flag reaches the sampler (spied on, not compiled again for a new model).
+    calls = []
+    monkeypatch.setattr(sampler, "compiled_euler", lambda: calls.append(1) or sampler.euler)
+    policy = _load_policy(ServeArgs(config="tiny", random_init=True, compile=True))
+    policy.num_steps = 2
+    policy.infer(bench_frame(fake_batch(model.config, 1, 8, 7, touching=True)))
+    assert calls == [1]

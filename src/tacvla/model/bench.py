@@ -64,12 +64,19 @@ LONG_PROMPT = (
     "Explore inside the box until contact is established, then grasp the object and place it "
     "in the bowl. Move slowly near the walls."
 )
-CHUNK_VARIANTS = ("no-tactile", "gate-open", "gate-closed-skip", "gate-closed-masked")
+CHUNK_VARIANTS = (
+    "no-tactile",
+    "gate-open",
+    "gate-closed-skip",
+    "gate-closed-masked",
+    "gate-open-compiled",  # opt-in `torch.compile` of the steps (it compiles during warm-up)
+)
 # name -> (numerator variant, denominator variant, direction, target or None)
 RATIOS: dict[str, tuple[str, str, Literal["<=", ">="], float | None]] = {
     "tactile_overhead": ("gate-open", "no-tactile", "<=", 1.10),
     "gate_closed_skip_ratio": ("gate-closed-skip", "no-tactile", "<=", 1.02),
     "gate_closed_masked_ratio": ("gate-closed-masked", "no-tactile", "<=", None),
+    "compiled_speedup": ("gate-open", "gate-open-compiled", ">=", None),
     "kv_cache_speedup": ("kv-recompute", "kv-cached", ">=", 5.0),
     "tactile_overhead_pi05_proportions": ("kv-cached", "kv-cached-no-tactile", "<=", 1.05),
 }
@@ -111,7 +118,9 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
     masked = random_policy(args.config, args.state_dim, args.action_dim)
     masked.drop_closed_tactile = False
     plain = random_policy(args.config, args.state_dim, args.action_dim, tactile_mode="none")
-    for policy in (gated, masked, plain):
+    compiled = random_policy(args.config, args.state_dim, args.action_dim)
+    compiled.compiled = True
+    for policy in (gated, masked, plain, compiled):
         policy.num_steps = args.num_steps
     config = gated.model.config
     touch = _frame(fake_batch(config, 1, args.state_dim, args.action_dim, touching=True))
@@ -121,6 +130,7 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
         "gate-open": lambda: gated.infer(touch),
         "gate-closed-skip": lambda: gated.infer(free),
         "gate-closed-masked": lambda: masked.infer(free),
+        "gate-open-compiled": lambda: compiled.infer(touch),
     }
     if args.kv:
         vision = dataclasses.replace(config.vision, image_size=16 * config.vision.patch_size)

@@ -31,6 +31,8 @@ class TacVLAChunkPolicy:
 
     prompt: used when an observation carries no `keys.PROMPT`. debounce_on / debounce_off:
     consecutive frames needed to switch the contact flag on / off (1 = no debouncing).
+    compiled: denoise through `torch.compile` (`TacVLAPolicyModel.sample`): faster per chunk
+    once the first chunk has compiled, for a server that runs for long.
     """
 
     def __init__(
@@ -41,8 +43,10 @@ class TacVLAChunkPolicy:
         debounce_on: int = 1,
         debounce_off: int = 1,
         drop_closed_tactile: bool = True,
+        compiled: bool = False,
     ) -> None:
         self.model = model.eval()
+        self.compiled = compiled
         self.prompt = prompt
         self.num_steps = num_steps
         self.drop_closed_tactile = drop_closed_tactile
@@ -130,7 +134,11 @@ class TacVLAChunkPolicy:
             contact = torch.tensor(flags, device=device)
         obs = self.model.make_observation(batch, contact=contact)
         sample = self.model.sample(
-            obs, noise, num_steps=self.num_steps, drop_closed_tactile=self.drop_closed_tactile
+            obs,
+            noise,
+            num_steps=self.num_steps,
+            drop_closed_tactile=self.drop_closed_tactile,
+            compiled=self.compiled,
         )
         actions = sample.actions.float().cpu().numpy()  # (B, H, A)
         results: list[InferResult] = []

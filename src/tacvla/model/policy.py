@@ -431,6 +431,7 @@ class TacVLAPolicyModel(nn.Module):
         use_kv_cache: bool = True,
         drop_closed_tactile: bool = False,
         fast: bool = True,
+        compiled: bool = False,
     ) -> Sample:
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
@@ -438,8 +439,12 @@ class TacVLAPolicyModel(nn.Module):
         runs once into a KV cache and each step runs only the suffix, with what the steps
         share computed once (`tacvla.model.sampler`). `fast=False` sends every step through
         `predict_velocity` instead, and `use_kv_cache=False` recomputes the prefix at every
-        step: the straightforward paths, for tests and benchmarks.
+        step: the straightforward paths, for tests and benchmarks. `compiled=True` runs the
+        planned steps through `torch.compile` (`sampler.compiled_euler`; opt-in: its first
+        chunk compiles for seconds).
         """
+        if compiled and not (use_kv_cache and fast):
+            raise ValueError("compiled=True compiles the planned path: keep use_kv_cache and fast")
         steps = num_steps or self.config.num_sampling_steps
         batch, horizon = observation.batch_size, self.config.action_horizon
         shape = (batch, horizon, self.config.max_action_dim)
@@ -450,7 +455,7 @@ class TacVLAPolicyModel(nn.Module):
         prefix = self.embed_prefix(observation, drop_closed_tactile)
         x = noise.to(self.device)
         if use_kv_cache and fast:
-            x = denoise(self, prefix, x, steps)
+            x = denoise(self, prefix, x, steps, compiled)
         else:
             kv_cache = fill_kv_cache(self, prefix) if use_kv_cache else None
             dt = -1.0 / steps

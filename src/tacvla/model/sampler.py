@@ -23,6 +23,8 @@ float32.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, cast
 
@@ -283,14 +285,30 @@ def velocity(
     return linear(model.action_out_proj, modulated_rms_norm(h, expert.norm.eps, scale, shift))
 
 
-@torch.no_grad()
-def denoise(
-    model: TacVLAPolicyModel, prefix: Prefix, noise: torch.Tensor, steps: int
-) -> torch.Tensor:
-    """(B, H, A_max) noise at t = 1 -> normalized (B, H, A_max) float32 actions at t = 0."""
-    plan = SuffixPlan.build(model, prefix, fill_kv_cache(model, prefix), steps)
-    x = noise.float()
-    dt = -1.0 / steps
+def euler(model: TacVLAPolicyModel, plan: SuffixPlan, x: torch.Tensor) -> torch.Tensor:
+    """Every Euler step of `plan` from (B, H, A_max) float32 noise at t = 1 to t = 0."""
+    dt = -1.0 / len(plan.modulation)
     for mods in plan.modulation:
         x = x + dt * velocity(model, plan, x, mods).float()
     return x
+
+
+@functools.cache
+def compiled_euler() -> Callable[[TacVLAPolicyModel, SuffixPlan, torch.Tensor], torch.Tensor]:
+    """`euler` through `torch.compile` (built on first use; the first chunk of each new model,
+    step count or batch size compiles, ~10-20 s on 2 CPU cores, and needs a C++ compiler)."""
+    return torch.compile(euler)
+
+
+@torch.no_grad()
+def denoise(
+    model: TacVLAPolicyModel,
+    prefix: Prefix,
+    noise: torch.Tensor,
+    steps: int,
+    compiled: bool = False,
+) -> torch.Tensor:
+    """(B, H, A_max) noise at t = 1 -> normalized (B, H, A_max) float32 actions at t = 0.
+    compiled: run the steps through `compiled_euler` (the same actions to float rounding)."""
+    plan = SuffixPlan.build(model, prefix, fill_kv_cache(model, prefix), steps)
+    return (compiled_euler() if compiled else euler)(model, plan, noise.float())

@@ -525,6 +525,9 @@ class ServeArgs:
     batch_window_ms: float = 2.0
     """how long a partial batch waits for more requests (with --max-batch > 1)"""
     device: str = "cpu"
+    compile: bool = False
+    """denoise through `torch.compile`: faster chunks once the first one has compiled (seconds;
+    needs a C++ compiler on CPU)"""
     pad: Literal["sim", "3d-vitac"] | None = None
     """the tactile pad the robot sends (`tacvla.contact_rule.PAD_RULES`): a policy trained
     with another contact rule is reported at start-up"""
@@ -538,9 +541,15 @@ def _load_policy(args: ServeArgs) -> ChunkPolicy:
 
     if args.checkpoint is not None:
         extra = {} if args.prompt is None else {"prompt": args.prompt}
-        return inference.load_policy(args.checkpoint, device=args.device, **extra)
+        return inference.load_policy(
+            args.checkpoint, device=args.device, compiled=args.compile, **extra
+        )
     assert args.config is not None
-    return inference.random_policy(args.config, args.state_dim, args.action_dim, prompt=args.prompt)
+    policy = inference.random_policy(
+        args.config, args.state_dim, args.action_dim, prompt=args.prompt
+    )
+    policy.compiled = args.compile
+    return policy
 
 
 def main(argv: list[str]) -> None:
