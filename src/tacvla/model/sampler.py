@@ -84,8 +84,8 @@ def linear(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
 
 # Stack a layer's projections only when their weights are this small (elements per group):
 # the stack is rebuilt for every chunk, so that no weight update can leave it stale, and the
-# copy must cost less than the 3 matmul calls per layer and step it saves. At pi0.5's size (~2.6 M
-# elements for q / k / v) the matmuls dominate and the copy would not pay.
+# copy must cost less than the 3 matmul calls per layer and step it saves. At pi0.5's size
+# (~2.6 M elements for q / k / v) the matmuls dominate and the copy would not pay.
 STACK_MAX_ELEMENTS = 1 << 18
 
 
