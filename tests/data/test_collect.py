@@ -24,13 +24,19 @@ PROMPT = "Disassemble the object from the shaft and place it in the bowl."
 
 
 class FakeEnv:
-    """Episodes of 3-5 steps; the expert fails on seeds with seed % 4 == 2."""
+    """Episodes of 3-5 steps; the expert fails on seeds with seed % 4 == 2. From step 2 on
+    the object is in the hand. `executed` keeps every action stepped."""
 
-    action_space = SimpleNamespace(shape=(7,))
+    action_space = SimpleNamespace(shape=(7,), low=np.full(7, -50.0), high=np.full(7, 50.0))
     contact_rule = ContactRule(7.0, 1)  # a pad of its own: collect records whatever it has
 
     def __init__(self, image_size, point_cloud):
         self.image_size, self.point_cloud = image_size, point_cloud
+        self.unwrapped = self
+        self.executed = []
+
+    def object_in_hand(self):
+        return self.t >= 2
 
     def _observation(self):
         size = self.image_size
@@ -51,6 +57,7 @@ class FakeEnv:
         return self._observation(), {}
 
     def step(self, action):
+        self.executed.append(np.array(action))
         self.t += 1
         done = self.t >= self.length
         info = {"success": done and self.seed % 4 != 2}
@@ -63,6 +70,16 @@ class FakeExpert:
 
     def act(self, obs):
         return np.array([self.seed, obs[keys.STATE][1], 0, 0, 0, 0, 1], np.float32)
+
+
+def _fake_sim(envs=None):
+    def make_env(task, image_size, point_cloud, privileged):
+        env = FakeEnv(image_size, point_cloud)
+        if envs is not None:
+            envs.append(env)
+        return env
+
+    return SimpleNamespace(**{**vars(FAKE_SIM), "make_env": make_env})
 
 
 FAKE_SIM = SimpleNamespace(
@@ -138,11 +155,43 @@ def test_gives_up_when_the_expert_keeps_failing(tmp_path):
     assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 3  # seeds 3, 4, 5
 
 
+def test_perturbed_collection_records_the_experts_actions_and_says_so(tmp_path):
+    envs = []
+    collect(_config(tmp_path / "ds", 2, perturb_std=0.5), _fake_sim(envs))
+    dataset = LeRobotV3Dataset(tmp_path / "ds")
+    recorded = np.concatenate([dataset.episode(i)[keys.ACTION] for i in range(2)])
+    executed = np.stack(envs[0].executed)[: len(recorded)]  # seeds 0 and 1 both succeed
+    steps = np.concatenate([np.arange(3), np.arange(4)])  # seed 0: 3 steps, seed 1: 4
+    # The expert's actions are recorded (its first entry is the seed, its second the step)...
+    np.testing.assert_array_equal(recorded[:, 1], steps)
+    # ...and the executed ones differ in position only, and only while nothing is held.
+    free = steps < 2
+    assert np.all(np.abs(executed[free, :3] - recorded[free, :3]) > 0)
+    np.testing.assert_array_equal(executed[free, 3:], recorded[free, 3:])
+    np.testing.assert_array_equal(executed[~free], recorded[~free])
+    info = json.loads((tmp_path / "ds" / INFO_PATH).read_text())
+    assert info["tacvla"]["executed_action_noise_std"] == 0.5
+    with pytest.raises(ValueError, match=r"recorded with --perturb-std 0\.5, not 0\.0"):
+        collect(_config(tmp_path / "ds", 3), FAKE_SIM)
+    plain = tmp_path / "plain"
+    collect(_config(plain, 1), _fake_sim(envs))
+    np.testing.assert_array_equal(
+        np.stack(envs[1].executed), LeRobotV3Dataset(plain).episode(0)[keys.ACTION]
+    )
+    assert "executed_action_noise_std" not in json.loads((plain / INFO_PATH).read_text())["tacvla"]
+
+
 @pytest.mark.slow
 def test_collects_one_real_episode(tmp_path):
     report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))
     assert report.total_episodes == 1
     assert LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.FRONT_IMAGE].shape[1:] == (96, 96, 3)
+    # The real env has what a perturbed run reads (the hand's state, the action bounds).
+    collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "dart", perturb_std=0.02))
+    perturbed = LeRobotV3Dataset(tmp_path / "dart").episode(0)
+    assert not np.array_equal(
+        perturbed[keys.STATE], LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.STATE]
+    )
 
 
 # --- a full disk (issue 11): one line, nothing half-written, a rerun with space finishes ----

@@ -9,6 +9,11 @@ episode's seed is kept in its episode row (`tacvla/seed`), so re-running with th
 `--out` continues from the seed after the last saved one: an interrupted and resumed run
 records the same dataset as an uninterrupted one. `meta/info.json` records the pad's contact
 rule (`"tacvla": {"contact_rule": ...}`), which training reads into the model.
+
+`--perturb-std S` records DART-style data instead (Laskey et al. 2017; a diagnostic beyond
+the paper, not the benchmark's demonstrations): while nothing is held, the executed action's
+position delta gets N(0, S^2) noise per step and axis, the recorded action stays the
+expert's, and info.json says so (`executed_action_noise_std`).
 """
 
 from __future__ import annotations
@@ -31,14 +36,20 @@ from tacvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from tacvla.data.seeds import DEMO_SEED_START, check_demo_seed
 from tacvla.threads import ThreadLimits, limit_process_threads
 
+PERTURB_KEY = "executed_action_noise_std"  # info.json, under INFO_KEY: DART-style data
+PERTURB_STREAM = 7  # the perturbation's random stream per seed: np.random.default_rng([seed, 7])
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
 ROBOT_TYPE = "panda"
 INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
 
 
-def contact_rule_info(rule: ContactRule) -> dict[str, Any]:
-    """The info.json entry that records the pad's contact rule with a dataset."""
-    return {INFO_KEY: {"contact_rule": rule.as_dict()}}
+def contact_rule_info(rule: ContactRule, perturb_std: float = 0.0) -> dict[str, Any]:
+    """The info.json entry that records the pad's contact rule with a dataset (and the
+    executed actions' perturbation, when there is one)."""
+    entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
+    if perturb_std > 0:
+        entry[PERTURB_KEY] = perturb_std
+    return {INFO_KEY: entry}
 
 
 def recorded_contact_rule(info: Mapping[str, Any]) -> ContactRule | None:
@@ -59,6 +70,11 @@ class CollectConfig:
     image_size: int = 96
     point_cloud: bool = False  # also record observation.point_cloud (512, 3) for DP3
     max_failures: int = 100  # give up after this many failed attempts in one run
+    # DART-style data (Laskey et al. 2017; beyond the paper, not the benchmark's demos):
+    # m per step of Gaussian noise on the executed position delta while nothing is held,
+    # never on the recorded action. The closed-loop expert corrects it the next step, so
+    # the episodes show the way back from states off the demonstrated path.
+    perturb_std: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -112,12 +128,18 @@ def dataset_features(
     return features
 
 
-def _next_seed(out: Path, prompt: str, seed_start: int) -> int:
+def _next_seed(out: Path, prompt: str, seed_start: int, perturb_std: float) -> int:
     if not (out / "meta" / "info.json").exists():
         return seed_start
     existing = LeRobotV3Dataset(out)
     if existing.tasks and existing.tasks != [prompt]:
         raise ValueError(f"{out} holds {existing.tasks}, not this task's prompt {prompt!r}")
+    recorded = existing.info.get(INFO_KEY, {}).get(PERTURB_KEY, 0.0)
+    if existing.episodes and recorded != perturb_std:
+        raise ValueError(
+            f"{out} was recorded with --perturb-std {recorded}, not {perturb_std}: one dataset "
+            "holds one kind of demonstration"
+        )
     if not existing.episodes:
         return seed_start
     if SEED_COLUMN not in existing.episodes[-1]:
@@ -140,7 +162,9 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     # controller's tiny solves and 96 px frames gain nothing from threads and lose much
     # when the cores are shared; `tacvla.threads`). torch keeps its setting.
     limit_process_threads(ThreadLimits(torch=None))
-    seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start))
+    if config.perturb_std < 0:
+        raise ValueError(f"perturb_std: expected >= 0 m, got {config.perturb_std}")
+    seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start), config.perturb_std)
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.
     env = sim.make_env(
@@ -160,10 +184,15 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         list(getattr(sim, "ENVIRONMENT_STATE_NAMES", ())) or None,
     )
     feature_keys = [key for key in features if key != keys.ACTION]
+    low, high = env.action_space.low, env.action_space.high
     saved = failed = 0
     started = time.perf_counter()
     with LeRobotV3Writer(
-        config.out, keys.FPS, features, ROBOT_TYPE, extra_info=contact_rule_info(env.contact_rule)
+        config.out,
+        keys.FPS,
+        features,
+        ROBOT_TYPE,
+        extra_info=contact_rule_info(env.contact_rule, config.perturb_std),
     ) as writer:
         progress = tqdm(
             total=config.episodes, initial=min(writer.num_episodes, config.episodes),
@@ -179,11 +208,17 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
             if saved + failed > 0:
                 observation, _ = env.reset(seed=seed)
             expert.reset(seed=seed)
+            noise = np.random.default_rng([seed, PERTURB_STREAM])
             done, info = False, {}
             while not done:
                 action = np.asarray(expert.act(observation), dtype=np.float32)
                 writer.add_frame({**{k: observation[k] for k in feature_keys}, keys.ACTION: action})
-                observation, _, terminated, truncated, info = env.step(action)
+                executed = action
+                if config.perturb_std > 0 and not env.unwrapped.object_in_hand():
+                    executed = action.copy()
+                    executed[:3] += config.perturb_std * noise.standard_normal(3)
+                    executed = np.clip(executed, low, high)
+                observation, _, terminated, truncated, info = env.step(executed)
                 done = terminated or truncated
             if info.get("success", False):
                 writer.save_episode(prompt, extra={SEED_COLUMN: seed})
