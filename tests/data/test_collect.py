@@ -65,10 +65,13 @@ class FakeEnv:
 
 
 class FakeExpert:
+    """Its moves are free-space ones except at step 1."""
+
     def reset(self, seed=None):
-        self.seed = seed
+        self.seed, self.free_motion = seed, True
 
     def act(self, obs):
+        self.free_motion = obs[keys.STATE][1] != 1
         return np.array([self.seed, obs[keys.STATE][1], 0, 0, 0, 0, 1], np.float32)
 
 
@@ -164,8 +167,9 @@ def test_perturbed_collection_records_the_experts_actions_and_says_so(tmp_path):
     steps = np.concatenate([np.arange(3), np.arange(4)])  # seed 0: 3 steps, seed 1: 4
     # The expert's actions are recorded (its first entry is the seed, its second the step)...
     np.testing.assert_array_equal(recorded[:, 1], steps)
-    # ...and the executed ones differ in position only, and only while nothing is held.
-    free = steps < 2
+    # ...and the executed ones differ in position only, and only during free-space moves
+    # (not step 1) while nothing is held (steps 0 and 1).
+    free = steps == 0
     assert np.all(np.abs(executed[free, :3] - recorded[free, :3]) > 0)
     np.testing.assert_array_equal(executed[free, 3:], recorded[free, 3:])
     np.testing.assert_array_equal(executed[~free], recorded[~free])

@@ -11,9 +11,10 @@ records the same dataset as an uninterrupted one. `meta/info.json` records the p
 rule (`"tacvla": {"contact_rule": ...}`), which training reads into the model.
 
 `--perturb-std S` records DART-style data instead (Laskey et al. 2017; a diagnostic beyond
-the paper, not the benchmark's demonstrations): while nothing is held, the executed action's
-position delta gets N(0, S^2) noise per step and axis, the recorded action stays the
-expert's, and info.json says so (`executed_action_noise_std`).
+the paper, not the benchmark's demonstrations): during the expert's free-space moves
+(`Demonstrator.free_motion`) with nothing held, the executed action's position delta gets
+N(0, S^2) noise per step and axis, the recorded action stays the expert's, and info.json
+says so (`executed_action_noise_std`).
 """
 
 from __future__ import annotations
@@ -71,9 +72,10 @@ class CollectConfig:
     point_cloud: bool = False  # also record observation.point_cloud (512, 3) for DP3
     max_failures: int = 100  # give up after this many failed attempts in one run
     # DART-style data (Laskey et al. 2017; beyond the paper, not the benchmark's demos):
-    # m per step of Gaussian noise on the executed position delta while nothing is held,
-    # never on the recorded action. The closed-loop expert corrects it the next step, so
-    # the episodes show the way back from states off the demonstrated path.
+    # m per step of Gaussian noise on the executed position delta during the expert's
+    # free-space moves with nothing held, never on the recorded action. The closed-loop
+    # expert corrects it the next step, so the episodes show the way back from states off
+    # the demonstrated path; its precise moves (descend, grasp, extract) stay unperturbed.
     perturb_std: float = 0.0
 
 
@@ -214,7 +216,11 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
                 action = np.asarray(expert.act(observation), dtype=np.float32)
                 writer.add_frame({**{k: observation[k] for k in feature_keys}, keys.ACTION: action})
                 executed = action
-                if config.perturb_std > 0 and not env.unwrapped.object_in_hand():
+                if (
+                    config.perturb_std > 0
+                    and expert.free_motion
+                    and not env.unwrapped.object_in_hand()
+                ):
                     executed = action.copy()
                     executed[:3] += config.perturb_std * noise.standard_normal(3)
                     executed = np.clip(executed, low, high)

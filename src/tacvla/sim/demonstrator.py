@@ -60,6 +60,9 @@ class Demonstrator:
     def reset(self, seed: int | None = None) -> None:
         self.rng = np.random.default_rng(seed)
         self.phase, self.timer, self.yaw = "approach", 0, 0.0
+        # Whether the last action was a free-space move, the only kind the expert adds its
+        # own motion noise to (`tacvla collect --perturb-std` perturbs only those).
+        self.free_motion = True
         self.grip = self.grip_strength
         self.reset_task()
 
@@ -141,6 +144,7 @@ class Demonstrator:
     def act(self, obs: dict) -> np.ndarray:
         """The next action (7,) float32."""
         goal = self.plan(obs)
+        self.free_motion = goal.noisy
         dpos = goal.pos - self.env.target_pos
         if goal.noisy:
             dpos = dpos + self.noise_std * self.rng.standard_normal(3)
