@@ -24,6 +24,10 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
 - `pose_rollout`: the same reading on the frames where those policies re-plan in their own
   rollouts (validation seeds, zero noise), split by outcome and by contact: whether
   localization survives the states the policy itself drives into.
+- `grasp_offsets`: per dataset of `offset_datasets` (each a folder of task datasets), the
+  frames per episode and how far (mm, horizontally) the gripper is from the object's
+  centre at the first closing command of each episode: where the demonstrations grasp
+  (`tacvla collect --perturb-std` data against the benchmark's).
 - `dp_samplers`: a trained Diffusion Policy's open-loop fit (as the benchmark scores it) on
   its training and held-out demonstrations, under each of `samplers` with the same
   weights: what the sampler, not the training, costs the fit.
@@ -79,6 +83,8 @@ class Args:
     samplers: tuple[str, ...] = ("ddim:10", "ddpm:10", "ddpm:25", "ddpm:100")
     """scheduler:steps for `dp_samplers`"""
     fit_frames: int = 64
+    offset_datasets: tuple[str, ...] = ("cache/benchmark/full/data",)
+    """folders of task datasets for `grasp_offsets`"""
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -176,6 +182,37 @@ def grip_modes(args: Args, task: str) -> dict[str, Any]:
 
     return {"policy": args.grip_policy, "demos": fractions(demos), "rollouts": fractions(rollouts),
             "rollout_steps": len(commands)}  # fmt: skip
+
+
+def first_grasp_offset(episode: dict[str, np.ndarray]) -> float | None:
+    """The gripper's horizontal distance (mm) to the object's centre at the episode's first
+    closing command (>= the closed bin's 0.55), or None if it never closes."""
+    closing = np.nonzero(episode[keys.ACTION][:, 6] >= GRIP_BINS[2])[0]
+    if not len(closing):
+        return None
+    i = closing[0]
+    gripper, obj = episode[keys.STATE][i, :2], episode[keys.ENVIRONMENT_STATE][i, :2]
+    return float(np.linalg.norm(gripper - obj) * 1000)
+
+
+def grasp_offsets(args: Args, task: str) -> dict[str, Any]:
+    rows = {}
+    for root in args.offset_datasets:
+        dataset = LeRobotV3Dataset(Path(root) / task)
+        episodes = [dataset.episode(i) for i in range(dataset.num_episodes)]
+        found = [first_grasp_offset(e) for e in episodes]
+        offsets = np.array([o for o in found if o is not None])
+        rows[root] = {
+            "episodes": len(episodes),
+            "frames_per_episode": round(float(np.mean([len(e[keys.ACTION]) for e in episodes])), 1),
+            "never_closed": sum(o is None for o in found),
+            "offset_mm": {
+                "median": round(float(np.median(offsets)), 1),
+                "p90": round(float(np.percentile(offsets, 90)), 1),
+                "max": round(float(offsets.max()), 1),
+            },
+        }
+    return rows
 
 
 def _predicted_pose(model: Any, batch: dict[str, Any]) -> torch.Tensor:
@@ -390,6 +427,7 @@ def main() -> None:
         "pose_rollout": lambda task: pose_rollout(args, task),
         "pose_replay": lambda task: pose_replay(args, task),
         "dp_samplers": lambda task: dp_samplers(args, task),
+        "grasp_offsets": lambda task: grasp_offsets(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -1,6 +1,7 @@
 """The probes' helpers (`benchmarks/diagnosis_probes.py`): the pose error summary must tell a
 reading that follows the arm from one that reads the object, and the sampler swap must
-change how a diffusion baseline samples without touching its weights."""
+change how a diffusion baseline samples without touching its weights; the grasp offset
+is read where the gripper first closes."""
 
 from __future__ import annotations
 
@@ -8,7 +9,11 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
 import torch
+
+from tacvla import keys
 
 _SCRIPT = Path(__file__).parents[1] / "benchmarks" / "diagnosis_probes.py"
 
@@ -56,3 +61,17 @@ def test_a_sampler_swap_changes_the_denoising_steps_not_the_weights():
     model.sample_actions(fake_batch(1), torch.Generator().manual_seed(0))
     assert len(calls) == 3 + 5 and type(model.head.scheduler).__name__ == "DDPMScheduler"
     assert all(torch.equal(v, model.state_dict()[k]) for k, v in weights.items())
+
+
+def test_the_grasp_offset_is_read_at_the_first_closing_command():
+    probes = _probes()
+    state = np.zeros((4, 17), np.float32)
+    state[:, 0] = [0.50, 0.51, 0.52, 0.53]  # the gripper moves in x
+    environment = np.zeros((4, 9), np.float32)
+    environment[:, 0] = 0.50  # the object stays at x = 0.5
+    action = np.zeros((4, 7), np.float32)
+    action[:, 6] = [0.0, 0.5, 0.6, 1.0]  # 0.5 is still in the "between" bin: not closing
+    episode = {keys.STATE: state, keys.ENVIRONMENT_STATE: environment, keys.ACTION: action}
+    assert probes.first_grasp_offset(episode) == pytest.approx(20.0, abs=1e-3)
+    action[:, 6] = 0.0
+    assert probes.first_grasp_offset(episode) is None
