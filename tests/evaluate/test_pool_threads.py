@@ -13,7 +13,7 @@ from eval_fakes import CENSUS_DIR_VARIABLE, SCRIPTED, census_sim_env
 
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate
 
-pytest.importorskip("mujoco")
+pytest.importorskip("tacvla.sim")  # sets MUJOCO_GL before mujoco loads a GL backend
 
 EPISODES, STEPS = 32, 50  # 1,600 control steps, as many as the stalled pool had run
 

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
 sim = pytest.importorskip("tacvla.sim")
 
 from tacvla import keys  # noqa: E402

@@ -45,7 +45,7 @@ def test_datasets_without_a_rule_keep_the_config_default_with_one_warning(caplog
 def test_the_trained_gate_agrees_with_the_sim_frame_by_frame(tmp_path):
     """On episodes `tacvla collect` recorded, the detector of a TacVLA model trained the way
     the benchmark trains it closes exactly where the simulator's own rule does."""
-    pytest.importorskip("mujoco")
+    pytest.importorskip("tacvla.sim")  # sets MUJOCO_GL before mujoco loads a GL backend
     from tacvla.benchmark import MODEL_OVERRIDES
     from tacvla.data.collect import CollectConfig, collect
     from tacvla.data.lerobot_v3 import LeRobotV3Dataset
