@@ -7,7 +7,7 @@ import pytest
 
 from tacvla import keys
 from tacvla.contact_rule import SIM_PAD, VITAC_PAD, ContactRule
-from tacvla.data.collect import contact_rule_info
+from tacvla.data.collect import dataset_info
 from tacvla.train import TrainConfig, with_datasets_contact_rule
 
 
@@ -16,7 +16,7 @@ def _config(*overrides: str) -> TrainConfig:
 
 
 def test_the_datasets_rule_becomes_the_models():
-    infos = {"a": contact_rule_info(SIM_PAD), "b": contact_rule_info(SIM_PAD)}
+    infos = {"a": dataset_info(SIM_PAD), "b": dataset_info(SIM_PAD)}
     config = with_datasets_contact_rule(_config("max_state_dim=32"), infos)
     overrides = config.parsed_overrides()
     assert overrides["max_state_dim"] == 32
@@ -27,7 +27,7 @@ def test_the_datasets_rule_becomes_the_models():
 
 
 def test_datasets_that_disagree_are_refused_unless_the_user_sets_the_rule():
-    infos = {"sim": contact_rule_info(SIM_PAD), "robot": contact_rule_info(VITAC_PAD)}
+    infos = {"sim": dataset_info(SIM_PAD), "robot": dataset_info(VITAC_PAD)}
     with pytest.raises(ValueError, match=r"different contact rules.*sim: more than 2 taxels"):
         with_datasets_contact_rule(_config(), infos)
     mine = _config("tactile.contact_threshold=9.0")

@@ -44,9 +44,9 @@ ROBOT_TYPE = "panda"
 INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
 
 
-def contact_rule_info(rule: ContactRule, perturb_std: float = 0.0) -> dict[str, Any]:
-    """The info.json entry that records the pad's contact rule with a dataset (and the
-    executed actions' perturbation, when there is one)."""
+def dataset_info(rule: ContactRule, perturb_std: float = 0.0) -> dict[str, Any]:
+    """Our info.json entry of a dataset: the pad's contact rule, and the executed actions'
+    perturbation when there is one."""
     entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
     if perturb_std > 0:
         entry[PERTURB_KEY] = perturb_std
@@ -194,7 +194,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         keys.FPS,
         features,
         ROBOT_TYPE,
-        extra_info=contact_rule_info(env.contact_rule, config.perturb_std),
+        extra_info=dataset_info(env.contact_rule, config.perturb_std),
     ) as writer:
         progress = tqdm(
             total=config.episodes, initial=min(writer.num_episodes, config.episodes),
