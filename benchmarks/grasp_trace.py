@@ -5,13 +5,17 @@
 
 Prints one row every `--every` control steps for the expert, then for the policy: the
 gripper's horizontal distance to the object (mm), its height above it (mm), the gripper
-command and whether both pads hold the object (privileged simulator state). A seed below
+command, whether both pads hold the object, whether the task's lock is open (privileged
+simulator state) and the tactile pad's summed reading (what the policy feels). A seed below
 1,000,000 is a demonstration seed (the policy may have trained on it); from 1,000,000 on it
 is an evaluation seed. This is how the README's "closes 3-4 cm beside the object" was read.
 
 With `--summary N` it rolls the policy out on N seeds from `--seed` and prints one row per
 episode instead: where it fails (closest approach before closing the gripper, steps holding
-the object, whether the object came off its mount and reached the bowl).
+the object, the horizontal hand-to-object distance when it first holds, the highest gripper
+command while holding, steps holding it with the task's
+lock open, whether the object came off its mount and reached the bowl). On press clip a
+held object comes free only under a command of about 0.6 (the expert squeezes at 0.65).
 """
 
 from __future__ import annotations
@@ -42,11 +46,12 @@ class Args:
     """Roll out this many seeds and print one row per episode (no per-step trace)."""
 
 
-def _row(who: str, env: Any, action: np.ndarray, step: int) -> str:
+def _row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
     obj, hand = env.task.object_pos(env.data), env.ee_pos()
     return (
         f"{who:<7} {step:>4} {np.linalg.norm(hand[:2] - obj[:2]) * 1000:>8.1f} "
-        f"{(hand[2] - obj[2]) * 1000:>8.1f} {action[6]:>6.2f} {env.object_in_hand()!s:>5}"
+        f"{(hand[2] - obj[2]) * 1000:>8.1f} {action[6]:>6.2f} {env.object_in_hand()!s:>5} "
+        f"{env.task.unlocked(env.data)!s:>8} {obs[keys.TACTILE].sum():>7.0f}"
     )
 
 
@@ -62,31 +67,70 @@ def _policy(policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray
     return lambda obs: broker.step({**obs, keys.PROMPT: prompt})["action"]
 
 
+@dataclasses.dataclass
+class _Episode:
+    """What `--summary` records of one rollout."""
+
+    steps: int = 0
+    closest: float = np.inf  # m, closest hand-to-object approach before the first hold
+    held: int = 0  # steps with both pads on the object
+    grasp: float = np.nan  # m, horizontal hand-to-object distance at the first hold
+    max_grip: float = 0.0  # highest gripper command while holding
+    unlocked: int = 0  # held steps with the task's lock open
+    off: bool = False
+    bowl: bool = False
+    success: bool = False
+
+    def row(self, seed: int) -> str:
+        return (
+            f"{seed:>8} {self.steps:>5} {self.closest * 1000:>10.1f} {self.held:>5} "
+            f"{self.grasp * 1000:>8.1f} {self.max_grip:>8.2f} {self.unlocked:>8} "
+            f"{self.off!s:>9} {self.bowl!s:>7} {self.success!s:>7}"
+        )
+
+
+def _roll_out(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> _Episode:
+    episode, done = _Episode(), False
+    obs, info = env.reset(seed=seed)
+    while not done:
+        action = np.asarray(act(obs))
+        if episode.held == 0:
+            gap = env.ee_pos() - env.task.object_pos(env.data)
+            episode.closest = min(episode.closest, float(np.linalg.norm(gap)))
+        obs, _, terminated, truncated, info = env.step(action)
+        if info["object_in_hand"]:
+            if episode.held == 0:
+                gap = env.ee_pos() - env.task.object_pos(env.data)
+                episode.grasp = float(np.linalg.norm(gap[:2]))
+            episode.held += 1
+            episode.max_grip = max(episode.max_grip, float(action[6]))
+            episode.unlocked += env.task.unlocked(env.data)
+        episode.off |= env.task.released(env.data)
+        episode.bowl |= env.task.in_bowl(env.data)
+        episode.steps += 1
+        done = info["success"] or terminated or truncated
+    episode.success = bool(info["success"])
+    return episode
+
+
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
-    print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'off mount':>9} "
-          f"{'in bowl':>7} {'success':>7}")  # fmt: skip
-    totals = np.zeros(4)
+    print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'grasp mm':>8} "
+          f"{'max grip':>8} {'unlocked':>8} {'off mount':>9} {'in bowl':>7} "
+          f"{'success':>7}")  # fmt: skip
+    totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
-        obs, info = env.reset(seed=seed)
-        act = _policy(policy, steps, prompt)
-        step, done, held, closest, off, bowl = 0, False, 0, np.inf, False, False
-        while not done:
-            action = np.asarray(act(obs))
-            obj, hand = env.task.object_pos(env.data), env.ee_pos()
-            if held == 0:
-                closest = min(closest, float(np.linalg.norm(hand - obj)) * 1000)
-            obs, _, terminated, truncated, info = env.step(action)
-            held += info["object_in_hand"]
-            off |= env.task.released(env.data)
-            bowl |= env.task.in_bowl(env.data)
-            step += 1
-            done = info["success"] or terminated or truncated
-        totals += [held > 0, off, bowl, info["success"]]
-        print(f"{seed:>8} {step:>5} {closest:>10.1f} {held:>5} {off!s:>9} {bowl!s:>7} "
-              f"{info['success']!s:>7}")  # fmt: skip
+        episode = _roll_out(env, _policy(policy, steps, prompt), seed)
         env.close()
-    print(f"episodes that held / came off / reached the bowl / succeeded: "
+        totals += [
+            episode.held > 0,
+            episode.unlocked > 0,
+            episode.off,
+            episode.bowl,
+            episode.success,
+        ]
+        print(episode.row(seed))
+    print(f"episodes that held / unlocked while held / came off / reached the bowl / succeeded: "
           f"{' / '.join(str(int(t)) for t in totals)} of {args.summary}")  # fmt: skip
 
 
@@ -107,7 +151,8 @@ def trace(args: Args) -> None:
     if args.summary:
         summarize(args, method, policy, steps, prompt)
         return
-    print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5}")
+    print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5} "
+          f"{'unlocked':>8} {'tactile':>7}")  # fmt: skip
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)
@@ -116,7 +161,7 @@ def trace(args: Args) -> None:
         while not done:
             action = np.asarray(act(obs))
             if step % args.every == 0:
-                print(_row(who, env, action, step))
+                print(_row(who, env, obs, action, step))
             obs, _, terminated, truncated, info = env.step(action)
             step += 1
             done = info["success"] or terminated or truncated
