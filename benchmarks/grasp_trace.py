@@ -12,10 +12,11 @@ is an evaluation seed. This is how the README's "closes 3-4 cm beside the object
 
 With `--summary N` it rolls the policy out on N seeds from `--seed` and prints one row per
 episode instead: where it fails (closest approach before closing the gripper, steps holding
-the object, the horizontal hand-to-object distance when it first holds, the highest gripper
-command while holding, steps holding it with the task's
-lock open, whether the object came off its mount and reached the bowl). On press clip a
-held object comes free only under a command of about 0.6 (the expert squeezes at 0.65).
+the object, the horizontal hand-to-object distance and the hand's height above the object's
+centre when it first holds, the highest gripper command while holding, steps holding it
+with the task's lock open, whether the object came off its mount and reached the bowl). On
+press clip the lock opens only with the pads on the tabs (the object's mid-height) under a
+command above 0.55 (the expert closes at 0.45, then squeezes at 0.55 and 0.65).
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ class _Episode:
     closest: float = np.inf  # m, closest hand-to-object approach before the first hold
     held: int = 0  # steps with both pads on the object
     grasp: float = np.nan  # m, horizontal hand-to-object distance at the first hold
+    grasp_dz: float = np.nan  # m, the hand's height above the object's centre then
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open
     off: bool = False
@@ -84,7 +86,8 @@ class _Episode:
     def row(self, seed: int) -> str:
         return (
             f"{seed:>8} {self.steps:>5} {self.closest * 1000:>10.1f} {self.held:>5} "
-            f"{self.grasp * 1000:>8.1f} {self.max_grip:>8.2f} {self.unlocked:>8} "
+            f"{self.grasp * 1000:>8.1f} {self.grasp_dz * 1000:>8.1f} {self.max_grip:>8.2f} "
+            f"{self.unlocked:>8} "
             f"{self.off!s:>9} {self.bowl!s:>7} {self.success!s:>7}"
         )
 
@@ -102,6 +105,7 @@ def _roll_out(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> _Episod
             if episode.held == 0:
                 gap = env.ee_pos() - env.task.object_pos(env.data)
                 episode.grasp = float(np.linalg.norm(gap[:2]))
+                episode.grasp_dz = float(gap[2])
             episode.held += 1
             episode.max_grip = max(episode.max_grip, float(action[6]))
             episode.unlocked += env.task.unlocked(env.data)
@@ -115,7 +119,7 @@ def _roll_out(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> _Episod
 
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
     print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'grasp mm':>8} "
-          f"{'max grip':>8} {'unlocked':>8} {'off mount':>9} {'in bowl':>7} "
+          f"{'dz mm':>8} {'max grip':>8} {'unlocked':>8} {'off mount':>9} {'in bowl':>7} "
           f"{'success':>7}")  # fmt: skip
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):

@@ -240,6 +240,9 @@ class Args:
     fit_frames: int = 64
     cache_dir: str = "cache/recipes"
     out: str = "results/learning"
+    execute_steps: tuple[int, ...] = ()
+    """eval / report: also roll every snapshot out executing each of these many actions per
+    chunk before re-planning (beside its config's own)."""
     follow: bool = False
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
@@ -282,18 +285,38 @@ def train(args: Args) -> None:
             )
 
 
-def eval_dir(out: Path, step: int, noise_scale: float | None) -> Path:
-    """Where the rollouts of the snapshot at `step` go (None: the trained noise scale)."""
-    suffix = "" if noise_scale is None else f"_noise{noise_scale:g}"
-    return out / f"eval_step{step:06d}{suffix}"
+@dataclass(frozen=True)
+class Variant:
+    """How a snapshot is rolled out: the trained sampler and chunking (both None), another
+    flow noise scale (`PolicySource.sampling_noise_scale`) or another number of executed
+    actions per chunk (`EvalPlan.execute_steps`). The same weights either way."""
+
+    noise_scale: float | None = None
+    execute_steps: int | None = None
+
+    def suffix(self) -> str:
+        noise = "" if self.noise_scale is None else f"_noise{self.noise_scale:g}"
+        return noise + ("" if self.execute_steps is None else f"_exec{self.execute_steps}")
+
+    def label(self, recipe: str) -> str:
+        if self.noise_scale is not None:
+            return f"{recipe} (noise x{self.noise_scale:g})"
+        if self.execute_steps is not None:
+            return f"{recipe} (k = {self.execute_steps})"
+        return recipe
 
 
-def _scales(recipe: str) -> tuple[float | None, ...]:
-    return (None, *RECIPES[recipe].eval_noise_scales)
+def eval_dir(out: Path, step: int, variant: Variant) -> Path:
+    """Where the rollouts of the snapshot at `step` under `variant` go."""
+    return out / f"eval_step{step:06d}{variant.suffix()}"
 
 
-def _label(recipe: str, noise_scale: float | None) -> str:
-    return recipe if noise_scale is None else f"{recipe} (noise x{noise_scale:g})"
+def _variants(args: Args, recipe: str) -> list[Variant]:
+    return [
+        Variant(),
+        *(Variant(noise_scale=s) for s in RECIPES[recipe].eval_noise_scales),
+        *(Variant(execute_steps=k) for k in args.execute_steps),
+    ]
 
 
 def _snapshots(out: Path) -> list[tuple[int, Path]]:
@@ -320,14 +343,23 @@ def evaluate_snapshots(args: Args) -> None:
         for name in args.recipes:
             for task in args.tasks:
                 out = run_dir(args, name, task)
-                for (step, policy), scale in itertools.product(_snapshots(out), _scales(name)):
-                    target = eval_dir(out, step, scale)
+                for (step, policy), variant in itertools.product(
+                    _snapshots(out), _variants(args, name)
+                ):
+                    target = eval_dir(out, step, variant)
                     if len(read_records(target / EPISODES_FILE)) >= len(seeds):
                         continue
-                    label = _label(name, scale)
+                    label = variant.label(name)
                     print(f"== eval {label} on {task} at step {step}", flush=True)
-                    plan = EvalPlan(cells=((task, "nominal"),), seeds=seeds, method_label=label)
-                    source = PolicySource(checkpoint=str(policy), sampling_noise_scale=scale)
+                    plan = EvalPlan(
+                        cells=((task, "nominal"),),
+                        seeds=seeds,
+                        execute_steps=variant.execute_steps,
+                        method_label=label,
+                    )
+                    source = PolicySource(
+                        checkpoint=str(policy), sampling_noise_scale=variant.noise_scale
+                    )
                     evaluate(source, plan, target)
                 pending |= not (out / "policy").is_dir()
         if not (args.follow and pending):
@@ -380,12 +412,14 @@ def report(args: Args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows, curves, fits = [], {}, {}
-    labels = [(name, scale) for name in args.recipes for scale in _scales(name)]
-    for (name, scale), task in itertools.product(labels, args.tasks):
+    runs = [(n, variant) for n in args.recipes for variant in _variants(args, n)]
+    labels = [variant.label(n) for n, variant in runs]
+    for (name, variant), task in itertools.product(runs, args.tasks):
+        label = variant.label(name)
         run = run_dir(args, name, task)
         points = []
         for step, _ in _snapshots(run):
-            records = read_records(eval_dir(run, step, scale) / EPISODES_FILE)
+            records = read_records(eval_dir(run, step, variant) / EPISODES_FILE)
             fit = fit_path(run, step)
             if not records and not fit.is_file():
                 continue
@@ -396,16 +430,14 @@ def report(args: Args) -> None:
                 success = f"{k}/{n} {100 * k / n:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
                 points.append({"step": step, "successes": k, "episodes": n})
             if fit.is_file():
-                fits.setdefault((_label(name, scale), task), []).append(
+                fits.setdefault((label, task), []).append(
                     {"step": step, **json.loads(fit.read_text())}
                 )
-            rows.append(
-                f"| {_label(name, scale)} | {task} | {step} | {success} | {_fit_cell(run, step)} |"
-            )
+            rows.append(f"| {label} | {task} | {step} | {success} | {_fit_cell(run, step)} |")
         seconds = run / "train_seconds.json"
-        curves[(_label(name, scale), task)] = {
+        curves[(label, task)] = {
             "points": points,
-            "fit": fits.get((_label(name, scale), task), []),
+            "fit": fits.get((label, task), []),
             "train_seconds": json.loads(seconds.read_text()) if seconds.is_file() else None,
         }
     command = "python benchmarks/recipes.py " + shlex.join(sys.argv[1:])
@@ -449,14 +481,14 @@ def report(args: Args) -> None:
     figure, axes = plt.subplots(1, len(args.tasks), figsize=(5 * len(args.tasks) + 2.5, 3.8))
     axes = [axes] if len(args.tasks) == 1 else list(axes)
     for axis, task in zip(axes, args.tasks, strict=True):
-        for index, (name, scale) in enumerate(labels):
-            points = curves[(_label(name, scale), task)]["points"]
+        for index, label in enumerate(labels):
+            points = curves[(label, task)]["points"]
             if points:  # one colour per recipe in every panel
                 axis.plot(
                     [p["step"] for p in points],
                     [100 * p["successes"] / p["episodes"] for p in points],
                     marker="o",
-                    label=_label(name, scale),
+                    label=label,
                     color=plt.cm.tab20(index % 20),
                 )
         axis.set(title=task, xlabel="training steps", ylabel="validation success (%)")

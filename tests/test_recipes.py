@@ -1,0 +1,34 @@
+"""`benchmarks/recipes.py`'s rollout variants: each variant of a snapshot has its own
+rollout folder and label, the trained sampler keeps the folder name older caches used, and
+the executed-steps variants come from the command line, for every recipe."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+_SCRIPT = Path(__file__).parents[1] / "benchmarks" / "recipes.py"
+
+
+def _recipes():
+    spec = importlib.util.spec_from_file_location("recipes", _SCRIPT)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_each_variant_rolls_out_into_its_own_folder():
+    recipes = _recipes()
+    args = recipes.Args(stage="eval", recipes=("tacvla",), execute_steps=(1, 2))
+    variants = recipes._variants(args, "tacvla")
+    assert variants[0] == recipes.Variant()
+    assert [v.execute_steps for v in variants[-2:]] == [1, 2]
+    run = Path("run")
+    folders = [recipes.eval_dir(run, 6000, v) for v in variants]
+    assert folders[0] == run / "eval_step006000"  # what caches written before variants hold
+    assert len(set(folders)) == len(folders)
+    labels = [v.label("tacvla") for v in variants]
+    assert len(set(labels)) == len(labels) and labels[-1] == "tacvla (k = 2)"
