@@ -5,7 +5,6 @@ is read where the gripper first closes."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -13,22 +12,12 @@ import numpy as np
 import pytest
 import torch
 
+import benchmark_scripts
 from tacvla import keys
-
-_SCRIPT = Path(__file__).parents[1] / "benchmarks" / "diagnosis_probes.py"
-
-
-def _probes():
-    spec = importlib.util.spec_from_file_location("diagnosis_probes", _SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_a_reading_that_follows_the_gripper_correlates_with_its_offset():
-    probes = _probes()
+    probes = benchmark_scripts.load("diagnosis_probes")
     generator = torch.Generator().manual_seed(0)
     truth = torch.rand(200, 9, generator=generator) * 0.1  # m
     gripper = torch.rand(200, 3, generator=generator) * 0.1
@@ -49,7 +38,7 @@ def test_a_sampler_swap_changes_the_denoising_steps_not_the_weights():
     sys.path.insert(0, str(Path(__file__).parent / "baselines"))
     from baseline_fakes import build_tiny, fake_batch
 
-    probes = _probes()
+    probes = benchmark_scripts.load("diagnosis_probes")
     model = build_tiny("diffusion_policy").eval()
     weights = {k: v.clone() for k, v in model.state_dict().items()}
     calls = []
@@ -64,7 +53,7 @@ def test_a_sampler_swap_changes_the_denoising_steps_not_the_weights():
 
 
 def test_the_grasp_offset_is_read_at_the_first_closing_command():
-    probes = _probes()
+    probes = benchmark_scripts.load("diagnosis_probes")
     state = np.zeros((4, 17), np.float32)
     state[:, 0] = [0.50, 0.51, 0.52, 0.53]  # the gripper moves in x
     environment = np.zeros((4, 9), np.float32)

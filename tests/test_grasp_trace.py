@@ -5,28 +5,14 @@ the summary exists to show)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 
+import benchmark_scripts
 from tacvla.sim import make_env
 from tacvla.sim.tasks import make_demonstrator
 
-_SCRIPT = Path(__file__).parents[1] / "benchmarks" / "grasp_trace.py"
 
-
-def _grasp_trace():
-    spec = importlib.util.spec_from_file_location("grasp_trace", _SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-def _expert_episode(max_grip: float):
+def _expert_episode(grasp_trace, max_grip: float):
     env = make_env("press_clip", image_size=32)
     expert = make_demonstrator(env)
     expert.reset(0)
@@ -37,13 +23,13 @@ def _expert_episode(max_grip: float):
         return action
 
     try:
-        return _grasp_trace()._roll_out(env, act, seed=0)
+        return grasp_trace._roll_out(env, act, seed=0)
     finally:
         env.close()
 
 
 def test_the_expert_squeezes_the_clip_open_and_succeeds():
-    episode = _expert_episode(max_grip=1.0)
+    episode = _expert_episode(benchmark_scripts.load("grasp_trace"), max_grip=1.0)
     assert episode.success and episode.off
     assert episode.held > 0 and episode.unlocked > 0
     assert episode.max_grip >= 0.6
@@ -51,6 +37,6 @@ def test_the_expert_squeezes_the_clip_open_and_succeeds():
 
 
 def test_a_light_grip_holds_the_clip_without_unlocking_it():
-    episode = _expert_episode(max_grip=0.5)
+    episode = _expert_episode(benchmark_scripts.load("grasp_trace"), max_grip=0.5)
     assert episode.held > 0
     assert episode.unlocked == 0 and not episode.off and not episode.success

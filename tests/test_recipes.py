@@ -4,24 +4,13 @@ the executed-steps variants come from the command line, for every recipe."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
-_SCRIPT = Path(__file__).parents[1] / "benchmarks" / "recipes.py"
-
-
-def _recipes():
-    spec = importlib.util.spec_from_file_location("recipes", _SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+import benchmark_scripts
 
 
 def test_each_variant_rolls_out_into_its_own_folder():
-    recipes = _recipes()
+    recipes = benchmark_scripts.load("recipes")
     args = recipes.Args(stage="eval", recipes=("tacvla",), execute_steps=(1, 2))
     variants = recipes._variants(args, "tacvla")
     assert variants[0] == recipes.Variant()
