@@ -28,6 +28,10 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
   frames per episode and how far (mm, horizontally) the gripper is from the object's
   centre at the first closing command of each episode: where the demonstrations grasp
   (`tacvla collect --perturb-std` data against the benchmark's).
+- `expert_offsets`: the scripted expert with its grasp target moved `expert_offsets_mm` along
+  x, y or z, on `expert_offset_seeds` validation seeds: how far from the object's centre a
+  grasp may land and the task still be solved by what follows it (success, lock opened).
+  Reads no policy: it bounds the precision the mechanism demands.
 - `dp_samplers`: a trained Diffusion Policy's open-loop fit (as the benchmark scores it) on
   its training and held-out demonstrations, under each of `samplers` with the same
   weights: what the sampler, not the training, costs the fit.
@@ -47,12 +51,14 @@ import tyro
 from tacvla import keys
 from tacvla.data.lerobot_v3 import LeRobotV3Dataset
 from tacvla.data.seeds import SELECTION_SEED_START
+from tacvla.evaluate.grasp import trace_grasp
 from tacvla.evaluate.rollout import run_episode
 from tacvla.evaluate.runner import EnvNeeds, sim_env
 from tacvla.methods import load_exported
 from tacvla.provenance import write_result_json
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import make_env
+from tacvla.sim.tasks import make_demonstrator
 
 GRIP_BINS = [-1.0, 0.05, 0.55, 1.01]
 
@@ -85,6 +91,8 @@ class Args:
     fit_frames: int = 64
     offset_datasets: tuple[str, ...] = ("cache/benchmark/full/data",)
     """folders of task datasets for `grasp_offsets`"""
+    expert_offsets_mm: tuple[float, ...] = (-25.0, -15.0, -10.0, -5.0, 5.0, 10.0, 15.0, 25.0)
+    expert_offset_seeds: int = 5
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -213,6 +221,43 @@ def grasp_offsets(args: Args, task: str) -> dict[str, Any]:
             },
         }
     return rows
+
+
+def _offset_expert(env: Any, seed: int, offset: np.ndarray) -> Any:
+    expert = make_demonstrator(env)
+    expert.reset(seed)
+    locate = expert.locate
+    expert.locate = lambda: locate() + offset  # type: ignore[method-assign]
+    return expert.act
+
+
+def expert_offsets(args: Args, task: str) -> dict[str, Any]:
+    seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + args.expert_offset_seeds)
+    rows: dict[str, Any] = {}
+    for axis, name in enumerate("xyz"):
+        for offset_mm in (0.0, *args.expert_offsets_mm):
+            offset = np.zeros(3)
+            offset[axis] = offset_mm / 1000
+            traces = []
+            for seed in seeds:
+                env = make_env(task, image_size=32)
+                traces.append(trace_grasp(env, _offset_expert(env, seed, offset), seed))
+                env.close()
+            held = [t for t in traces if t.held]
+            rows.setdefault(name, {})[f"{offset_mm:g}"] = {
+                "successes": sum(t.success for t in traces),
+                "unlocked": sum(t.unlocked > 0 for t in traces),
+                "held": len(held),
+                "episodes": len(traces),
+                # where the first hold landed, mm (median over the episodes that held)
+                "grasp_xy_mm": _median_mm([t.grasp_xy for t in held]),
+                "grasp_dz_mm": _median_mm([t.grasp_dz for t in held]),
+            }
+    return rows
+
+
+def _median_mm(values: list[float]) -> float | None:
+    return round(float(np.median(values)) * 1000, 1) if values else None
 
 
 def _predicted_pose(model: Any, batch: dict[str, Any]) -> torch.Tensor:
@@ -428,6 +473,7 @@ def main() -> None:
         "pose_replay": lambda task: pose_replay(args, task),
         "dp_samplers": lambda task: dp_samplers(args, task),
         "grasp_offsets": lambda task: grasp_offsets(args, task),
+        "expert_offsets": lambda task: expert_offsets(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 
 from tacvla import keys
+from tacvla.evaluate.grasp import GraspTrace, trace_grasp
 from tacvla.methods import load_exported
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import TASKS, make_env
@@ -47,7 +48,7 @@ class Args:
     """Roll out this many seeds and print one row per episode (no per-step trace)."""
 
 
-def _row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
+def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
     obj, hand = env.task.object_pos(env.data), env.ee_pos()
     return (
         f"{who:<7} {step:>4} {np.linalg.norm(hand[:2] - obj[:2]) * 1000:>8.1f} "
@@ -68,53 +69,12 @@ def _policy(policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray
     return lambda obs: broker.step({**obs, keys.PROMPT: prompt})["action"]
 
 
-@dataclasses.dataclass
-class _Episode:
-    """What `--summary` records of one rollout."""
-
-    steps: int = 0
-    closest: float = np.inf  # m, closest hand-to-object approach before the first hold
-    held: int = 0  # steps with both pads on the object
-    grasp: float = np.nan  # m, horizontal hand-to-object distance at the first hold
-    grasp_dz: float = np.nan  # m, the hand's height above the object's centre then
-    max_grip: float = 0.0  # highest gripper command while holding
-    unlocked: int = 0  # held steps with the task's lock open
-    off: bool = False
-    bowl: bool = False
-    success: bool = False
-
-    def row(self, seed: int) -> str:
-        return (
-            f"{seed:>8} {self.steps:>5} {self.closest * 1000:>10.1f} {self.held:>5} "
-            f"{self.grasp * 1000:>8.1f} {self.grasp_dz * 1000:>8.1f} {self.max_grip:>8.2f} "
-            f"{self.unlocked:>8} "
-            f"{self.off!s:>9} {self.bowl!s:>7} {self.success!s:>7}"
-        )
-
-
-def _roll_out(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> _Episode:
-    episode, done = _Episode(), False
-    obs, info = env.reset(seed=seed)
-    while not done:
-        action = np.asarray(act(obs))
-        if episode.held == 0:
-            gap = env.ee_pos() - env.task.object_pos(env.data)
-            episode.closest = min(episode.closest, float(np.linalg.norm(gap)))
-        obs, _, terminated, truncated, info = env.step(action)
-        if info["object_in_hand"]:
-            if episode.held == 0:
-                gap = env.ee_pos() - env.task.object_pos(env.data)
-                episode.grasp = float(np.linalg.norm(gap[:2]))
-                episode.grasp_dz = float(gap[2])
-            episode.held += 1
-            episode.max_grip = max(episode.max_grip, float(action[6]))
-            episode.unlocked += env.task.unlocked(env.data)
-        episode.off |= env.task.released(env.data)
-        episode.bowl |= env.task.in_bowl(env.data)
-        episode.steps += 1
-        done = info["success"] or terminated or truncated
-    episode.success = bool(info["success"])
-    return episode
+def _row(seed: int, grasp: GraspTrace) -> str:
+    return (
+        f"{seed:>8} {grasp.steps:>5} {grasp.closest * 1000:>10.1f} {grasp.held:>5} "
+        f"{grasp.grasp_xy * 1000:>8.1f} {grasp.grasp_dz * 1000:>8.1f} {grasp.max_grip:>8.2f} "
+        f"{grasp.unlocked:>8} {grasp.off_mount!s:>9} {grasp.in_bowl!s:>7} {grasp.success!s:>7}"
+    )
 
 
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
@@ -124,16 +84,16 @@ def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> 
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
-        episode = _roll_out(env, _policy(policy, steps, prompt), seed)
+        grasp = trace_grasp(env, _policy(policy, steps, prompt), seed)
         env.close()
         totals += [
-            episode.held > 0,
-            episode.unlocked > 0,
-            episode.off,
-            episode.bowl,
-            episode.success,
+            grasp.held > 0,
+            grasp.unlocked > 0,
+            grasp.off_mount,
+            grasp.in_bowl,
+            grasp.success,
         ]
-        print(episode.row(seed))
+        print(_row(seed, grasp))
     print(f"episodes that held / unlocked while held / came off / reached the bowl / succeeded: "
           f"{' / '.join(str(int(t)) for t in totals)} of {args.summary}")  # fmt: skip
 
@@ -165,7 +125,7 @@ def trace(args: Args) -> None:
         while not done:
             action = np.asarray(act(obs))
             if step % args.every == 0:
-                print(_row(who, env, obs, action, step))
+                print(_step_row(who, env, obs, action, step))
             obs, _, terminated, truncated, info = env.step(action)
             step += 1
             done = info["success"] or terminated or truncated

@@ -1,0 +1,55 @@
+"""Where an episode's grasp goes, from privileged simulator state: how close the hand came
+before it first held the object, where it held it, how hard it squeezed and whether the
+task's lock opened. Diagnosis only (`benchmarks/grasp_trace.py --summary`, the
+`expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked number reads it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class GraspTrace:
+    """One rollout's grasp, in metres and control steps."""
+
+    steps: int = 0
+    closest: float = np.inf  # hand-to-object distance, closest before the first hold
+    held: int = 0  # steps with both pads on the object
+    grasp_xy: float = np.nan  # horizontal hand-to-object distance at the first hold
+    grasp_dz: float = np.nan  # the hand's height above the object's centre then
+    max_grip: float = 0.0  # highest gripper command while holding
+    unlocked: int = 0  # held steps with the task's lock open (every held step without one)
+    off_mount: bool = False
+    in_bowl: bool = False
+    success: bool = False
+
+
+def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> GraspTrace:
+    """Reset the simulator `env` to `seed` and run `act` (observation -> action) until the
+    episode ends, recording its `GraspTrace`."""
+    trace, done = GraspTrace(), False
+    obs, info = env.reset(seed=seed)
+    while not done:
+        action = np.asarray(act(obs))
+        if trace.held == 0:
+            gap = env.ee_pos() - env.task.object_pos(env.data)
+            trace.closest = min(trace.closest, float(np.linalg.norm(gap)))
+        obs, _, terminated, truncated, info = env.step(action)
+        if info["object_in_hand"]:
+            if trace.held == 0:
+                gap = env.ee_pos() - env.task.object_pos(env.data)
+                trace.grasp_xy, trace.grasp_dz = float(np.linalg.norm(gap[:2])), float(gap[2])
+            trace.held += 1
+            trace.max_grip = max(trace.max_grip, float(action[6]))
+            trace.unlocked += env.task.unlocked(env.data)
+        trace.off_mount |= env.task.released(env.data)
+        trace.in_bowl |= env.task.in_bowl(env.data)
+        trace.steps += 1
+        done = info["success"] or terminated or truncated
+    trace.success = bool(info["success"])
+    return trace

@@ -1,0 +1,42 @@
+"""`tacvla.evaluate.grasp.trace_grasp` on the press clip: the scripted expert's rollout must
+trace as held, unlocked and successful, and the same expert with its squeeze capped below
+the clip's force must hold the object without the lock ever opening (the distinction the
+trace exists to show)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacvla.evaluate.grasp import trace_grasp
+from tacvla.sim import make_env
+from tacvla.sim.tasks import make_demonstrator
+
+
+def _expert_trace(max_grip: float):
+    env = make_env("press_clip", image_size=32)
+    expert = make_demonstrator(env)
+    expert.reset(0)
+
+    def act(obs: dict) -> np.ndarray:
+        action = np.asarray(expert.act(obs), dtype=np.float64).copy()
+        action[6] = min(action[6], max_grip)
+        return action
+
+    try:
+        return trace_grasp(env, act, seed=0)
+    finally:
+        env.close()
+
+
+def test_the_expert_squeezes_the_clip_open_and_succeeds():
+    grasp = _expert_trace(max_grip=1.0)
+    assert grasp.success and grasp.off_mount and grasp.in_bowl
+    assert grasp.held > 0 and grasp.unlocked > 0
+    assert grasp.max_grip >= 0.6
+    assert grasp.grasp_xy < 0.01 and abs(grasp.grasp_dz) < 0.01  # m: at the object's centre
+
+
+def test_a_light_grip_holds_the_clip_without_unlocking_it():
+    grasp = _expert_trace(max_grip=0.5)
+    assert grasp.held > 0 and grasp.max_grip == 0.5
+    assert grasp.unlocked == 0 and not grasp.off_mount and not grasp.success
