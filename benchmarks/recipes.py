@@ -338,8 +338,11 @@ def evaluate_snapshots(args: Args) -> None:
 
     torch.set_num_threads(args.threads)
     seeds = eval_seeds(args.episodes, SELECTION_SEED_START)
+    runs = [run_dir(args, name, task) for name in args.recipes for task in args.tasks]
     while True:
-        pending = False
+        # Read before the pass: a training that finishes during it gets one more pass, for
+        # the final policy it exported meanwhile.
+        training = [out for out in runs if not (out / "policy").is_dir()]
         for name in args.recipes:
             for task in args.tasks:
                 out = run_dir(args, name, task)
@@ -361,8 +364,7 @@ def evaluate_snapshots(args: Args) -> None:
                         checkpoint=str(policy), sampling_noise_scale=variant.noise_scale
                     )
                     evaluate(source, plan, target)
-                pending |= not (out / "policy").is_dir()
-        if not (args.follow and pending):
+        if not (args.follow and training):
             return
         time.sleep(30)
 
