@@ -32,11 +32,13 @@ def test_the_expert_squeezes_the_clip_open_and_succeeds():
     grasp = _expert_trace(max_grip=1.0)
     assert grasp.success and grasp.off_mount and grasp.in_bowl
     assert grasp.held > 0 and grasp.unlocked > 0
-    assert grasp.max_grip >= 0.6
+    assert grasp.max_grip >= 0.6 and grasp.opened == 0  # it opens only over the bowl
     assert grasp.grasp_xy < 0.01 and abs(grasp.grasp_dz) < 0.01  # m: at the object's centre
 
 
 def test_a_light_grip_holds_the_clip_without_unlocking_it():
     grasp = _expert_trace(max_grip=0.5)
     assert grasp.held > 0 and grasp.max_grip == 0.5
+    # it times out holding the locked object and pulling on it, never letting go
+    assert grasp.opened == 0
     assert grasp.unlocked == 0 and not grasp.off_mount and not grasp.success

@@ -1,7 +1,8 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
-before it first held the object, where it held it, how hard it squeezed and whether the
-task's lock opened. Diagnosis only (`benchmarks/grasp_trace.py --summary`, the
-`expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked number reads it.
+before it first held the object, where it held it, how hard it squeezed, whether the task's
+lock opened and whether it let go before the bowl. Diagnosis only (`benchmarks/grasp_trace.py
+--summary`, the `expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked
+number reads it.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+OPEN_COMMAND = 0.05  # a gripper command below this opens the hand (the expert's open is 0)
 
 
 @dataclass
@@ -24,6 +27,7 @@ class GraspTrace:
     grasp_dz: float = np.nan  # the hand's height above the object's centre then
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open (every held step without one)
+    opened: int = 0  # held steps commanded open (< 0.05) with the object not in the bowl
     off_mount: bool = False
     in_bowl: bool = False
     success: bool = False
@@ -47,6 +51,7 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             trace.held += 1
             trace.max_grip = max(trace.max_grip, float(action[6]))
             trace.unlocked += env.task.unlocked(env.data)
+            trace.opened += action[6] < OPEN_COMMAND and not env.task.in_bowl(env.data)
         trace.off_mount |= env.task.released(env.data)
         trace.in_bowl |= env.task.in_bowl(env.data)
         trace.steps += 1
