@@ -1,7 +1,7 @@
 """`tacvla.evaluate.grasp.trace_grasp` on the press clip: the scripted expert's rollout must
 trace as held, unlocked and successful, and the same expert with its squeeze capped below
 the clip's force must hold the object without the lock ever opening (the distinction the
-trace exists to show)."""
+trace exists to show); an expert made to open its hand once while holding is counted."""
 
 from __future__ import annotations
 
@@ -12,14 +12,20 @@ from tacvla.sim import make_env
 from tacvla.sim.tasks import make_demonstrator
 
 
-def _expert_trace(max_grip: float):
+def _expert_trace(max_grip: float, let_go_at: int | None = None):
+    """The expert on seed 0, its command capped at `max_grip` and, if given, opened once
+    at its `let_go_at`-th step holding the object."""
     env = make_env("press_clip", image_size=32)
     expert = make_demonstrator(env)
     expert.reset(0)
+    holding = [0]
 
     def act(obs: dict) -> np.ndarray:
         action = np.asarray(expert.act(obs), dtype=np.float64).copy()
         action[6] = min(action[6], max_grip)
+        holding[0] += env.object_in_hand()
+        if holding[0] == let_go_at:
+            action[6] = 0.0
         return action
 
     try:
@@ -42,3 +48,8 @@ def test_a_light_grip_holds_the_clip_without_unlocking_it():
     # it times out holding the locked object and pulling on it, never letting go
     assert grasp.opened == 0
     assert grasp.unlocked == 0 and not grasp.off_mount and not grasp.success
+
+
+def test_letting_go_of_the_held_object_is_counted():
+    grasp = _expert_trace(max_grip=1.0, let_go_at=3)
+    assert grasp.opened == 1

@@ -27,7 +27,7 @@ class GraspTrace:
     grasp_dz: float = np.nan  # the hand's height above the object's centre then
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open (every held step without one)
-    opened: int = 0  # held steps commanded open (< 0.05) with the object not in the bowl
+    opened: int = 0  # steps commanded open (< 0.05) while holding, the object not in the bowl
     off_mount: bool = False
     in_bowl: bool = False
     success: bool = False
@@ -40,6 +40,8 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
     obs, info = env.reset(seed=seed)
     while not done:
         action = np.asarray(act(obs))
+        letting_go = action[6] < OPEN_COMMAND and env.object_in_hand()
+        trace.opened += letting_go and not env.task.in_bowl(env.data)
         if trace.held == 0:
             gap = env.ee_pos() - env.task.object_pos(env.data)
             trace.closest = min(trace.closest, float(np.linalg.norm(gap)))
@@ -51,7 +53,6 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             trace.held += 1
             trace.max_grip = max(trace.max_grip, float(action[6]))
             trace.unlocked += env.task.unlocked(env.data)
-            trace.opened += action[6] < OPEN_COMMAND and not env.task.in_bowl(env.data)
         trace.off_mount |= env.task.released(env.data)
         trace.in_bowl |= env.task.in_bowl(env.data)
         trace.steps += 1
