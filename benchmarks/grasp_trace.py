@@ -33,8 +33,10 @@ from tacvla import keys
 from tacvla.evaluate.grasp import GraspTrace, trace_grasp
 from tacvla.methods import load_exported
 from tacvla.serve.broker import ActionChunkBroker
-from tacvla.sim import TASKS, make_env
+from tacvla.sim import STATE_NAMES, TASKS, make_env
 from tacvla.sim.tasks import make_demonstrator
+
+STATE_Z = STATE_NAMES.index("ee_z")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +49,9 @@ class Args:
     image_size: int = 96
     summary: int = 0
     """Roll out this many seeds and print one row per episode (no per-step trace)."""
+    state_z_floor: float | None = None
+    """A probe: the policy reads max(z, this) as its hand's height (m) in the state; the
+    images and the simulator are unchanged."""
 
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
@@ -64,10 +69,21 @@ def _expert(env: Any, seed: int) -> Callable[[dict], np.ndarray]:
     return expert.act
 
 
-def _policy(policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray]:
+def _policy(
+    policy: Any, steps: int, prompt: str, z_floor: float | None = None
+) -> Callable[[dict], np.ndarray]:
     broker = ActionChunkBroker(policy, steps)
     broker.reset()
-    return lambda obs: broker.step({**obs, keys.PROMPT: prompt})["action"]
+
+    def act(obs: dict) -> np.ndarray:
+        frame = {**obs, keys.PROMPT: prompt}
+        if z_floor is not None:
+            state = frame[keys.STATE].copy()
+            state[STATE_Z] = max(state[STATE_Z], z_floor)
+            frame[keys.STATE] = state
+        return broker.step(frame)["action"]
+
+    return act
 
 
 def _row(seed: int, grasp: GraspTrace) -> str:
@@ -86,7 +102,7 @@ def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> 
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
-        grasp = trace_grasp(env, _policy(policy, steps, prompt), seed)
+        grasp = trace_grasp(env, _policy(policy, steps, prompt, args.state_z_floor), seed)
         env.close()
         totals += [
             grasp.held > 0,
@@ -122,7 +138,10 @@ def trace(args: Args) -> None:
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)
-        act = _expert(env, args.seed) if who == "expert" else _policy(policy, steps, prompt)
+        if who == "expert":
+            act = _expert(env, args.seed)
+        else:
+            act = _policy(policy, steps, prompt, args.state_z_floor)
         step, done = 0, False
         while not done:
             action = np.asarray(act(obs))
