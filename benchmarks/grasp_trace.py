@@ -52,6 +52,8 @@ class Args:
     state_z_floor: float | None = None
     """A probe: the policy reads max(z, this) as its hand's height (m) in the state; the
     images and the simulator are unchanged."""
+    blank_tactile: bool = False
+    """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
 
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
@@ -69,18 +71,18 @@ def _expert(env: Any, seed: int) -> Callable[[dict], np.ndarray]:
     return expert.act
 
 
-def _policy(
-    policy: Any, steps: int, prompt: str, z_floor: float | None = None
-) -> Callable[[dict], np.ndarray]:
+def _policy(args: Args, policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray]:
     broker = ActionChunkBroker(policy, steps)
     broker.reset()
 
     def act(obs: dict) -> np.ndarray:
         frame = {**obs, keys.PROMPT: prompt}
-        if z_floor is not None:
+        if args.state_z_floor is not None:
             state = frame[keys.STATE].copy()
-            state[STATE_Z] = max(state[STATE_Z], z_floor)
+            state[STATE_Z] = max(state[STATE_Z], args.state_z_floor)
             frame[keys.STATE] = state
+        if args.blank_tactile and keys.TACTILE in frame:
+            frame[keys.TACTILE] = np.zeros_like(frame[keys.TACTILE])
         return broker.step(frame)["action"]
 
     return act
@@ -102,7 +104,7 @@ def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> 
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
-        grasp = trace_grasp(env, _policy(policy, steps, prompt, args.state_z_floor), seed)
+        grasp = trace_grasp(env, _policy(args, policy, steps, prompt), seed)
         env.close()
         totals += [
             grasp.held > 0,
@@ -138,10 +140,7 @@ def trace(args: Args) -> None:
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)
-        if who == "expert":
-            act = _expert(env, args.seed)
-        else:
-            act = _policy(policy, steps, prompt, args.state_z_floor)
+        act = _expert(env, args.seed) if who == "expert" else _policy(args, policy, steps, prompt)
         step, done = 0, False
         while not done:
             action = np.asarray(act(obs))
