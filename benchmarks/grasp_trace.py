@@ -15,9 +15,10 @@ episode instead: where it fails (closest approach before closing the gripper, st
 the object, the horizontal hand-to-object distance and the hand's height above the object's
 centre when it first holds, the highest gripper command while holding, steps holding it
 with the task's lock open, steps holding it commanded open away from the bowl, whether the
-object came off its mount and reached the bowl). On
-press clip the lock opens only with the pads on the tabs (the object's mid-height) under a
-command above 0.55 (the expert closes at 0.45, then squeezes at 0.55 and 0.65).
+object came off its mount and reached the bowl). On press clip the lock opens only with
+the pads on the tabs under a command above 0.55 (the expert closes at 0.45, then squeezes
+at 0.55 and 0.65). `--state-z-floor` and `--blank-tactile` alter what the policy reads, as
+probes of what drives it.
 """
 
 from __future__ import annotations
