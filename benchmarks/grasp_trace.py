@@ -18,14 +18,15 @@ with the task's lock open, steps holding it commanded open away from the bowl, w
 object came off its mount and reached the bowl). On press clip the lock opens only with
 the pads on the tabs under a command above 0.55 (the expert closes at 0.45, then squeezes
 at 0.55 and 0.65). `--state-z-floor` and `--blank-tactile` alter what the policy reads, as
-probes of what drives it.
+probes of what drives it; `--expert-until PHASE` hands the episode to the policy once the
+scripted expert reaches a phase (for example a grasp the policy did not have to find).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -35,6 +36,7 @@ from tacvla.evaluate.grasp import GraspTrace, trace_grasp
 from tacvla.methods import load_exported
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import STATE_NAMES, TASKS, make_env
+from tacvla.sim.demonstrator import Demonstrator
 from tacvla.sim.tasks import make_demonstrator
 
 STATE_Z = STATE_NAMES.index("ee_z")
@@ -55,6 +57,13 @@ class Args:
     images and the simulator are unchanged."""
     blank_tactile: bool = False
     """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
+    execute_steps: int | None = None
+    """Actions the policy runs per chunk before re-planning (None: its config's)."""
+    expert_until: Literal["descend", "grasp", "extract"] | None = None
+    """A probe: the scripted expert acts until its phase machine enters this phase
+    (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
+    holding it, before the mechanism), then the policy takes over (its chunk queue starts
+    empty at the handover)."""
 
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
@@ -66,17 +75,26 @@ def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> s
     )
 
 
-def _expert(env: Any, seed: int) -> Callable[[dict], np.ndarray]:
+def _expert(env: Any, seed: int) -> Demonstrator:
     expert = make_demonstrator(env)
     expert.reset(seed)
-    return expert.act
+    return expert
 
 
-def _policy(args: Args, policy: Any, steps: int, prompt: str) -> Callable[[dict], np.ndarray]:
+def _policy(
+    args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
+) -> Callable[[dict], np.ndarray]:
     broker = ActionChunkBroker(policy, steps)
     broker.reset()
+    expert = _expert(env, seed) if args.expert_until else None
 
     def act(obs: dict) -> np.ndarray:
+        nonlocal expert
+        if expert is not None:
+            action = expert.act(obs)
+            if expert.phase == args.expert_until:
+                expert = None  # the policy acts from the next step on
+            return action
         frame = {**obs, keys.PROMPT: prompt}
         if args.state_z_floor is not None:
             state = frame[keys.STATE].copy()
@@ -105,7 +123,7 @@ def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> 
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)
-        grasp = trace_grasp(env, _policy(args, policy, steps, prompt), seed)
+        grasp = trace_grasp(env, _policy(args, policy, steps, prompt, env, seed), seed)
         env.close()
         totals += [
             grasp.held > 0,
@@ -132,7 +150,7 @@ def trace(args: Args) -> None:
     method, model = load_exported(args.policy)
     policy = method.wrap(model)
     prompt = TASKS[args.task].prompt
-    steps = method.execute_steps(model.config)
+    steps = args.execute_steps or method.execute_steps(model.config)
     if args.summary:
         summarize(args, method, policy, steps, prompt)
         return
@@ -141,7 +159,11 @@ def trace(args: Args) -> None:
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)
-        act = _expert(env, args.seed) if who == "expert" else _policy(args, policy, steps, prompt)
+        act = (
+            _expert(env, args.seed).act
+            if who == "expert"
+            else _policy(args, policy, steps, prompt, env, args.seed)
+        )
         step, done = 0, False
         while not done:
             action = np.asarray(act(obs))

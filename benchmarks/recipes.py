@@ -224,6 +224,17 @@ RECIPES |= {
     )
     for std in (0.2, 1.0)
 }
+# The baselines' chunking (predict 16 actions, run 8 before re-planning) for the full
+# profile's TacVLA: the press-clip trace (results/diagnosis/trace_press_clip.md) finds the
+# squeeze at the 7th action of every re-planned 10-action chunk, of which 5 run.
+RECIPES["tacvla_h16"] = Recipe(
+    "tacvla",
+    (*RECIPES["tacvla"].overrides, "action_horizon=16"),
+    "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
+    steps=RECIPES["tacvla"].steps,
+    lr=RECIPES["tacvla"].lr,
+    model_config=RECIPES["tacvla"].model_config,
+)
 
 
 @dataclass(frozen=True)
