@@ -59,11 +59,31 @@ class Args:
     """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
     execute_steps: int | None = None
     """Actions the policy runs per chunk before re-planning (None: its config's)."""
+    chunks: bool = False
+    """Per-step trace: also print every chunk the policy infers, its gripper commands and
+    its height steps (mm), whether or not they run."""
     expert_until: Literal["descend", "grasp", "extract"] | None = None
     """A probe: the scripted expert acts until its phase machine enters this phase
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
+
+
+class _ChunkPrinter:
+    """A policy that prints each chunk the wrapped `policy` infers."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def infer(self, observation: dict) -> dict:
+        chunk = self.policy.infer(observation)
+        actions = np.asarray(chunk["actions"])
+        print(f"  chunk grip {np.array2string(actions[:, 6], precision=2)}")
+        print(f"  chunk dz mm {np.array2string(actions[:, 2] * 1000, precision=1)}")
+        return chunk
 
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
@@ -149,6 +169,8 @@ def _make(args: Args, method: Any) -> Any:
 def trace(args: Args) -> None:
     method, model = load_exported(args.policy)
     policy = method.wrap(model)
+    if args.chunks and not args.summary:
+        policy = _ChunkPrinter(policy)
     prompt = TASKS[args.task].prompt
     steps = args.execute_steps or method.execute_steps(model.config)
     if args.summary:
