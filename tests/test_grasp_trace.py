@@ -1,0 +1,62 @@
+"""`benchmarks/grasp_trace.py`'s handover probe: with `--expert-until`, the scripted expert
+drives the episode until its phase machine enters the phase, and the policy only from the
+next step on. A policy that never moves and never closes the hand shows which of the two
+acted: it holds nothing alone, and holds the clip where the expert grasped it once the
+expert hands over a hold."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from benchmark_scripts import load
+from tacvla import keys
+from tacvla.evaluate.grasp import trace_grasp
+from tacvla.sim import TASKS, make_env
+
+grasp_trace = load("grasp_trace")
+
+
+class _StillOpenPolicy:
+    """Chunks of 4 actions that neither move nor close the hand; counts its calls."""
+
+    def __init__(self) -> None:
+        self.infers = 0
+        self.first_tactile: float | None = None
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, observation: Any) -> dict:
+        if self.first_tactile is None:
+            self.first_tactile = float(np.sum(observation[keys.TACTILE]))
+        self.infers += 1
+        return {"actions": np.zeros((4, 7), np.float32), "contact": False, "tactile_activity": 0.0}
+
+
+def _trace(expert_until: str | None) -> tuple[Any, _StillOpenPolicy]:
+    args = grasp_trace.Args(policy="unused", task="press_clip", expert_until=expert_until)
+    env, policy = make_env("press_clip", image_size=32), _StillOpenPolicy()
+    act = grasp_trace._policy(args, policy, 4, TASKS["press_clip"].prompt, env, 0)
+    try:
+        return trace_grasp(env, act, seed=0), policy
+    finally:
+        env.close()
+
+
+def test_without_a_handover_the_policy_acts_from_the_first_step():
+    grasp, policy = _trace(None)
+    assert grasp.held == 0 and not grasp.success
+    assert policy.infers == -(-grasp.steps // 4)  # one chunk per 4 steps, from step 0
+
+
+def test_handed_a_hold_the_policy_starts_from_the_experts_grasp():
+    grasp, policy = _trace("extract")
+    # the expert descended and closed: the first hold is at the object's centre
+    assert grasp.held > 0 and grasp.grasp_xy < 0.01 and abs(grasp.grasp_dz) < 0.01
+    # the policy's first observation already feels the pads on the object, and its open
+    # commands let go of it at once (the expert never does away from the bowl)
+    assert policy.first_tactile is not None and policy.first_tactile > 0
+    assert grasp.opened >= 1 and not grasp.success
+    assert policy.infers < -(-grasp.steps // 4)
