@@ -29,7 +29,7 @@ import re
 import shlex
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import tyro
@@ -210,30 +210,30 @@ RECIPES["dp_effnet"] = Recipe(
     steps=RECIPES["diffusion_policy"].steps,
     model_config="dp_effnet",
 )
+
+
+def _full_tacvla_with(override: str, note: str) -> Recipe:
+    """The full profile's TacVLA recipe with one model override more."""
+    full = RECIPES["tacvla"]
+    return replace(full, overrides=(*full.overrides, override), note=note)
+
+
 # Against the proprioceptive shortcut the pose probes measured (results/diagnosis/): the
 # full profile's TacVLA recipe with training-only noise on the normalized state.
 RECIPES |= {
-    f"state_noise_{std:g}": Recipe(
-        "tacvla",
-        (*RECIPES["tacvla"].overrides, f"state_noise_std={std}"),
+    f"state_noise_{std:g}": _full_tacvla_with(
+        f"state_noise_std={std}",
         f"the full profile's tacvla with training-only N(0, {std:g}^2) noise on the "
         "normalized state",
-        steps=RECIPES["tacvla"].steps,
-        lr=RECIPES["tacvla"].lr,
-        model_config=RECIPES["tacvla"].model_config,
     )
     for std in (0.2, 1.0)
 }
 # The baselines' chunking (predict 16 actions, run 8 before re-planning) for the full
 # profile's TacVLA: the press-clip trace (results/diagnosis/trace_press_clip.md) finds the
 # squeeze at the 7th action of every re-planned 10-action chunk, of which 5 run.
-RECIPES["tacvla_h16"] = Recipe(
-    "tacvla",
-    (*RECIPES["tacvla"].overrides, "action_horizon=16"),
+RECIPES["tacvla_h16"] = _full_tacvla_with(
+    "action_horizon=16",
     "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
-    steps=RECIPES["tacvla"].steps,
-    lr=RECIPES["tacvla"].lr,
-    model_config=RECIPES["tacvla"].model_config,
 )
 
 
