@@ -5,8 +5,9 @@
 
 Prints one row every `--every` control steps for the expert, then for the policy: the
 gripper's horizontal distance to the object (mm), its height above it (mm), the gripper
-command, whether both pads hold the object, whether the task's lock is open (privileged
-simulator state) and the tactile pad's summed reading (what the policy feels). A seed below
+command, whether both pads hold the object, whether the task's lock is open and whether the
+object is off its mount (privileged simulator state), the hand's height in the world frame
+(mm) and the tactile pad's summed reading (what the policy feels). A seed below
 1,000,000 is a demonstration seed (the policy may have trained on it); from 1,000,000 on it
 is an evaluation seed. This is how the README's "closes 3-4 cm beside the object" was read.
 
@@ -91,7 +92,8 @@ def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> s
     return (
         f"{who:<7} {step:>4} {np.linalg.norm(hand[:2] - obj[:2]) * 1000:>8.1f} "
         f"{(hand[2] - obj[2]) * 1000:>8.1f} {action[6]:>6.2f} {env.object_in_hand()!s:>5} "
-        f"{env.task.unlocked(env.data)!s:>8} {obs[keys.TACTILE].sum():>7.0f}"
+        f"{env.task.unlocked(env.data)!s:>8} {env.task.released(env.data)!s:>5} "
+        f"{hand[2] * 1000:>6.0f} {obs[keys.TACTILE].sum():>7.0f}"
     )
 
 
@@ -177,7 +179,7 @@ def trace(args: Args) -> None:
         summarize(args, method, policy, steps, prompt)
         return
     print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5} "
-          f"{'unlocked':>8} {'tactile':>7}")  # fmt: skip
+          f"{'unlocked':>8} {'off':>5} {'z mm':>6} {'tactile':>7}")  # fmt: skip
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)

@@ -60,3 +60,19 @@ def test_handed_a_hold_the_policy_starts_from_the_experts_grasp():
     assert policy.first_tactile is not None and policy.first_tactile > 0
     assert grasp.opened >= 1 and not grasp.success
     assert policy.infers < -(-grasp.steps // 4)
+
+
+def test_the_per_step_row_reports_the_hands_height_and_the_mount():
+    env = make_env("press_clip", image_size=32)
+    try:
+        obs, _ = env.reset(seed=0)
+        columns = grasp_trace._step_row("policy", env, obs, np.zeros(7), 0).split()
+        hand_z_mm = env.unwrapped.ee_pos()[2] * 1000
+        env.unwrapped.data.eq_active[env.unwrapped.task.ids["weld"]] = 0  # off its mount
+        freed = grasp_trace._step_row("policy", env, obs, np.zeros(7), 0).split()
+    finally:
+        env.close()
+    # who, step, dxy, dz, grip, held, unlocked, off, z, tactile
+    assert columns[7] == "False" and freed[7] == "True"  # on its mount, then off it
+    assert abs(float(columns[8]) - hand_z_mm) < 1  # the world-frame height, not dz
+    assert abs(float(columns[8]) - float(columns[3])) > 1
