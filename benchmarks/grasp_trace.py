@@ -58,8 +58,14 @@ class Args:
     images and the simulator are unchanged."""
     blank_tactile: bool = False
     """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
+    tactile_shift_rows: int = 0
+    """A probe: the policy reads the pad image moved this many taxel rows (of 15) down, or up
+    if negative, zero-filled: where on the pad the object touches, without moving it."""
     execute_steps: int | None = None
     """Actions the policy runs per chunk before re-planning (None: its config's)."""
+    commit_steps: int = 0
+    """TacVLA: start each re-planned chunk with this many actions the last one planned and
+    did not run (`ActionChunkBroker(commit_steps=...)`)."""
     chunks: bool = False
     """Per-step trace: also print every chunk the policy infers, its gripper commands and
     its height steps (mm), whether or not they run."""
@@ -68,6 +74,16 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
+
+
+def shift_rows(pad: np.ndarray, rows: int) -> np.ndarray:
+    """The (15, 8) pad image moved `rows` taxel rows down (up if negative), zero-filled."""
+    shifted = np.zeros_like(pad)
+    if rows >= 0:
+        shifted[rows:] = pad[: pad.shape[0] - rows]
+    else:
+        shifted[:rows] = pad[-rows:]
+    return shifted
 
 
 class _ChunkPrinter:
@@ -106,7 +122,7 @@ def _expert(env: Any, seed: int) -> Demonstrator:
 def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
-    broker = ActionChunkBroker(policy, steps)
+    broker = ActionChunkBroker(policy, steps, args.commit_steps)
     broker.reset()
     expert = _expert(env, seed) if args.expert_until else None
 
@@ -124,6 +140,8 @@ def _policy(
             frame[keys.STATE] = state
         if args.blank_tactile and keys.TACTILE in frame:
             frame[keys.TACTILE] = np.zeros_like(frame[keys.TACTILE])
+        if args.tactile_shift_rows and keys.TACTILE in frame:
+            frame[keys.TACTILE] = shift_rows(frame[keys.TACTILE], args.tactile_shift_rows)
         return broker.step(frame)["action"]
 
     return act

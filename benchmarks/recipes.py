@@ -235,6 +235,13 @@ RECIPES["tacvla_h16"] = _full_tacvla_with(
     "action_horizon=16",
     "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
 )
+# Against the contact-place cue the press-clip trace measured: a 5 mm lower grasp moves the
+# contact 2 pad rows, and the model then never carries the freed clip to the bowl.
+RECIPES["tactile_shift"] = _full_tacvla_with(
+    "tactile_shift_rows=3",
+    "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
+    "rows up or down",
+)
 
 
 @dataclass(frozen=True)
@@ -254,6 +261,9 @@ class Args:
     execute_steps: tuple[int, ...] = ()
     """eval / report: also roll every snapshot out executing each of these many actions per
     chunk before re-planning (beside its config's own)."""
+    commit_steps: tuple[int, ...] = ()
+    """eval / report: also roll every snapshot out starting each re-planned chunk with this
+    many actions the last one planned and did not run (TacVLA; `EvalPlan.commit_steps`)."""
     follow: bool = False
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
@@ -298,22 +308,27 @@ def train(args: Args) -> None:
 
 @dataclass(frozen=True)
 class Variant:
-    """How a snapshot is rolled out: the trained sampler and chunking (both None), another
-    flow noise scale (`PolicySource.sampling_noise_scale`) or another number of executed
-    actions per chunk (`EvalPlan.execute_steps`). The same weights either way."""
+    """How a snapshot is rolled out: the trained sampler and chunking (all defaults), another
+    flow noise scale (`PolicySource.sampling_noise_scale`), another number of executed
+    actions per chunk (`EvalPlan.execute_steps`) or chunks started from committed actions
+    (`EvalPlan.commit_steps`). The same weights either way."""
 
     noise_scale: float | None = None
     execute_steps: int | None = None
+    commit_steps: int = 0
 
     def suffix(self) -> str:
         noise = "" if self.noise_scale is None else f"_noise{self.noise_scale:g}"
-        return noise + ("" if self.execute_steps is None else f"_exec{self.execute_steps}")
+        execute = "" if self.execute_steps is None else f"_exec{self.execute_steps}"
+        return noise + execute + (f"_commit{self.commit_steps}" if self.commit_steps else "")
 
     def label(self, recipe: str) -> str:
         if self.noise_scale is not None:
             return f"{recipe} (noise x{self.noise_scale:g})"
         if self.execute_steps is not None:
             return f"{recipe} (k = {self.execute_steps})"
+        if self.commit_steps:
+            return f"{recipe} (commit {self.commit_steps})"
         return recipe
 
 
@@ -327,6 +342,7 @@ def _variants(args: Args, recipe: str) -> list[Variant]:
         Variant(),
         *(Variant(noise_scale=s) for s in RECIPES[recipe].eval_noise_scales),
         *(Variant(execute_steps=k) for k in args.execute_steps),
+        *(Variant(commit_steps=k) for k in args.commit_steps),
     ]
 
 
@@ -369,6 +385,7 @@ def evaluate_snapshots(args: Args) -> None:
                         cells=((task, "nominal"),),
                         seeds=seeds,
                         execute_steps=variant.execute_steps,
+                        commit_steps=variant.commit_steps,
                         method_label=label,
                     )
                     source = PolicySource(

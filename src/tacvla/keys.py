@@ -35,6 +35,9 @@ POINT_CLOUD = "observation.point_cloud"  # (N, 3) float32, world frame, metres (
 ENVIRONMENT_STATE = "observation.environment_state"
 ACTION = "action"  # (A,) float32 per frame; (H, A) as a chunk
 ACTION_IS_PAD = "action_is_pad"  # (H,) bool: chunk steps past the episode's end
+# (K, A) float32, robot units: actions the previous chunk planned and has not run, which a
+# re-planned chunk must start with (`ActionChunkBroker(commit_steps=K)`; TacVLA only)
+ACTION_PREFIX = "action_prefix"
 PROMPT = "prompt"  # str: the task's instruction (LeRobot stores it as `task`)
 TASK = "task"  # LeRobot's name for the prompt in a dataset frame
 

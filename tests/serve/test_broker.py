@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from tacvla import keys
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.serve.testing import EchoPolicy
 
@@ -42,5 +43,20 @@ def test_execute_steps_must_fit_the_chunk():
     with pytest.raises(ValueError, match="execute_steps"):
         ActionChunkBroker(_policy(), execute_steps=0)
     policy = _policy()
-    with pytest.raises(ValueError, match=r"H >= execute_steps = 6"):
+    with pytest.raises(ValueError, match=r"H >= execute_steps \+ commit_steps = 6"):
         ActionChunkBroker(policy, execute_steps=6).step(policy.fake_observation())
+    with pytest.raises(ValueError, match=r"H >= execute_steps \+ commit_steps = 6"):
+        ActionChunkBroker(policy, execute_steps=3, commit_steps=3).step(policy.fake_observation())
+    with pytest.raises(ValueError, match="commit_steps"):
+        ActionChunkBroker(policy, execute_steps=3, commit_steps=-1)
+
+
+def test_without_commit_steps_no_prefix_is_sent():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=2)
+    sent = []
+    infer = policy.infer
+    policy.infer = lambda observation: sent.append(dict(observation)) or infer(observation)
+    for t in range(5):
+        broker.step(policy.fake_observation(float(t)))
+    assert len(sent) == 3 and not any(keys.ACTION_PREFIX in o for o in sent)

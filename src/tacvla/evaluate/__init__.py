@@ -60,6 +60,9 @@ class EvalArgs:
     seed_start: int | None = None
     """First evaluation seed; None: `tacvla.data.seeds.EVAL_SEED_START` (disjoint from demos)."""
     execute_steps: int | None = None
+    commit_steps: int = 0
+    """TacVLA: start each re-planned chunk with this many actions the last chunk planned and
+    did not run (prefix-conditioned sampling; beyond the paper). 0: openpi's broker."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -124,6 +127,7 @@ def main(argv: list[str] | None = None) -> None:
         conditions=args.conditions,
         seeds=seeds,
         execute_steps=args.execute_steps,
+        commit_steps=args.commit_steps,
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=workers,

@@ -48,11 +48,13 @@ def run_episode(
     prompt: str,
     max_steps: int | None = None,
     on_step: FrameHook | None = None,
+    commit_steps: int = 0,
 ) -> dict[str, Any]:
     """Roll out one episode from `env.reset(seed=seed)`; returns the record's episode fields
     (seed, success, steps, first_contact_step, gate_open_steps, wall_s, failure).
 
-    Executes `execute_steps` actions of every chunk, then re-plans. Frames between re-plans go
+    Executes `execute_steps` actions of every chunk, then re-plans (from the next
+    `commit_steps` planned actions, `ActionChunkBroker`). Frames between re-plans go
     to `policy.observe` when the policy keeps an observation history (the diffusion
     baselines), so the history holds consecutive frames as in training. The first contact
     is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
@@ -60,7 +62,7 @@ def run_episode(
     every observation with the action chosen for it (rollout videos). A chunk with NaN or inf
     actions ends the episode as a failure, with the reason in `failure`."""
     start = time.perf_counter()
-    broker = ActionChunkBroker(policy, execute_steps)
+    broker = ActionChunkBroker(policy, execute_steps, commit_steps)
     broker.reset()
     obs, info = env.reset(seed=seed)
     success, steps, first_contact, gate_open = bool(info.get("success", False)), 0, None, 0

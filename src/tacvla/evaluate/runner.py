@@ -111,6 +111,9 @@ class EvalPlan:
     cells: tuple[tuple[str, str], ...] | None = None  # (task, condition); None: tasks x conditions
     seeds: tuple[int, ...] = ()
     execute_steps: int | None = None  # None: the method's own (TacVLA 5 of 10, DP 8 of 16)
+    # TacVLA: start each re-planned chunk with this many actions the last one planned and
+    # did not run (`ActionChunkBroker`; beyond the paper); 0: openpi's broker
+    commit_steps: int = 0
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
@@ -188,9 +191,21 @@ def default_workers(jobs: int | None = None) -> int:
     return max(1, min(available_cores(), jobs if jobs is not None else available_cores()))
 
 
+def _check_commits(policy: ChunkPolicy, method: str, commit_steps: int) -> None:
+    from tacvla.model.inference import TacVLAChunkPolicy  # torch: only when asked
+
+    if not isinstance(policy, TacVLAChunkPolicy):
+        raise ValueError(
+            f"commit_steps={commit_steps}: only an in-process TacVLA policy starts its chunk "
+            f"with committed actions; {method} would ignore them"
+        )
+
+
 def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits):
     limit_process_threads(threads)  # before the policy or an env starts a thread pool
     policy, method, execute_steps, needs = source.open()
+    if plan.commit_steps:
+        _check_commits(policy, method, plan.commit_steps)
     _WORKER.clear()
     _WORKER.update(
         policy=policy,
@@ -238,6 +253,7 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
         prompt,
         plan.max_steps,
         on_step=video.add if video else None,
+        commit_steps=plan.commit_steps,
     )
     if video is not None:
         video.write(_WORKER["output"] / "videos" / f"{task}_{condition}_seed{seed}.mp4")

@@ -208,6 +208,14 @@ class ModelConfig:
     # of position than the cameras. Needs state_input "token" or "expert" (the prompt's
     # digits are written before it); 0 turns it off. Inference never adds noise.
     state_noise_std: float = field(default=0.0, metadata=NON_NEGATIVE)
+    # Beyond the paper (results/diagnosis/trace_press_clip.md): training-only translation of
+    # each sample's pad image by a random whole number of taxel rows in [-n, n], zero-filled
+    # (rows run along the finger). Against a cue the trace measured: the scripted experts
+    # always grasp at the object's centre, so in demonstrations the object touches the same
+    # rows in every phase, and the policy learns that place as part of what it does next; a
+    # grasp 5 mm lower moves the contact 2 rows and the T2 model then never carries the
+    # freed clip to the bowl. 0 turns it off. Inference never shifts.
+    tactile_shift_rows: int = field(default=0, metadata=NON_NEGATIVE)
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False

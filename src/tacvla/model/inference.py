@@ -132,6 +132,8 @@ class TacVLAChunkPolicy:
             detected, activity = self.model.contact_detector(tactile)
             flags = [self.debouncer.update(bool(flag)) for flag in detected]
             contact = torch.tensor(flags, device=device)
+        prefix = batch.pop(keys.ACTION_PREFIX, None)  # the broker's commit_steps, if any
+        action_prefix = None if prefix is None else torch.as_tensor(prefix, device=device)
         obs = self.model.make_observation(batch, contact=contact)
         sample = self.model.sample(
             obs,
@@ -139,6 +141,7 @@ class TacVLAChunkPolicy:
             num_steps=self.num_steps,
             drop_closed_tactile=self.drop_closed_tactile,
             compiled=self.compiled,
+            action_prefix=action_prefix,
         )
         actions = sample.actions.float().cpu().numpy()  # (B, H, A)
         results: list[InferResult] = []

@@ -36,7 +36,7 @@ from tacvla.model.gate import ContactGate
 from tacvla.model.normalize import Normalizer, Stats
 from tacvla.model.observation import Observation, check_finite
 from tacvla.model.preprocess import as_tensor, make_observation, pad_last
-from tacvla.model.sampler import denoise, fill_kv_cache, flow_times
+from tacvla.model.sampler import Inpainting, denoise, fill_kv_cache, flow_times
 from tacvla.model.tactile import ContactDetector, TactileEncoder
 from tacvla.model.tokenizer import PromptTokenizer, make_tokenizer
 from tacvla.model.transformer import PaliGemmaWithExpert
@@ -358,7 +358,7 @@ class TacVLAPolicyModel(nn.Module):
         `config.pose_auxiliary_weight` times the pose regression's MSE when it is on.
         `noise` (B, H, A_max) and `time` (B,) are drawn when None; fixing them gives a
         deterministic loss."""
-        observation = self._noised_state(self.make_observation(batch))
+        observation = self._shifted_tactile(self._noised_state(self.make_observation(batch)))
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
         if tuple(actions.shape) != expected:
@@ -400,6 +400,22 @@ class TacVLAPolicyModel(nn.Module):
         noise = std * torch.randn_like(observation.state) * dims
         return dataclasses.replace(observation, state=observation.state + noise)
 
+    def _shifted_tactile(self, observation: Observation) -> Observation:
+        """`observation` with each sample's (15, 8) pad image moved by a random whole number
+        of rows in [-n, n], n = `config.tactile_shift_rows`, zero-filled (training only;
+        unchanged when n is 0 or the model reads no touch)."""
+        n = self.config.tactile_shift_rows
+        if n == 0 or self.config.tactile_mode == "none":
+            return observation
+        tactile = observation.tactile  # (B, R, C)
+        batch, rows, cols = tactile.shape
+        shift = torch.randint(-n, n + 1, (batch, 1), device=tactile.device)
+        source = torch.arange(rows, device=tactile.device) - shift  # (B, R): row read from
+        inside = ((source >= 0) & (source < rows)).to(tactile.dtype)
+        index = source.clamp(0, rows - 1)[:, :, None].expand(batch, rows, cols)
+        shifted = tactile.gather(1, index) * inside[:, :, None]
+        return dataclasses.replace(observation, tactile=shifted)
+
     def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
         """MSE of the normalized object pose regressed from the state token's features
         (B, F) (`config.pose_auxiliary_source`); the batch must hold
@@ -432,6 +448,7 @@ class TacVLAPolicyModel(nn.Module):
         drop_closed_tactile: bool = False,
         fast: bool = True,
         compiled: bool = False,
+        action_prefix: torch.Tensor | None = None,
     ) -> Sample:
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
@@ -441,7 +458,9 @@ class TacVLAPolicyModel(nn.Module):
         `predict_velocity` instead, and `use_kv_cache=False` recomputes the prefix at every
         step: the straightforward paths, for tests and benchmarks. `compiled=True` runs the
         planned steps through `torch.compile` (`sampler.compiled_euler`; opt-in: its first
-        chunk compiles for seconds).
+        chunk compiles for seconds). `action_prefix`: (B, K, A) actions in robot units, K < H,
+        that the chunk must start with; the rest is denoised against them
+        (`sampler.Inpainting`).
         """
         if compiled and not (use_kv_cache and fast):
             raise ValueError("compiled=True compiles the planned path: keep use_kv_cache and fast")
@@ -454,18 +473,37 @@ class TacVLAPolicyModel(nn.Module):
             raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
         prefix = self.embed_prefix(observation, drop_closed_tactile)
         x = noise.to(self.device)
+        inpainting = None if action_prefix is None else self._inpainting(action_prefix, x)
         if use_kv_cache and fast:
-            x = denoise(self, prefix, x, steps, compiled)
+            x = denoise(self, prefix, x, steps, compiled, inpainting)
         else:
             kv_cache = fill_kv_cache(self, prefix) if use_kv_cache else None
             dt = -1.0 / steps
             for t in flow_times(steps):
                 time = torch.full((batch,), t, device=self.device)
                 x = x + dt * self.predict_velocity(prefix, x, time, kv_cache)
+                if inpainting is not None:
+                    x = inpainting.apply(x, t + dt)
         actions = self.action_normalizer.unnormalize(x[..., : self.action_dim])
         return Sample(
             actions=actions, contact=prefix.contact, activity=prefix.activity, gate=prefix.gate
         )
+
+    def _inpainting(self, action_prefix: torch.Tensor, noise: torch.Tensor) -> Inpainting:
+        """`Inpainting` of (B, K, A) robot-unit actions, given the (B, H, A_max) noise."""
+        batch, horizon, _ = noise.shape
+        shape = tuple(action_prefix.shape)
+        if len(shape) != 3 or shape[0] != batch or shape[2] != self.action_dim:
+            raise ValueError(
+                f"action_prefix: expected shape ({batch}, K, {self.action_dim}), got {shape}"
+            )
+        if not 0 < shape[1] < horizon:
+            raise ValueError(
+                f"action_prefix: K = {shape[1]} actions; expected 0 < K < the horizon {horizon}"
+            )
+        target = self.action_normalizer.normalize(action_prefix.to(self.device).float())
+        target = pad_last(target, self.config.max_action_dim)
+        return Inpainting(target=target, noise=noise[:, : shape[1]].float())
 
     def sample_actions(
         self,

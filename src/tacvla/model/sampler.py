@@ -285,16 +285,42 @@ def velocity(
     return linear(model.action_out_proj, modulated_rms_norm(h, expert.norm.eps, scale, shift))
 
 
-def euler(model: TacVLAPolicyModel, plan: SuffixPlan, x: torch.Tensor) -> torch.Tensor:
+@dataclass(frozen=True)
+class Inpainting:
+    """Prefix-conditioned sampling: the chunk's first K actions are held on the flow path
+    to `target`, x_t = t * noise + (1 - t) * target, after every Euler step (hard
+    inpainting), so the other actions are denoised against them and the chunk ends with
+    exactly `target` in front. A re-planned chunk thereby continues the actions its
+    predecessor had planned and not yet run (beyond the paper; the real-time chunking of
+    Black et al. 2025 does this for pi0.5 with soft, guided weights instead)."""
+
+    target: torch.Tensor  # (B, K, A_max) float32 normalized actions, K < H
+    noise: torch.Tensor  # (B, K, A_max) float32: the same actions' noise at t = 1
+
+    def apply(self, x: torch.Tensor, t: float) -> torch.Tensor:
+        """(B, H, A_max) x at time t, its first K actions replaced by the path's."""
+        on_path = t * self.noise + (1.0 - t) * self.target
+        return torch.cat([on_path, x[:, on_path.shape[1] :]], dim=1)
+
+
+def euler(
+    model: TacVLAPolicyModel,
+    plan: SuffixPlan,
+    x: torch.Tensor,
+    inpainting: Inpainting | None = None,
+) -> torch.Tensor:
     """Every Euler step of `plan` from (B, H, A_max) float32 noise at t = 1 to t = 0."""
-    dt = -1.0 / len(plan.modulation)
-    for mods in plan.modulation:
+    steps = len(plan.modulation)
+    dt = -1.0 / steps
+    for step, mods in enumerate(plan.modulation):
         x = x + dt * velocity(model, plan, x, mods).float()
+        if inpainting is not None:
+            x = inpainting.apply(x, 1.0 - (step + 1) / steps)
     return x
 
 
 @functools.cache
-def compiled_euler() -> Callable[[TacVLAPolicyModel, SuffixPlan, torch.Tensor], torch.Tensor]:
+def compiled_euler() -> Callable[..., torch.Tensor]:
     """`euler` through `torch.compile` (built on first use; the first chunk of each new model,
     step count or batch size compiles, ~10-20 s on 2 CPU cores, and needs a C++ compiler)."""
     return torch.compile(euler)
@@ -307,8 +333,10 @@ def denoise(
     noise: torch.Tensor,
     steps: int,
     compiled: bool = False,
+    inpainting: Inpainting | None = None,
 ) -> torch.Tensor:
     """(B, H, A_max) noise at t = 1 -> normalized (B, H, A_max) float32 actions at t = 0.
-    compiled: run the steps through `compiled_euler` (the same actions to float rounding)."""
+    compiled: run the steps through `compiled_euler` (the same actions to float rounding).
+    inpainting: hold the chunk's first actions on their path (`Inpainting`)."""
     plan = SuffixPlan.build(model, prefix, fill_kv_cache(model, prefix), steps)
-    return (compiled_euler() if compiled else euler)(model, plan, noise.float())
+    return (compiled_euler() if compiled else euler)(model, plan, noise.float(), inpainting)

@@ -3,7 +3,10 @@
 Same semantics as `openpi_client.action_chunk_broker.ActionChunkBroker`: infer a chunk of H
 actions, hand them out one per step, re-infer once `execute_steps` of them have been used.
 Ours hands out the contact flag and tactile activity the gate saw with every step, so a
-controller or a log can tell contact phases apart.
+controller or a log can tell contact phases apart. With `commit_steps=K` it also sends
+the next K actions the old chunk planned and did not run with the observation it re-plans
+from (`keys.ACTION_PREFIX`), and a TacVLA policy starts its new chunk with them
+(prefix-conditioned sampling, `tacvla.model.sampler.Inpainting`; beyond the paper).
 """
 
 from __future__ import annotations
@@ -32,35 +35,48 @@ class ActionChunkBroker:
     Args:
         policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
         execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
+        commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
+            as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
+            against each chunk. Only a policy that reads the key (TacVLA's) honours it.
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
     actions is handed out.
     """
 
-    def __init__(self, policy: ChunkPolicy, execute_steps: int) -> None:
+    def __init__(self, policy: ChunkPolicy, execute_steps: int, commit_steps: int = 0) -> None:
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
+        if commit_steps < 0:
+            raise ValueError(f"commit_steps must be >= 0, got {commit_steps}")
         self.policy = policy
         self.execute_steps = execute_steps
+        self.commit_steps = commit_steps
         self._chunk: InferResult | None = None
         self._next = 0
+        self._committed: np.ndarray | None = None  # (K, A) for the next inference
 
     def step(self, observation: Mapping[str, Any]) -> BrokerStep:
         """The action for this control step; `observation` is used only when a new chunk
         is inferred."""
         if self._chunk is None:
+            if self._committed is not None:
+                observation = {**observation, keys.ACTION_PREFIX: self._committed}
             chunk = self.policy.infer(observation)
             actions = check_finite_actions(np.asarray(chunk["actions"]))  # (H, A)
-            if actions.ndim != 2 or actions.shape[0] < self.execute_steps:
+            needed = self.execute_steps + self.commit_steps
+            if actions.ndim != 2 or actions.shape[0] < needed:
                 raise ValueError(
                     f"policy returned {keys.ACTION} chunk of shape {list(actions.shape)}; "
-                    f"expected (H, A) with H >= execute_steps = {self.execute_steps}"
+                    f"expected (H, A) with H >= execute_steps + commit_steps = {needed}"
                 )
             self._chunk, self._next = chunk, 0
         chunk, index = self._chunk, self._next
         self._next += 1
         if self._next >= self.execute_steps:
             self._chunk = None
+            if self.commit_steps:
+                planned = np.asarray(chunk["actions"], dtype=np.float32)
+                self._committed = planned[self._next : self._next + self.commit_steps]
         return {
             "action": np.asarray(chunk["actions"][index], dtype=np.float32),
             "contact": bool(chunk["contact"]),
@@ -71,4 +87,4 @@ class ActionChunkBroker:
     def reset(self) -> None:
         """Drop the current chunk and reset the policy (call at each episode start)."""
         self.policy.reset()
-        self._chunk, self._next = None, 0
+        self._chunk, self._next, self._committed = None, 0, None
