@@ -76,3 +76,10 @@ def test_the_per_step_row_reports_the_hands_height_and_the_mount():
     assert columns[7] == "False" and freed[7] == "True"  # on its mount, then off it
     assert abs(float(columns[8]) - hand_z_mm) < 1  # the world-frame height, not dz
     assert abs(float(columns[8]) - float(columns[3])) > 1
+
+
+def test_the_pad_probe_moves_rows_and_fills_with_zeros():
+    pad = np.arange(15 * 8, dtype=np.float32).reshape(15, 8) + 1
+    down, up = grasp_trace.shift_rows(pad, 2), grasp_trace.shift_rows(pad, -1)
+    assert np.array_equal(down[2:], pad[:13]) and not down[:2].any()
+    assert np.array_equal(up[:14], pad[1:]) and not up[14:].any()
