@@ -451,7 +451,9 @@ def report(args: Args) -> None:
         for step, _ in _snapshots(run):
             records = read_records(eval_dir(run, step, variant) / EPISODES_FILE)
             fit = fit_path(run, step)
-            if not records and not fit.is_file():
+            # The fit is the snapshot's: it gets a row under the trained sampler, and another
+            # variant only where that variant was rolled out.
+            if not records and (variant != Variant() or not fit.is_file()):
                 continue
             k, n = sum(r.success for r in records), len(records)
             success = "-"

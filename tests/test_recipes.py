@@ -1,6 +1,6 @@
 """`benchmarks/recipes.py`'s rollout variants: each variant of a snapshot has its own
 rollout folder and label, the trained sampler keeps the folder name older caches used, and
-the executed-steps variants come from the command line, for every recipe."""
+the executed-steps and committed-prefix variants come from the command line, for every recipe."""
 
 from __future__ import annotations
 
@@ -11,13 +11,15 @@ import benchmark_scripts
 
 def test_each_variant_rolls_out_into_its_own_folder():
     recipes = benchmark_scripts.load("recipes")
-    args = recipes.Args(stage="eval", recipes=("tacvla",), execute_steps=(1, 2))
+    args = recipes.Args(stage="eval", recipes=("tacvla",), execute_steps=(1, 2), commit_steps=(5,))
     variants = recipes._variants(args, "tacvla")
     assert variants[0] == recipes.Variant()
-    assert [v.execute_steps for v in variants[-2:]] == [1, 2]
+    assert [v.execute_steps for v in variants[-3:-1]] == [1, 2]
+    assert variants[-1].commit_steps == 5 and variants[-1].execute_steps is None
     run = Path("run")
     folders = [recipes.eval_dir(run, 6000, v) for v in variants]
     assert folders[0] == run / "eval_step006000"  # what caches written before variants hold
     assert len(set(folders)) == len(folders)
     labels = [v.label("tacvla") for v in variants]
-    assert len(set(labels)) == len(labels) and labels[-1] == "tacvla (k = 2)"
+    assert len(set(labels)) == len(labels) and labels[-2] == "tacvla (k = 2)"
+    assert folders[-1] == run / "eval_step006000_commit5" and labels[-1] == "tacvla (commit 5)"
