@@ -30,11 +30,13 @@ from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
+import torch
 import tyro
 
 from tacvla import keys
 from tacvla.evaluate.grasp import GraspTrace, trace_grasp
 from tacvla.methods import load_exported
+from tacvla.model.tactile import shift_rows
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import STATE_NAMES, TASKS, make_env
 from tacvla.sim.demonstrator import Demonstrator
@@ -74,16 +76,6 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
-
-
-def shift_rows(pad: np.ndarray, rows: int) -> np.ndarray:
-    """The (15, 8) pad image moved `rows` taxel rows down (up if negative), zero-filled."""
-    shifted = np.zeros_like(pad)
-    if rows >= 0:
-        shifted[rows:] = pad[: pad.shape[0] - rows]
-    else:
-        shifted[:rows] = pad[-rows:]
-    return shifted
 
 
 class _ChunkPrinter:
@@ -141,7 +133,9 @@ def _policy(
         if args.blank_tactile and keys.TACTILE in frame:
             frame[keys.TACTILE] = np.zeros_like(frame[keys.TACTILE])
         if args.tactile_shift_rows and keys.TACTILE in frame:
-            frame[keys.TACTILE] = shift_rows(frame[keys.TACTILE], args.tactile_shift_rows)
+            pad = torch.as_tensor(np.asarray(frame[keys.TACTILE], np.float32))[None]
+            moved = shift_rows(pad, torch.tensor([args.tactile_shift_rows]))
+            frame[keys.TACTILE] = moved[0].numpy()
         return broker.step(frame)["action"]
 
     return act

@@ -9,10 +9,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import torch
 
 from benchmark_scripts import load
 from tacvla import keys
 from tacvla.evaluate.grasp import trace_grasp
+from tacvla.model.tactile import shift_rows
 from tacvla.sim import TASKS, make_env
 
 grasp_trace = load("grasp_trace")
@@ -80,6 +82,10 @@ def test_the_per_step_row_reports_the_hands_height_and_the_mount():
 
 def test_the_pad_probe_moves_rows_and_fills_with_zeros():
     pad = np.arange(15 * 8, dtype=np.float32).reshape(15, 8) + 1
-    down, up = grasp_trace.shift_rows(pad, 2), grasp_trace.shift_rows(pad, -1)
+
+    def shift(rows: int) -> np.ndarray:  # what --tactile-shift-rows feeds the policy
+        return shift_rows(torch.from_numpy(pad)[None], torch.tensor([rows]))[0].numpy()
+
+    down, up = shift(2), shift(-1)
     assert np.array_equal(down[2:], pad[:13]) and not down[:2].any()
     assert np.array_equal(up[:14], pad[1:]) and not up[14:].any()

@@ -37,7 +37,7 @@ from tacvla.model.normalize import Normalizer, Stats
 from tacvla.model.observation import Observation, check_finite
 from tacvla.model.preprocess import as_tensor, make_observation, pad_last
 from tacvla.model.sampler import Inpainting, denoise, fill_kv_cache, flow_times
-from tacvla.model.tactile import ContactDetector, TactileEncoder
+from tacvla.model.tactile import ContactDetector, TactileEncoder, shift_rows
 from tacvla.model.tokenizer import PromptTokenizer, make_tokenizer
 from tacvla.model.transformer import PaliGemmaWithExpert
 
@@ -408,13 +408,8 @@ class TacVLAPolicyModel(nn.Module):
         if n == 0 or self.config.tactile_mode == "none":
             return observation
         tactile = observation.tactile  # (B, R, C)
-        batch, rows, cols = tactile.shape
-        shift = torch.randint(-n, n + 1, (batch, 1), device=tactile.device)
-        source = torch.arange(rows, device=tactile.device) - shift  # (B, R): row read from
-        inside = ((source >= 0) & (source < rows)).to(tactile.dtype)
-        index = source.clamp(0, rows - 1)[:, :, None].expand(batch, rows, cols)
-        shifted = tactile.gather(1, index) * inside[:, :, None]
-        return dataclasses.replace(observation, tactile=shifted)
+        shift = torch.randint(-n, n + 1, (tactile.shape[0],), device=tactile.device)
+        return dataclasses.replace(observation, tactile=shift_rows(tactile, shift))
 
     def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
         """MSE of the normalized object pose regressed from the state token's features

@@ -312,10 +312,10 @@ def euler(
     """Every Euler step of `plan` from (B, H, A_max) float32 noise at t = 1 to t = 0."""
     steps = len(plan.modulation)
     dt = -1.0 / steps
-    for step, mods in enumerate(plan.modulation):
+    for t, mods in zip(flow_times(steps), plan.modulation, strict=True):
         x = x + dt * velocity(model, plan, x, mods).float()
         if inpainting is not None:
-            x = inpainting.apply(x, 1.0 - (step + 1) / steps)
+            x = inpainting.apply(x, t + dt)
     return x
 
 

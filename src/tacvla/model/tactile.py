@@ -38,6 +38,16 @@ def sincos_2d(rows: int, cols: int, dim: int) -> torch.Tensor:
     return torch.cat([axis(r), axis(c)], dim=-1).float()
 
 
+def shift_rows(tactile: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """(B, R, C) pad images, image b moved `shift[b]` whole rows down (up if negative) along
+    the finger, zero-filled: rows pushed off the pad are dropped, never wrapped."""
+    batch, rows, cols = tactile.shape
+    source = torch.arange(rows, device=tactile.device) - shift.reshape(batch, 1)  # (B, R)
+    inside = ((source >= 0) & (source < rows)).to(tactile.dtype)
+    index = source.clamp(0, rows - 1)[:, :, None].expand(batch, rows, cols)
+    return tactile.gather(1, index) * inside[:, :, None]
+
+
 class TactileEncoder(nn.Module):
     """(B, 15, 8) normalized tactile map -> (B, 36, width) tactile tokens.
 
