@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from tacvla import keys
@@ -51,6 +52,25 @@ def test_torn_last_chunk_is_skipped(tmp_path):
     recorder.close(None)
     path.write_bytes(path.read_bytes()[:-40])  # a kill in the middle of the second chunk
     assert load_recording(path)["timestamp"].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def test_recording_appears_only_with_its_first_chunk(tmp_path, monkeypatch):
+    path = tmp_path / "pad.arrows"
+    open_stream = pa.ipc.new_stream
+
+    def new_stream(sink, schema):
+        assert not path.exists(), "a reader could find the recording before its first chunk"
+        return open_stream(sink, schema)
+
+    monkeypatch.setattr(pa.ipc, "new_stream", new_stream)
+    recorder = TactileRecorder(path, chunk_frames=3, chunk_seconds=1e9)
+    recorder.add(_frame(0.0), None)
+    assert not path.exists()
+    for t in (1.0, 2.0):
+        recorder.add(_frame(t), None)
+    assert load_recording(path)["timestamp"].tolist() == [0.0, 1.0, 2.0]  # before close
+    recorder.close(None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pad.arrows"]
 
 
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])

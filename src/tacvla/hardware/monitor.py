@@ -7,8 +7,9 @@ every frame, as the contact gate sees it.
 Recordings stream to disk as an Arrow IPC stream (`.arrows`): one record batch per chunk of
 `TactileRecorder.chunk_frames` frames (or `chunk_seconds`), written as it fills, so memory
 stays bounded and a kill (even SIGKILL) loses at most the chunk being filled; a torn last
-batch is skipped on reading. `load_recording` returns time-aligned per-frame arrays, ready
-to be written into a LeRobot dataset:
+batch is skipped on reading. The file appears only once its first chunk is written, so a
+reader never finds one without a chunk. `load_recording` returns time-aligned per-frame
+arrays, ready to be written into a LeRobot dataset:
 
     observation.tactile  (N, rows, cols) float32   calibrated values (what the policy reads)
     raw                  (N, rows, cols) uint8     device counts after remapping
@@ -111,17 +112,26 @@ class TactileRecorder:
                 "timestamp": pa.array([f.timestamp - self._start for f in frames], pa.float64()),
             }
         )
-        if self._writer is None:
+        first = self._writer is None
+        if first:
+            # the stream is opened under a temporary name and renamed once its first chunk
+            # is on disk, so a file at `path` always holds at least one complete chunk
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._sink = pa.OSFile(str(self.path), "wb")
+            self._sink = pa.OSFile(str(self._partial_path), "wb")
             schema = batch.schema.with_metadata({"shape": json.dumps([rows, cols])})
             self._writer = pa.ipc.new_stream(self._sink, schema)
+        assert self._writer is not None and self._sink is not None
         shown = np.zeros((rows, cols)) if baseline is None else np.asarray(baseline)
         metadata = {"baseline": json.dumps(shown.astype(float).tolist())}
         self._writer.write_batch(batch.replace_schema_metadata(None), custom_metadata=metadata)
-        assert self._sink is not None
         self._sink.flush()
+        if first:
+            self._partial_path.replace(self.path)  # the open file keeps being written
         self.frames_written += len(frames)
+
+    @property
+    def _partial_path(self) -> Path:
+        return self.path.with_name(self.path.name + ".partial")
 
     def close(self, baseline: np.ndarray | None) -> None:
         """Write what is queued and close the stream (safe to call twice)."""
