@@ -304,3 +304,38 @@ def test_two_processes_updating_one_ledger_lose_nothing(tmp_path):
         worker.join(60)
     assert [w.exitcode for w in workers] == [0, 0]
     assert len(json.loads(ledger.read_text())) == 300
+
+
+def test_full_dart_perturbs_only_the_training_demonstrations(tmp_path, monkeypatch):
+    import tacvla.data.collect as collect_module
+    from tacvla.benchmark.stages import _collect
+
+    recorded = []
+
+    def fake_collect(config):
+        recorded.append((config.out.parent.name, config.seed_start, config.perturb_std))
+        return collect_module.CollectReport(0, 0, 0, 0.0, config.seed_start)
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    for name, std in (("full", 0.0), ("full_dart", 0.02)):
+        cache = tmp_path / name
+        _collect(PROFILES[name], cache, "tight_shaft", tmp_path)
+        _collect(PROFILES[name], cache, "tight_shaft", tmp_path, validation=True)
+        assert recorded[-2:] == [("data", 0, std), ("validation", 500_000, 0.0)]
+    assert "DART" in PROFILES["full_dart"].protocol_text()
+    assert "DART" not in PROFILES["full"].protocol_text()
+
+
+def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
+    from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
+
+    cache = tmp_path / "full"
+    check_cache(PROFILES["full"], cache)
+    stamp = json.loads((cache / PROFILE_STAMP).read_text())
+    assert "demo_perturb_std" not in stamp["settings"]  # what stamps before it held
+    check_cache(PROFILES["full"], cache)
+    with pytest.raises(SystemExit, match="different `full_dart` configuration"):
+        check_cache(PROFILES["full_dart"], cache)
+    check_cache(PROFILES["full_dart"], tmp_path / "full_dart")
+    dart = json.loads((tmp_path / "full_dart" / PROFILE_STAMP).read_text())
+    assert dart["settings"]["demo_perturb_std"] == 0.02

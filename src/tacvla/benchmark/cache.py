@@ -27,6 +27,8 @@ PER_METHOD_FIELDS = {
     "learning_rates": "learning_rate",
 }
 PROFILE_STAMP = "profile.json"
+# Settings added after caches were stamped, with the default that stamps without them meant.
+ADDED_SETTINGS = {"demo_perturb_std": 0.0}
 
 
 def check_cache(profile: Profile, cache: Path) -> None:
@@ -44,10 +46,11 @@ def check_cache(profile: Profile, cache: Path) -> None:
     if profile.protocol == "per_task":
         ignored.add("tasks")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
+    settings = _without_added_defaults(settings)
     ours = _method_settings(dataclasses.asdict(profile), profile.methods)
     path = cache / PROFILE_STAMP
     stamp = _read_stamp(path, profile.methods)
-    if stamp is not None and stamp["settings"] != _jsonable(settings):
+    if stamp is not None and _without_added_defaults(stamp["settings"]) != _jsonable(settings):
         raise SystemExit(
             f"{cache} was written by a different `{profile.name}` configuration (see "
             f"{path}); delete it or pass another --cache-dir"
@@ -66,6 +69,12 @@ def check_cache(profile: Profile, cache: Path) -> None:
     cache.mkdir(parents=True, exist_ok=True)
     text = json.dumps({"settings": settings, "methods": methods}, indent=2, sort_keys=True)
     path.write_text(text + "\n")
+
+
+def _without_added_defaults(settings: dict) -> dict:
+    # A setting added after caches were stamped, left out at its default, so that a stamp
+    # written before it existed and one written since compare equal.
+    return {k: v for k, v in settings.items() if ADDED_SETTINGS.get(k, object()) != v}
 
 
 def _method_settings(fields: dict, methods: tuple[str, ...]) -> dict[str, object]:

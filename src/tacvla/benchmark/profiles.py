@@ -3,6 +3,7 @@ model overrides every run applies."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -42,6 +43,10 @@ class Profile:
     tasks: tuple[str, ...] = TASK_IDS
     methods: tuple[str, ...] = ALL_METHODS
     demos_per_task: int = 50
+    # DART-style demonstrations (`tacvla collect --perturb-std`, Laskey et al. 2017): m per
+    # step of Gaussian noise on the expert's executed free-space moves, its recorded actions
+    # unchanged. 0: the expert's own path. The held-out demonstrations stay unperturbed.
+    demo_perturb_std: float = 0.0
     train_steps: int = 3000
     batch_size: int = 32
     warmup_steps: int = 100
@@ -89,67 +94,80 @@ class Profile:
             if self.protocol == "multi_task"
             else "one model per method and task (the paper's protocol)"
         )
+        demos = f"{self.demos_per_task} demos per task"
+        if self.demo_perturb_std > 0:
+            demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
         return (
-            f"{models}; {self.demos_per_task} demos per task, {self.train_steps} steps at "
+            f"{models}; {demos}, {self.train_steps} steps at "
             f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
         )
 
 
-PROFILES: dict[str, Profile] = {
-    p.name: p
-    for p in (
-        Profile(
-            name="micro",
-            note="Smoke test of the whole pipeline (tests); its numbers mean nothing.",
-            tasks=("tight_shaft",),
-            demos_per_task=1,
-            train_steps=3,
-            batch_size=4,
-            warmup_steps=1,
-            ema_decay=0.0,
-            episodes=1,
-            max_steps=12,
-            image_size=64,
-            eval_workers=1,
-            fit_frames=2,
-            validation_demos=1,
-            export_every=2,  # the snapshot path, tested
+_PROFILES = (
+    Profile(
+        name="micro",
+        note="Smoke test of the whole pipeline (tests); its numbers mean nothing.",
+        tasks=("tight_shaft",),
+        demos_per_task=1,
+        train_steps=3,
+        batch_size=4,
+        warmup_steps=1,
+        ema_decay=0.0,
+        episodes=1,
+        max_steps=12,
+        image_size=64,
+        eval_workers=1,
+        fit_frames=2,
+        validation_demos=1,
+        export_every=2,  # the snapshot path, tested
+    ),
+    Profile(
+        name="quick",
+        note=(
+            "Proves the pipeline end to end in minutes on 2 CPU cores: 2 demos per task, "
+            "a few dozen training steps, 1 episode per cell. Its success rates mean "
+            "nothing about the methods; run `--profile full` for that."
         ),
-        Profile(
-            name="quick",
-            note=(
-                "Proves the pipeline end to end in minutes on 2 CPU cores: 2 demos per task, "
-                "a few dozen training steps, 1 episode per cell. Its success rates mean "
-                "nothing about the methods; run `--profile full` for that."
-            ),
-            demos_per_task=2,
-            train_steps=20,
-            batch_size=8,
-            warmup_steps=5,
-            ema_decay=0.0,
-            episodes=1,
-            max_steps=60,
-            image_size=64,
-            fit_frames=8,
-            validation_demos=1,
+        demos_per_task=2,
+        train_steps=20,
+        batch_size=8,
+        warmup_steps=5,
+        ema_decay=0.0,
+        episodes=1,
+        max_steps=60,
+        image_size=64,
+        fit_frames=8,
+        validation_demos=1,
+    ),
+    Profile(
+        name="full",
+        note=(
+            "50 demonstrations per task, one model per method and task trained 6,000 "
+            "steps (about 64 epochs), 20 episodes per cell on evaluation seeds disjoint "
+            "from the demonstrations and from the validation seeds the recipe was "
+            "chosen on."
         ),
-        Profile(
-            name="full",
-            note=(
-                "50 demonstrations per task, one model per method and task trained 6,000 "
-                "steps (about 64 epochs), 20 episodes per cell on evaluation seeds disjoint "
-                "from the demonstrations and from the validation seeds the recipe was "
-                "chosen on."
-            ),
-            methods=(*ALL_METHODS, "tacvla_graded"),
-            protocol="per_task",
-            train_steps=6000,
-            model_configs={m: "tiny-effnet" for m in TACVLA_FAMILY},
-            model_overrides={
-                **MODEL_OVERRIDES,
-                **{m: (*MODEL_OVERRIDES[m], *FULL_TACVLA) for m in TACVLA_FAMILY},
-            },
-            export_every=1500,
-        ),
-    )
-}
+        methods=(*ALL_METHODS, "tacvla_graded"),
+        protocol="per_task",
+        train_steps=6000,
+        model_configs={m: "tiny-effnet" for m in TACVLA_FAMILY},
+        model_overrides={
+            **MODEL_OVERRIDES,
+            **{m: (*MODEL_OVERRIDES[m], *FULL_TACVLA) for m in TACVLA_FAMILY},
+        },
+        export_every=1500,
+    ),
+)
+PROFILES: dict[str, Profile] = {p.name: p for p in _PROFILES}
+# `full` on DART-style demonstrations (beyond the paper; see `Profile.demo_perturb_std` and
+# the README's deviations): the same seeds, expert, budget and evaluation.
+PROFILES["full_dart"] = dataclasses.replace(
+    PROFILES["full"],
+    name="full_dart",
+    note=(
+        "`full` with every method trained on DART-style demonstrations: the expert's "
+        "free-space moves executed with 2 cm of Gaussian noise per step, its corrections "
+        "recorded (the same 50 seeds per task and the same evaluation)."
+    ),
+    demo_perturb_std=0.02,
+)

@@ -77,6 +77,7 @@ def _collect(
                     seed_start=VALIDATION_SEED_START if validation else DEMO_SEED_START,
                     image_size=profile.image_size,
                     point_cloud=True,  # one dataset serves every method, DP3 included
+                    perturb_std=0.0 if validation else profile.demo_perturb_std,
                 )
             )
         if report.saved:
