@@ -32,6 +32,15 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
   x, y or z, on `expert_offset_seeds` validation seeds: how far from the object's centre a
   grasp may land and the task still be solved by what follows it (success, lock opened).
   Reads no policy: it bounds the precision the mechanism demands.
+- `localization`: how precisely the frozen EfficientNet-Lite0 tower's stride-16 cells of
+  both cameras locate the object relative to the gripper before the first grasp, read out
+  linearly (ridge regression; its penalty chosen on the last fifth of the training
+  demonstrations) and scored on the held-out demonstrations (`dp_held_out_dir`): from
+  the gripper's position alone (the proprioceptive shortcut), the cells alone, and both,
+  per input resolution of `localization_resolutions` (96: what the `full` profile's
+  TacVLA reads; larger: the same 96 px frames upsampled, finer cells without new pixels),
+  on every pre-grasp frame and on each episode's first (the arm at its start pose, no
+  hint). Reads no policy: it bounds what the tower shows.
 - `dp_samplers`: a trained Diffusion Policy's open-loop fit (as the benchmark scores it) on
   its training and held-out demonstrations, under each of `samplers` with the same
   weights: what the sampler, not the training, costs the fit.
@@ -93,6 +102,8 @@ class Args:
     """folders of task datasets for `grasp_offsets`"""
     expert_offsets_mm: tuple[float, ...] = (-25.0, -15.0, -10.0, -5.0, 5.0, 10.0, 15.0, 25.0)
     expert_offset_seeds: int = 5
+    localization_resolutions: tuple[int, ...] = (96, 192)
+    localization_every: int = 2  # every this many pre-grasp frames
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -427,6 +438,105 @@ def pose_rollout(args: Args, task: str) -> list[dict[str, Any]]:
     return results
 
 
+def _pre_grasp_frames(root: Path, every: int) -> dict[str, np.ndarray]:
+    # Every `every`-th frame before each episode's first closing command, with its episode.
+    dataset = LeRobotV3Dataset(root)
+    parts: dict[str, list[np.ndarray]] = {}
+    for index in range(dataset.num_episodes):
+        episode = dataset.episode(index)
+        closing = np.nonzero(episode[keys.ACTION][:, 6] >= GRIP_BINS[2])[0]
+        rows = np.arange(closing[0] if len(closing) else len(episode[keys.ACTION]))[::every]
+        target = episode[keys.ENVIRONMENT_STATE][rows, :3] - episode[keys.STATE][rows, :3]
+        found = {
+            "front": episode[keys.FRONT_IMAGE][rows],
+            "wrist": episode[keys.WRIST_IMAGE][rows],
+            "gripper": episode[keys.STATE][rows, :3],
+            "target": target,
+            "episode": np.full(len(rows), index),
+        }
+        for key, value in found.items():
+            parts.setdefault(key, []).append(value)
+    return {key: np.concatenate(value) for key, value in parts.items()}
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray]:
+    # (weights, bias) of ridge regression, solved in its dual form (frames << features).
+    mean_x, mean_y = x.mean(0), y.mean(0)
+    xc = x - mean_x
+    alpha = np.linalg.solve(xc @ xc.T + penalty * np.eye(len(x)), y - mean_y)
+    weights = xc.T @ alpha
+    return weights, mean_y - mean_x @ weights
+
+
+def localization(args: Args, task: str) -> dict[str, Any]:
+    from tacvla.model.efficientnet_lite import load_efficientnet_lite0
+    from tacvla.model.preprocess import resize_with_pad
+
+    cnn = load_efficientnet_lite0().eval()
+    train = _pre_grasp_frames(Path(args.data_dir) / task, args.localization_every)
+    held = _pre_grasp_frames(Path(args.dp_held_out_dir) / task, args.localization_every)
+
+    @torch.no_grad()
+    def inputs(frames: dict[str, np.ndarray], resolution: int) -> np.ndarray:
+        cells = []
+        for camera in ("front", "wrist"):
+            for batch in np.array_split(frames[camera], max(1, len(frames[camera]) // 64)):
+                pixels = resize_with_pad(torch.from_numpy(np.array(batch)), resolution)
+                cells.append(cnn.features(pixels).flatten(1).numpy())
+        per_camera = np.concatenate(cells).reshape(2, len(frames["target"]), -1)
+        return np.concatenate([per_camera[0], per_camera[1]], axis=1)
+
+    result: dict[str, Any] = {
+        "frames": {"train": len(train["target"]), "held_out": len(held["target"])},
+        "target_spread_cm": np.round(held["target"].std(0) * 100, 2).tolist(),
+        "gripper only": _readout(train["gripper"], train, held["gripper"], held),
+    }
+    for resolution in args.localization_resolutions:
+        cells, cells_held = inputs(train, resolution), inputs(held, resolution)
+        result[f"{resolution}px"] = {
+            "cells_per_image": (resolution // 16) ** 2,
+            "cells only": _readout(cells, train, cells_held, held),
+            "cells + gripper": _readout(
+                np.concatenate([cells, train["gripper"]], axis=1),
+                train,
+                np.concatenate([cells_held, held["gripper"]], axis=1),
+                held,
+            ),
+        }
+    return result
+
+
+def _readout(
+    x: np.ndarray, train: dict[str, np.ndarray], x_held: np.ndarray, held: dict[str, np.ndarray]
+) -> dict[str, Any]:
+    # Ridge readout of the object-minus-gripper offset from `x`; its penalty (per
+    # standardized input) chosen on the last fifth of the training episodes, then refit on
+    # all of them and scored on the held-out frames, and on each held-out episode's first
+    # frame alone (the arm at its start pose, so it cannot point at the object).
+    scale = x.std(0) + 1e-6
+    x, x_held = x / scale, x_held / scale
+    target, fit_rows = train["target"], train["episode"] < np.percentile(train["episode"], 80)
+
+    def error_cm(x: np.ndarray, target: np.ndarray, weights: np.ndarray, bias: np.ndarray):
+        return np.linalg.norm(x @ weights + bias - target, axis=1) * 100
+
+    choices = {}
+    for penalty in (1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0):
+        w, b = _ridge(x[fit_rows], target[fit_rows], penalty * len(x[0]))
+        choices[penalty] = float(np.median(error_cm(x[~fit_rows], target[~fit_rows], w, b)))
+    penalty = min(choices, key=choices.__getitem__)
+    w, b = _ridge(x, target, penalty * len(x[0]))
+    errors = error_cm(x_held, held["target"], w, b)
+    first = np.r_[True, np.diff(held["episode"]) != 0]
+    return {
+        "penalty": penalty,
+        "median_cm": round(float(np.median(errors)), 2),
+        "within_1cm": round(float((errors < 1).mean()), 3),
+        "first_frames_median_cm": round(float(np.median(errors[first])), 2),
+        "first_frames_within_1cm": round(float((errors[first] < 1).mean()), 3),
+    }
+
+
 def with_sampler(model: Any, sampler: str) -> Any:
     """A diffusion baseline `model` sampling with `sampler` ("ddpm:10": scheduler:steps);
     its weights are untouched (training noise is the same for both schedulers)."""
@@ -474,6 +584,7 @@ def main() -> None:
         "dp_samplers": lambda task: dp_samplers(args, task),
         "grasp_offsets": lambda task: grasp_offsets(args, task),
         "expert_offsets": lambda task: expert_offsets(args, task),
+        "localization": lambda task: localization(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -64,3 +64,29 @@ def test_the_grasp_offset_is_read_at_the_first_closing_command():
     assert probes.first_grasp_offset(episode) == pytest.approx(20.0, abs=1e-3)
     action[:, 6] = 0.0
     assert probes.first_grasp_offset(episode) is None
+
+
+def test_the_localization_readout_tells_informative_inputs_from_uninformative_ones():
+    probes = benchmark_scripts.load("diagnosis_probes")
+    rng = np.random.default_rng(0)
+
+    def frames(episodes: int, per_episode: int) -> dict[str, np.ndarray]:
+        count = episodes * per_episode
+        return {
+            "target": rng.uniform(-0.05, 0.05, (count, 3)),  # m
+            "episode": np.repeat(np.arange(episodes), per_episode),
+        }
+
+    train, held = frames(40, 10), frames(10, 10)
+    mixing = rng.standard_normal((3, 50))
+
+    def shows(split: dict[str, np.ndarray]) -> np.ndarray:  # the offset, linearly mixed
+        return split["target"] @ mixing + 1e-4 * rng.standard_normal((len(split["target"]), 50))
+
+    good = probes._readout(shows(train), train, shows(held), held)
+    assert good["median_cm"] < 0.1 and good["within_1cm"] == 1.0
+    assert good["first_frames_within_1cm"] == 1.0
+    blind = probes._readout(
+        rng.standard_normal((400, 50)), train, rng.standard_normal((100, 50)), held
+    )
+    assert blind["median_cm"] > 3 and blind["within_1cm"] < 0.2
