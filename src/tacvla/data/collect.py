@@ -10,11 +10,11 @@ episode's seed is kept in its episode row (`tacvla/seed`), so re-running with th
 records the same dataset as an uninterrupted one. `meta/info.json` records the pad's contact
 rule (`"tacvla": {"contact_rule": ...}`), which training reads into the model.
 
-`--perturb-std S` records DART-style data instead (Laskey et al. 2017; a diagnostic beyond
-the paper, not the benchmark's demonstrations): during the expert's free-space moves
-(`Demonstrator.free_motion`) with nothing held, the executed action's position delta gets
-N(0, S^2) noise per step and axis, the recorded action stays the expert's, and info.json
-says so (`executed_action_noise_std`).
+`--perturb-std S` records DART-style data instead (Laskey et al. 2017; beyond the paper:
+the `full_dart` benchmark profile's demonstrations, not `full`'s): during the expert's
+free-space moves (`Demonstrator.free_motion`) with nothing held, the executed action's
+position delta gets N(0, S^2) noise per step and axis, the recorded action stays the
+expert's, and info.json says so (`executed_action_noise_std`).
 """
 
 from __future__ import annotations
