@@ -71,7 +71,7 @@ class CollectConfig:
     image_size: int = 96
     point_cloud: bool = False  # also record observation.point_cloud (512, 3) for DP3
     max_failures: int = 100  # give up after this many failed attempts in one run
-    # DART-style data (Laskey et al. 2017; beyond the paper, not the benchmark's demos):
+    # DART-style data (Laskey et al. 2017; beyond the paper, the `full_dart` profile's demos):
     # m per step of Gaussian noise on the executed position delta during the expert's
     # free-space moves with nothing held, never on the recorded action. The closed-loop
     # expert corrects it the next step, so the episodes show the way back from states off
