@@ -3,6 +3,7 @@ issue 11 it held every frame in memory and wrote nothing unless it exited cleanl
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import subprocess
@@ -79,7 +80,10 @@ def test_monitor_recording_is_readable_after_a_signal(tmp_path, stop):
     device = FakeTactileDevice(fps=200).start()
     command = [sys.executable, "-m", "tacvla.cli", "tactile", "monitor", "--port", device.path]
     command += ["--no-render", "--record", str(path), "--calibration.baseline-frames", "5"]
-    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    # Started as a non-interactive shell starts a background job, SIGINT ignored: the
+    # monitor must still stop on it (CI ran it so, and it hung until its timeout).
+    ignore_sigint = functools.partial(signal.signal, signal.SIGINT, signal.SIG_IGN)
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, preexec_fn=ignore_sigint)
     try:
         deadline = time.monotonic() + 30
         while not (path.is_file() and len(load_recording(path)["timestamp"]) >= 150):

@@ -72,13 +72,16 @@ def _layout(args: Monitor) -> PadLayout:
     return dataclasses.replace(layout, taxel_map=tuple(map(tuple, index.tolist())))
 
 
-def _stop_on_sigterm(signum: int, frame: object) -> None:
+def _stop_on_signal(signum: int, frame: object) -> None:
     raise KeyboardInterrupt  # run_monitor's way out: the recording is flushed and closed
 
 
 def monitor(args: Monitor) -> None:
     calibrator = TactileCalibrator(args.calibration)
-    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    # SIGINT too: a process started in the background by a non-interactive shell inherits
+    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler of its own.
+    for stop in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(stop, _stop_on_signal)
     with TactileSerialReader(args.port, args.baud, _layout(args)) as reader:
         run_monitor(
             reader,
