@@ -203,13 +203,18 @@ def grip_modes(args: Args, task: str) -> dict[str, Any]:
             "rollout_steps": len(commands)}  # fmt: skip
 
 
+def _first_closing(episode: dict[str, np.ndarray]) -> int | None:
+    # The frame of the episode's first closing command (>= the closed bin's 0.55), if any.
+    closing = np.nonzero(episode[keys.ACTION][:, 6] >= GRIP_BINS[2])[0]
+    return int(closing[0]) if len(closing) else None
+
+
 def first_grasp_offset(episode: dict[str, np.ndarray]) -> float | None:
     """The gripper's horizontal distance (mm) to the object's centre at the episode's first
     closing command (>= the closed bin's 0.55), or None if it never closes."""
-    closing = np.nonzero(episode[keys.ACTION][:, 6] >= GRIP_BINS[2])[0]
-    if not len(closing):
+    i = _first_closing(episode)
+    if i is None:
         return None
-    i = closing[0]
     gripper, obj = episode[keys.STATE][i, :2], episode[keys.ENVIRONMENT_STATE][i, :2]
     return float(np.linalg.norm(gripper - obj) * 1000)
 
@@ -444,8 +449,8 @@ def _pre_grasp_frames(root: Path, every: int) -> dict[str, np.ndarray]:
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(dataset.num_episodes):
         episode = dataset.episode(index)
-        closing = np.nonzero(episode[keys.ACTION][:, 6] >= GRIP_BINS[2])[0]
-        rows = np.arange(closing[0] if len(closing) else len(episode[keys.ACTION]))[::every]
+        closing = _first_closing(episode)
+        rows = np.arange(len(episode[keys.ACTION]) if closing is None else closing)[::every]
         target = episode[keys.ENVIRONMENT_STATE][rows, :3] - episode[keys.STATE][rows, :3]
         found = {
             "front": episode[keys.FRONT_IMAGE][rows],
