@@ -267,6 +267,9 @@ class Args:
     follow: bool = False
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
+    train_seed: int = 0
+    """train: the run's seed (initialization, data order, flow noise); the benchmark's is 0.
+    Another seed, in another `--cache-dir`, repeats a recipe to measure its spread."""
 
 
 def run_dir(args: Args, recipe: str, task: str) -> Path:
@@ -296,6 +299,7 @@ def train(args: Args) -> None:
                 save_every=500,
                 export_every=args.export_every,
                 resume=True,
+                seed=args.train_seed,
             )
             # The commit of the code this run loads, read before it starts: editing the tree
             # while it trains must not change what its record says it ran.
