@@ -104,6 +104,8 @@ class Args:
     expert_offset_seeds: int = 5
     localization_resolutions: tuple[int, ...] = (96, 192)
     localization_every: int = 2  # every this many pre-grasp frames
+    rollout_policy: str = "cache/benchmark/full/train/tacvla/{task}/policy"
+    """`localization_rollout`: the policy whose own rollouts give the frames"""
 
 
 def _policy_dir(args: Args, recipe: str, task: str) -> Path:
@@ -473,31 +475,34 @@ def _ridge(x: np.ndarray, y: np.ndarray, penalty: float) -> tuple[np.ndarray, np
     return weights, mean_y - mean_x @ weights
 
 
-def localization(args: Args, task: str) -> dict[str, Any]:
-    from tacvla.model.efficientnet_lite import load_efficientnet_lite0
+def _cell_features(cnn: Any, frames: dict[str, np.ndarray], resolution: int) -> np.ndarray:
+    # The frozen tower's stride-16 cells of both cameras, flattened side by side per frame.
     from tacvla.model.preprocess import resize_with_pad
 
-    cnn = load_efficientnet_lite0().eval()
-    train = _pre_grasp_frames(Path(args.data_dir) / task, args.localization_every)
-    held = _pre_grasp_frames(Path(args.dp_held_out_dir) / task, args.localization_every)
-
-    @torch.no_grad()
-    def inputs(frames: dict[str, np.ndarray], resolution: int) -> np.ndarray:
-        cells = []
+    cells = []
+    with torch.no_grad():
         for camera in ("front", "wrist"):
             for batch in np.array_split(frames[camera], max(1, len(frames[camera]) // 64)):
                 pixels = resize_with_pad(torch.from_numpy(np.array(batch)), resolution)
                 cells.append(cnn.features(pixels).flatten(1).numpy())
-        per_camera = np.concatenate(cells).reshape(2, len(frames["target"]), -1)
-        return np.concatenate([per_camera[0], per_camera[1]], axis=1)
+    per_camera = np.concatenate(cells).reshape(2, len(frames["target"]), -1)
+    return np.concatenate([per_camera[0], per_camera[1]], axis=1)
 
+
+def localization(args: Args, task: str) -> dict[str, Any]:
+    from tacvla.model.efficientnet_lite import load_efficientnet_lite0
+
+    cnn = load_efficientnet_lite0().eval()
+    train = _pre_grasp_frames(Path(args.data_dir) / task, args.localization_every)
+    held = _pre_grasp_frames(Path(args.dp_held_out_dir) / task, args.localization_every)
     result: dict[str, Any] = {
         "frames": {"train": len(train["target"]), "held_out": len(held["target"])},
         "target_spread_cm": np.round(held["target"].std(0) * 100, 2).tolist(),
         "gripper only": _readout(train["gripper"], train, held["gripper"], held),
     }
     for resolution in args.localization_resolutions:
-        cells, cells_held = inputs(train, resolution), inputs(held, resolution)
+        cells = _cell_features(cnn, train, resolution)
+        cells_held = _cell_features(cnn, held, resolution)
         result[f"{resolution}px"] = {
             "cells_per_image": (resolution // 16) ** 2,
             "cells only": _readout(cells, train, cells_held, held),
@@ -511,35 +516,125 @@ def localization(args: Args, task: str) -> dict[str, Any]:
     return result
 
 
-def _readout(
-    x: np.ndarray, train: dict[str, np.ndarray], x_held: np.ndarray, held: dict[str, np.ndarray]
-) -> dict[str, Any]:
+def _rollout_pre_contact_frames(args: Args, task: str) -> dict[str, np.ndarray]:
+    # Every `localization_every`-th frame of the rollout policy's own episodes (validation
+    # seeds) before their first contact, in `_pre_grasp_frames`'s layout, with each
+    # frame's episode outcome.
+    method, model = load_exported(Path(args.rollout_policy.format(task=task)))
+    policy = method.wrap(model)
+    env, prompt = sim_env(task, "nominal", 96, EnvNeeds(environment_state=True))
+    parts: dict[str, list[Any]] = {}
+    episode = {"touched": False, "step": 0}
+
+    def keep(index: int, observation: dict[str, Any], step: dict[str, Any]) -> None:
+        episode["touched"] = episode["touched"] or bool(step["contact"])
+        episode["step"] += 1
+        if episode["touched"] or (episode["step"] - 1) % args.localization_every:
+            return
+        gripper = np.asarray(observation[keys.STATE][:3])
+        found = {
+            "front": observation[keys.FRONT_IMAGE],
+            "wrist": observation[keys.WRIST_IMAGE],
+            "gripper": gripper,
+            "target": np.asarray(observation[keys.ENVIRONMENT_STATE][:3]) - gripper,
+            "episode": index,
+        }
+        for key, value in found.items():
+            parts.setdefault(key, []).append(value)
+
+    outcomes = []
+    for index in range(args.episodes):
+        episode.update(touched=False, step=0)
+        start = len(parts.get("episode", []))
+        record = run_episode(policy, env, SELECTION_SEED_START + index,
+                             method.execute_steps(model.config), prompt,
+                             on_step=functools.partial(keep, index))  # fmt: skip
+        outcomes += [bool(record["success"])] * (len(parts.get("episode", [])) - start)
+    env.close()
+    frames = {key: np.stack(value) for key, value in parts.items()}
+    frames["succeeded"] = np.array(outcomes)
+    return frames
+
+
+def localization_rollout(args: Args, task: str) -> dict[str, Any]:
+    """The `localization` readout (cells only, 96 px, fitted on the training
+    demonstrations) scored on the held-out demonstrations and on the frames a policy's own
+    rollouts reach before first contact: does the frozen tower still show the object where
+    the arm is off the demonstrated path, or does a readout of it follow the arm?"""
+    from tacvla.model.efficientnet_lite import load_efficientnet_lite0
+
+    cnn = load_efficientnet_lite0().eval()
+    train = _pre_grasp_frames(Path(args.data_dir) / task, args.localization_every)
+    held = _pre_grasp_frames(Path(args.dp_held_out_dir) / task, args.localization_every)
+    rollout = _rollout_pre_contact_frames(args, task)
+    splits = {"train": train, "held": held, "rollout": rollout}
+    result: dict[str, Any] = {
+        "policy": args.rollout_policy.format(task=task),
+        "episodes": args.episodes,
+        "successes": len(set(rollout["episode"][rollout["succeeded"]])),
+        "frames": {name: len(split["target"]) for name, split in splits.items()},
+        "rollout_target_spread_cm": np.round(rollout["target"].std(0) * 100, 2).tolist(),
+    }
+    inputs = {
+        "cells only": {name: _cell_features(cnn, split, 96) for name, split in splits.items()},
+        "gripper only": {name: split["gripper"] for name, split in splits.items()},
+    }
+    for name, x in inputs.items():
+        readout = _fit_readout(x["train"], train)
+        result[name] = {
+            "held_out": _scored(readout(x["held"]) - held["target"], held["episode"]),
+            "rollout": _scored(
+                readout(x["rollout"]) - rollout["target"], rollout["episode"], rollout["target"]
+            ),
+        }
+    return result
+
+
+def _fit_readout(x: np.ndarray, train: dict[str, np.ndarray]) -> Any:
     # Ridge readout of the object-minus-gripper offset from `x`; its penalty (per
     # standardized input) chosen on the last fifth of the training episodes, then refit on
-    # all of them and scored on the held-out frames, and on each held-out episode's first
-    # frame alone (the arm at its start pose, so it cannot point at the object).
+    # all of them. Returns the fitted readout, frames -> offsets.
     scale = x.std(0) + 1e-6
-    x, x_held = x / scale, x_held / scale
+    x = x / scale
     target, fit_rows = train["target"], train["episode"] < np.percentile(train["episode"], 80)
 
-    def error_cm(x: np.ndarray, target: np.ndarray, weights: np.ndarray, bias: np.ndarray):
-        return np.linalg.norm(x @ weights + bias - target, axis=1) * 100
+    def median_cm(weights: np.ndarray, bias: np.ndarray) -> float:
+        errors = x[~fit_rows] @ weights + bias - target[~fit_rows]
+        return float(np.median(np.linalg.norm(errors, axis=1)))
 
     choices = {}
     for penalty in (1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0):
-        w, b = _ridge(x[fit_rows], target[fit_rows], penalty * len(x[0]))
-        choices[penalty] = float(np.median(error_cm(x[~fit_rows], target[~fit_rows], w, b)))
-    penalty = min(choices, key=choices.__getitem__)
-    w, b = _ridge(x, target, penalty * len(x[0]))
-    errors = error_cm(x_held, held["target"], w, b)
-    first = np.r_[True, np.diff(held["episode"]) != 0]
-    return {
-        "penalty": penalty,
-        "median_cm": round(float(np.median(errors)), 2),
-        "within_1cm": round(float((errors < 1).mean()), 3),
-        "first_frames_median_cm": round(float(np.median(errors[first])), 2),
-        "first_frames_within_1cm": round(float((errors[first] < 1).mean()), 3),
+        choices[penalty] = median_cm(*_ridge(x[fit_rows], target[fit_rows], penalty * len(x[0])))
+    weights, bias = _ridge(x, target, min(choices, key=choices.__getitem__) * len(x[0]))
+    return lambda frames: (frames / scale) @ weights + bias
+
+
+def _scored(
+    errors: np.ndarray, episode: np.ndarray, truth: np.ndarray | None = None
+) -> dict[str, Any]:
+    # Median error (cm) and share within 1 cm, on every frame and on each episode's first
+    # (the arm at its start pose, so it cannot point at the object); given the true
+    # offsets, also how the error follows them per axis (near 1: the readout follows the arm).
+    distance = np.linalg.norm(errors, axis=1) * 100
+    first = np.r_[True, np.diff(episode) != 0]
+    scores: dict[str, Any] = {
+        "median_cm": round(float(np.median(distance)), 2),
+        "within_1cm": round(float((distance < 1).mean()), 3),
+        "first_frames_median_cm": round(float(np.median(distance[first])), 2),
+        "first_frames_within_1cm": round(float((distance[first] < 1).mean()), 3),
     }
+    if truth is not None:
+        scores["error_vs_offset_corr_xyz"] = [
+            round(float(np.corrcoef(-errors[:, i], truth[:, i])[0, 1]), 2) for i in range(3)
+        ]
+    return scores
+
+
+def _readout(
+    x: np.ndarray, train: dict[str, np.ndarray], x_held: np.ndarray, held: dict[str, np.ndarray]
+) -> dict[str, Any]:
+    # `_fit_readout` on the training frames, scored on the held-out ones.
+    return _scored(_fit_readout(x, train)(x_held) - held["target"], held["episode"])
 
 
 def with_sampler(model: Any, sampler: str) -> Any:
@@ -590,6 +685,7 @@ def main() -> None:
         "grasp_offsets": lambda task: grasp_offsets(args, task),
         "expert_offsets": lambda task: expert_offsets(args, task),
         "localization": lambda task: localization(args, task),
+        "localization_rollout": lambda task: localization_rollout(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:
