@@ -445,25 +445,51 @@ def pose_rollout(args: Args, task: str) -> list[dict[str, Any]]:
     return results
 
 
-def _pre_grasp_frames(root: Path, every: int) -> dict[str, np.ndarray]:
+def _pre_grasp_frames(root: Path, every: int, task: str | None = None) -> dict[str, np.ndarray]:
     # Every `every`-th frame before each episode's first closing command, with its episode.
+    # Given `task`, the images are the ones the simulator renders when each episode's
+    # actions are replayed from its seed (what a policy sees in evaluation), not the
+    # recorded AV1-decoded ones (what it trains on): the same states either way.
     dataset = LeRobotV3Dataset(root)
     parts: dict[str, list[np.ndarray]] = {}
     for index in range(dataset.num_episodes):
         episode = dataset.episode(index)
         closing = _first_closing(episode)
         rows = np.arange(len(episode[keys.ACTION]) if closing is None else closing)[::every]
-        target = episode[keys.ENVIRONMENT_STATE][rows, :3] - episode[keys.STATE][rows, :3]
-        found = {
+        obj, gripper = episode[keys.ENVIRONMENT_STATE][rows, :3], episode[keys.STATE][rows, :3]
+        images = {
             "front": episode[keys.FRONT_IMAGE][rows],
             "wrist": episode[keys.WRIST_IMAGE][rows],
-            "gripper": episode[keys.STATE][rows, :3],
-            "target": target,
+        }
+        if task is not None:
+            images = _replayed_images(task, int(dataset.episodes[index]["tacvla/seed"]),
+                                      episode[keys.ACTION], rows)  # fmt: skip
+        found = {
+            **images,
+            "gripper": gripper,
+            "object": obj,
+            "target": obj - gripper,
             "episode": np.full(len(rows), index),
         }
         for key, value in found.items():
             parts.setdefault(key, []).append(value)
     return {key: np.concatenate(value) for key, value in parts.items()}
+
+
+def _replayed_images(
+    task: str, seed: int, actions: np.ndarray, rows: np.ndarray
+) -> dict[str, np.ndarray]:
+    # The rendered front and wrist images at `rows` of `actions` replayed from `seed`.
+    env = make_env(task, image_size=96)
+    obs, _ = env.reset(seed=seed)
+    images: dict[str, list[np.ndarray]] = {"front": [], "wrist": []}
+    for t in range(int(rows[-1]) + 1 if len(rows) else 0):
+        if t in rows:
+            images["front"].append(obs[keys.FRONT_IMAGE])
+            images["wrist"].append(obs[keys.WRIST_IMAGE])
+        obs, *_ = env.step(actions[t])
+    env.close()
+    return {camera: np.stack(frames) for camera, frames in images.items()}
 
 
 def _ridge(x: np.ndarray, y: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray]:
@@ -536,6 +562,7 @@ def _rollout_pre_contact_frames(args: Args, task: str) -> dict[str, np.ndarray]:
             "front": observation[keys.FRONT_IMAGE],
             "wrist": observation[keys.WRIST_IMAGE],
             "gripper": gripper,
+            "object": np.asarray(observation[keys.ENVIRONMENT_STATE][:3]),
             "target": np.asarray(observation[keys.ENVIRONMENT_STATE][:3]) - gripper,
             "episode": index,
         }
@@ -557,46 +584,65 @@ def _rollout_pre_contact_frames(args: Args, task: str) -> dict[str, np.ndarray]:
 
 
 def localization_rollout(args: Args, task: str) -> dict[str, Any]:
-    """The `localization` readout (cells only, 96 px, fitted on the training
-    demonstrations) scored on the held-out demonstrations and on the frames a policy's own
-    rollouts reach before first contact: does the frozen tower still show the object where
-    the arm is off the demonstrated path, or does a readout of it follow the arm?"""
+    """The `localization` readouts (96 px cells only, or the gripper's position only),
+    fitted on the training demonstrations' recorded frames (what the policies train on) or
+    on the same states rendered by replaying them (the images evaluation sees, not
+    AV1-decoded), and scored on three sets of pre-contact frames: the held-out
+    demonstrations' recorded frames, the same states rendered, and the frames a policy's
+    own rollouts reach. Two targets: the object-minus-gripper offset, and the object's
+    position (its error then is the offset's, the gripper being known). Does the frozen
+    tower still show the object off the demonstrated path, or does a readout of it follow
+    the arm, and what do the recorded frames' codec artefacts cost?"""
     from tacvla.model.efficientnet_lite import load_efficientnet_lite0
 
     cnn = load_efficientnet_lite0().eval()
-    train = _pre_grasp_frames(Path(args.data_dir) / task, args.localization_every)
-    held = _pre_grasp_frames(Path(args.dp_held_out_dir) / task, args.localization_every)
-    rollout = _rollout_pre_contact_frames(args, task)
-    splits = {"train": train, "held": held, "rollout": rollout}
+    train_root, held_root = Path(args.data_dir) / task, Path(args.dp_held_out_dir) / task
+    every = args.localization_every
+    splits = {
+        "train": _pre_grasp_frames(train_root, every),
+        "train_rendered": _pre_grasp_frames(train_root, every, task),
+        "held_out": _pre_grasp_frames(held_root, every),
+        "held_out_rendered": _pre_grasp_frames(held_root, every, task),
+        "rollout": _rollout_pre_contact_frames(args, task),
+    }
+    rollout = splits["rollout"]
     result: dict[str, Any] = {
         "policy": args.rollout_policy.format(task=task),
         "episodes": args.episodes,
         "successes": len(set(rollout["episode"][rollout["succeeded"]])),
         "frames": {name: len(split["target"]) for name, split in splits.items()},
-        "rollout_target_spread_cm": np.round(rollout["target"].std(0) * 100, 2).tolist(),
+        "rollout_offset_spread_cm": np.round(rollout["target"].std(0) * 100, 2).tolist(),
     }
-    inputs = {
-        "cells only": {name: _cell_features(cnn, split, 96) for name, split in splits.items()},
-        "gripper only": {name: split["gripper"] for name, split in splits.items()},
-    }
-    for name, x in inputs.items():
-        readout = _fit_readout(x["train"], train)
+    cells = {name: _cell_features(cnn, split, 96) for name, split in splits.items()}
+    gripper = {name: split["gripper"] for name, split in splits.items()}
+    scored = ("held_out", "held_out_rendered", "rollout")
+    for name, x, target, fitted_on in (
+        ("cells -> offset", cells, "target", "train"),
+        ("cells -> object", cells, "object", "train"),
+        ("cells -> offset, fitted on rendered frames", cells, "target", "train_rendered"),
+        ("cells -> object, fitted on rendered frames", cells, "object", "train_rendered"),
+        ("gripper -> offset", gripper, "target", "train"),
+    ):
+        readout = _fit_readout(x[fitted_on], splits[fitted_on], target)
         result[name] = {
-            "held_out": _scored(readout(x["held"]) - held["target"], held["episode"]),
-            "rollout": _scored(
-                readout(x["rollout"]) - rollout["target"], rollout["episode"], rollout["target"]
-            ),
+            split: _scored(
+                readout(x[split]) - splits[split][target],
+                splits[split]["episode"],
+                splits[split]["target"],
+            )
+            for split in scored
         }
     return result
 
 
-def _fit_readout(x: np.ndarray, train: dict[str, np.ndarray]) -> Any:
-    # Ridge readout of the object-minus-gripper offset from `x`; its penalty (per
-    # standardized input) chosen on the last fifth of the training episodes, then refit on
-    # all of them. Returns the fitted readout, frames -> offsets.
+def _fit_readout(x: np.ndarray, train: dict[str, np.ndarray], target: str = "target") -> Any:
+    # Ridge readout of `train[target]` (by default the object-minus-gripper offset) from
+    # `x`; its penalty (per standardized input) chosen on the last fifth of the training
+    # episodes, then refit on all of them. Returns the fitted readout, frames -> targets.
     scale = x.std(0) + 1e-6
     x = x / scale
-    target, fit_rows = train["target"], train["episode"] < np.percentile(train["episode"], 80)
+    fit_rows = train["episode"] < np.percentile(train["episode"], 80)
+    target = train[target]
 
     def median_cm(weights: np.ndarray, bias: np.ndarray) -> float:
         errors = x[~fit_rows] @ weights + bias - target[~fit_rows]
