@@ -185,6 +185,43 @@ def test_perturbed_collection_records_the_experts_actions_and_says_so(tmp_path):
     assert "executed_action_noise_std" not in json.loads((plain / INFO_PATH).read_text())["tacvla"]
 
 
+class TexturedEnv(FakeEnv):
+    """FakeEnv whose front camera shows coloured noise, fixed per (seed, step): edges in
+    every channel, as a rendered object has, which 4:2:0 colour cannot keep."""
+
+    def _observation(self):
+        obs = super()._observation()
+        rng = np.random.default_rng([self.seed, self.t])
+        obs[keys.FRONT_IMAGE] = rng.integers(0, 256, obs[keys.FRONT_IMAGE].shape, np.uint8)
+        return obs
+
+
+def test_lossless_collection_stores_the_rendered_frames_exactly(tmp_path):
+    def make_env(task, image_size, point_cloud, privileged):
+        return TexturedEnv(image_size, point_cloud)
+
+    sim = SimpleNamespace(**{**vars(FAKE_SIM), "make_env": make_env})
+    for lossless in (False, True):
+        out = tmp_path / f"lossless_{lossless}"
+        collect(_config(out, 1, lossless_video=lossless), sim)
+        dataset = LeRobotV3Dataset(out)
+        seed, length = dataset.episodes[0][SEED_COLUMN], dataset.episodes[0]["length"]
+        env = TexturedEnv(16, False)
+        env.reset(seed=seed)
+        rendered = []
+        for _ in range(length):
+            rendered.append(env._observation()[keys.FRONT_IMAGE])
+            env.t += 1
+        decoded = dataset.episode(0)[keys.FRONT_IMAGE]
+        gap = np.abs(decoded.astype(int) - np.stack(rendered)).max()
+        assert (gap == 0) == lossless, f"lossless={lossless}: largest pixel gap {gap}"
+        info = json.loads((out / INFO_PATH).read_text())["tacvla"]
+        assert info.get("lossless_video", False) == lossless
+    # A dataset holds one kind of frames: resuming with the other setting is refused.
+    with pytest.raises(ValueError, match=r"recorded with --lossless-video True, not False"):
+        collect(_config(tmp_path / "lossless_True", 2), sim)
+
+
 @pytest.mark.slow
 def test_collects_one_real_episode(tmp_path):
     report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))

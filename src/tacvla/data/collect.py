@@ -35,21 +35,27 @@ from tacvla import keys
 from tacvla.contact_rule import ContactRule
 from tacvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from tacvla.data.seeds import DEMO_SEED_START, check_demo_seed
+from tacvla.data.video import LOSSLESS_VIDEO
 from tacvla.threads import ThreadLimits, limit_process_threads
 
 PERTURB_KEY = "executed_action_noise_std"  # info.json, under INFO_KEY: DART-style data
+LOSSLESS_KEY = "lossless_video"  # info.json, under INFO_KEY: cameras stored exactly
 PERTURB_STREAM = 7  # the perturbation's random stream per seed: np.random.default_rng([seed, 7])
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
 ROBOT_TYPE = "panda"
 INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
 
 
-def dataset_info(rule: ContactRule, perturb_std: float = 0.0) -> dict[str, Any]:
-    """Our info.json entry of a dataset: the pad's contact rule, and the executed actions'
-    perturbation when there is one."""
+def dataset_info(
+    rule: ContactRule, perturb_std: float = 0.0, lossless_video: bool = False
+) -> dict[str, Any]:
+    """Our info.json entry of a dataset: the pad's contact rule, the executed actions'
+    perturbation when there is one, and whether the cameras are stored losslessly."""
     entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
     if perturb_std > 0:
         entry[PERTURB_KEY] = perturb_std
+    if lossless_video:
+        entry[LOSSLESS_KEY] = True
     return {INFO_KEY: entry}
 
 
@@ -77,6 +83,10 @@ class CollectConfig:
     # expert corrects it the next step, so the episodes show the way back from states off
     # the demonstrated path; its precise moves (descend, grasp, extract) stay unperturbed.
     perturb_std: float = 0.0
+    # Store the cameras losslessly (`tacvla.data.video.LOSSLESS_VIDEO`) instead of in
+    # LeRobot's AV1: the frames a policy trains on are then the frames the simulator
+    # renders for it at evaluation.
+    lossless_video: bool = False
 
 
 @dataclass(frozen=True)
@@ -130,18 +140,22 @@ def dataset_features(
     return features
 
 
-def _next_seed(out: Path, prompt: str, seed_start: int, perturb_std: float) -> int:
+def _next_seed(out: Path, prompt: str, seed_start: int, config: CollectConfig) -> int:
     if not (out / "meta" / "info.json").exists():
         return seed_start
     existing = LeRobotV3Dataset(out)
     if existing.tasks and existing.tasks != [prompt]:
         raise ValueError(f"{out} holds {existing.tasks}, not this task's prompt {prompt!r}")
-    recorded = existing.info.get(INFO_KEY, {}).get(PERTURB_KEY, 0.0)
-    if existing.episodes and recorded != perturb_std:
-        raise ValueError(
-            f"{out} was recorded with --perturb-std {recorded}, not {perturb_std}: one dataset "
-            "holds one kind of demonstration"
-        )
+    recorded = existing.info.get(INFO_KEY, {})
+    for flag, key, default, wanted in (
+        ("--perturb-std", PERTURB_KEY, 0.0, config.perturb_std),
+        ("--lossless-video", LOSSLESS_KEY, False, config.lossless_video),
+    ):
+        if existing.episodes and recorded.get(key, default) != wanted:
+            raise ValueError(
+                f"{out} was recorded with {flag} {recorded.get(key, default)}, not {wanted}: "
+                "one dataset holds one kind of demonstration"
+            )
     if not existing.episodes:
         return seed_start
     if SEED_COLUMN not in existing.episodes[-1]:
@@ -166,7 +180,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     limit_process_threads(ThreadLimits(torch=None))
     if config.perturb_std < 0:
         raise ValueError(f"perturb_std: expected >= 0 m, got {config.perturb_std}")
-    seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start), config.perturb_std)
+    seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start), config)
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.
     env = sim.make_env(
@@ -194,7 +208,8 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         keys.FPS,
         features,
         ROBOT_TYPE,
-        extra_info=dataset_info(env.contact_rule, config.perturb_std),
+        video=LOSSLESS_VIDEO if config.lossless_video else None,
+        extra_info=dataset_info(env.contact_rule, config.perturb_std, config.lossless_video),
     ) as writer:
         progress = tqdm(
             total=config.episodes, initial=min(writer.num_episodes, config.episodes),
