@@ -41,6 +41,11 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
   TacVLA reads; larger: the same 96 px frames upsampled, finer cells without new pixels),
   on every pre-grasp frame and on each episode's first (the arm at its start pose, no
   hint). Reads no policy: it bounds what the tower shows.
+- `localization_rollout`: the `localization` readouts, fitted on recorded or on
+  replay-rendered training frames, scored on held-out demonstrations (recorded and
+  rendered) and on a policy's own rollout frames before contact (`rollout_policy`).
+- `codec_rollout`: a policy's success with the simulator's frames as rendered and with
+  them passed through the recorder's AV1 codec first, as its training frames were.
 - `dp_samplers`: a trained Diffusion Policy's open-loop fit (as the benchmark scores it) on
   its training and held-out demonstrations, under each of `samplers` with the same
   weights: what the sampler, not the training, costs the fit.
@@ -635,6 +640,59 @@ def localization_rollout(args: Args, task: str) -> dict[str, Any]:
     return result
 
 
+class _CodecFrames:
+    """`env` with its camera frames passed through the recorder's codec (LeRobot's AV1,
+    `tacvla.data.video.VideoEncoding()`) before the policy sees them, each as a one-frame
+    video: a keyframe, as every other recorded frame is at GOP 2. Evaluation with the
+    training images' artefacts."""
+
+    def __init__(self, env: Any, scratch: Path) -> None:
+        self.env, self.scratch = env, scratch
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        return self._coded(obs), info
+
+    def step(self, action: np.ndarray) -> tuple[Any, ...]:
+        obs, *rest = self.env.step(action)
+        return (self._coded(obs), *rest)
+
+    def _coded(self, obs: dict[str, Any]) -> dict[str, Any]:
+        from tacvla.data.video import decode_video, encode_video
+
+        coded = dict(obs)
+        for key in (keys.FRONT_IMAGE, keys.WRIST_IMAGE):
+            encode_video(np.asarray(obs[key])[None], self.scratch, keys.FPS)
+            coded[key] = decode_video(self.scratch)[0][0]
+        return coded
+
+
+def codec_rollout(args: Args, task: str) -> dict[str, Any]:
+    """A policy's success on validation seeds with the simulator's frames as rendered (as
+    evaluation runs) and with the same frames passed through the recorder's AV1 codec (as
+    its training frames were): what the codec's difference between the two costs."""
+    import tempfile
+
+    method, model = load_exported(Path(args.rollout_policy.format(task=task)))
+    policy = method.wrap(model)
+    needs = EnvNeeds(method.point_cloud, method.environment_state)
+    seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + args.episodes)
+    result: dict[str, Any] = {"policy": args.rollout_policy.format(task=task)}
+    with tempfile.TemporaryDirectory() as scratch:
+        for frames in ("rendered", "codec"):
+            env, prompt = sim_env(task, "nominal", 96, needs)
+            if frames == "codec":
+                env = _CodecFrames(env, Path(scratch) / "frame.mp4")
+            k = method.execute_steps(model.config)
+            wins = [bool(run_episode(policy, env, seed, k, prompt)["success"]) for seed in seeds]
+            env.close()
+            result[frames] = {"successes": sum(wins), "episodes": len(wins), "won": wins}
+    return result
+
+
 def _fit_readout(x: np.ndarray, train: dict[str, np.ndarray], target: str = "target") -> Any:
     # Ridge readout of `train[target]` (by default the object-minus-gripper offset) from
     # `x`; its penalty (per standardized input) chosen on the last fifth of the training
@@ -732,6 +790,7 @@ def main() -> None:
         "expert_offsets": lambda task: expert_offsets(args, task),
         "localization": lambda task: localization(args, task),
         "localization_rollout": lambda task: localization_rollout(args, task),
+        "codec_rollout": lambda task: codec_rollout(args, task),
     }
     unknown = sorted(set(args.probes) - set(run))
     if unknown:

@@ -90,3 +90,25 @@ def test_the_localization_readout_tells_informative_inputs_from_uninformative_on
         rng.standard_normal((400, 50)), train, rng.standard_normal((100, 50)), held
     )
     assert blind["median_cm"] > 3 and blind["within_1cm"] < 0.2
+
+
+def test_codec_frames_carry_the_recorders_artefacts_and_nothing_else(tmp_path):
+    probes = benchmark_scripts.load("diagnosis_probes")
+    rng = np.random.default_rng(0)
+
+    class Env:
+        contact_rule = "the env's own"
+
+        def reset(self, seed=None):
+            self.frame = rng.integers(0, 256, (16, 16, 3), np.uint8)
+            obs = {keys.FRONT_IMAGE: self.frame, keys.WRIST_IMAGE: self.frame.copy()}
+            return {**obs, keys.STATE: np.arange(3.0)}, {"success": False}
+
+    env = probes._CodecFrames(Env(), tmp_path / "frame.mp4")
+    obs, info = env.reset(seed=1)
+    assert env.contact_rule == "the env's own" and info == {"success": False}
+    np.testing.assert_array_equal(obs[keys.STATE], np.arange(3.0))
+    for key in (keys.FRONT_IMAGE, keys.WRIST_IMAGE):
+        assert obs[key].shape == (16, 16, 3) and obs[key].dtype == np.uint8
+        gap = np.abs(obs[key].astype(int) - env.env.frame).mean()
+        assert 1 < gap < 100  # coded: changed, yet the same picture
