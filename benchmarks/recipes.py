@@ -31,6 +31,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import tyro
 
@@ -66,6 +67,10 @@ class Recipe:
     # Rolled out also from these flow noise scales (`PolicySource.sampling_noise_scale`),
     # beside the trained one: the same snapshots, another sampler.
     eval_noise_scales: tuple[float, ...] = ()
+    # The object pose a `tacvla_privileged` recipe reads is the frozen tower's linear
+    # estimate (`tacvla.pose_readout`): `--data-dir` is then a folder the `estimate_pose`
+    # stage wrote, whose readout also estimates the pose in evaluation.
+    estimated_pose: bool = False
 
 
 RECIPES: dict[str, Recipe] = {
@@ -237,6 +242,15 @@ RECIPES["tacvla_h16"] = _full_tacvla_with(
 )
 # Against the contact-place cue the press-clip trace measured: a 5 mm lower grasp moves the
 # contact 2 pad rows, and the model then never carries the freed clip to the bowl.
+# Against the shortcut the localization probes measured: the object's position read off the
+# cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
+RECIPES["estimated_pose"] = replace(
+    RECIPES["tacvla"],
+    method="tacvla_privileged",
+    estimated_pose=True,
+    note="the full profile's tacvla reading, in its state token, the object pose a ridge "
+    "readout of the frozen tower's cells estimates (out of fold in training)",
+)
 RECIPES["tactile_shift"] = _full_tacvla_with(
     "tactile_shift_rows=3",
     "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
@@ -247,7 +261,7 @@ RECIPES["tactile_shift"] = _full_tacvla_with(
 @dataclass(frozen=True)
 class Args:
     stage: tyro.conf.Positional[str]
-    """train, eval, fit or report."""
+    """train, eval, fit, report, or estimate_pose (for the `estimated_pose` recipes)."""
     recipes: tyro.conf.Positional[tuple[str, ...]]
     tasks: tuple[str, ...] = ("tight_shaft", "in_box")
     episodes: int = 10
@@ -268,6 +282,8 @@ class Args:
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
     train_seed: int = 0
+    pose_dir: str = "cache/estimated_pose"
+    """estimate_pose: where the datasets with the estimated pose go (`--data-dir` is read)."""
     """train: the run's seed (initialization, data order, flow noise); the benchmark's is 0.
     Another seed, in another `--cache-dir`, repeats a recipe to measure its spread."""
 
@@ -391,6 +407,7 @@ def evaluate_snapshots(args: Args) -> None:
                         execute_steps=variant.execute_steps,
                         commit_steps=variant.commit_steps,
                         method_label=label,
+                        env_factory=_env_factory(args, RECIPES[name]),
                     )
                     source = PolicySource(
                         checkpoint=str(policy), sampling_noise_scale=variant.noise_scale
@@ -399,6 +416,37 @@ def evaluate_snapshots(args: Args) -> None:
         if not (args.follow and training):
             return
         time.sleep(30)
+
+
+def _frame_encoder(recipe: Recipe) -> Any:
+    from tacvla.model.build import frame_encoder
+    from tacvla.model.configs import get_config
+
+    return frame_encoder(get_config(recipe.model_config or "tiny").vision)
+
+
+def _env_factory(args: Args, recipe: Recipe) -> Any:
+    from tacvla.evaluate.runner import sim_env
+    from tacvla.pose_readout import estimated_pose_envs
+
+    if not recipe.estimated_pose:
+        return sim_env
+    return estimated_pose_envs(Path(args.data_dir), _frame_encoder(recipe))
+
+
+def estimate_pose(args: Args) -> None:
+    """Write `--pose-dir`/<task>: `--data-dir`/<task> with the object pose replaced by the
+    estimate of a ridge readout of the frozen tower's cells (`tacvla.pose_readout`), for
+    the `estimated_pose` recipes."""
+    from tacvla.pose_readout import write_estimated_pose_dataset
+
+    for name in args.recipes:
+        encoder = _frame_encoder(RECIPES[name])
+        for task in args.tasks:
+            out = Path(args.pose_dir) / task
+            print(f"== estimate the pose of {task} into {out}", flush=True)
+            summary = write_estimated_pose_dataset(Path(args.data_dir) / task, out, encoder)
+            print(json.dumps(summary), flush=True)
 
 
 def fit_path(out: Path, step: int) -> Path:
@@ -547,7 +595,13 @@ def main() -> None:
     unknown = sorted(set(args.recipes) - set(RECIPES))
     if unknown:
         raise SystemExit(f"unknown recipes {unknown}; known: {sorted(RECIPES)}")
-    stages = {"train": train, "eval": evaluate_snapshots, "fit": fit_snapshots, "report": report}
+    stages = {
+        "train": train,
+        "eval": evaluate_snapshots,
+        "fit": fit_snapshots,
+        "report": report,
+        "estimate_pose": estimate_pose,
+    }
     if args.stage not in stages:
         raise SystemExit(f"unknown stage {args.stage!r}; expected one of {sorted(stages)}")
     stages[args.stage](args)
