@@ -69,6 +69,7 @@ from tacvla.evaluate.grasp import trace_grasp
 from tacvla.evaluate.rollout import run_episode
 from tacvla.evaluate.runner import EnvNeeds, sim_env
 from tacvla.methods import load_exported
+from tacvla.pose_readout import PoseReadout
 from tacvla.provenance import write_result_json
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import make_env
@@ -497,15 +498,6 @@ def _replayed_images(
     return {camera: np.stack(frames) for camera, frames in images.items()}
 
 
-def _ridge(x: np.ndarray, y: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray]:
-    # (weights, bias) of ridge regression, solved in its dual form (frames << features).
-    mean_x, mean_y = x.mean(0), y.mean(0)
-    xc = x - mean_x
-    alpha = np.linalg.solve(xc @ xc.T + penalty * np.eye(len(x)), y - mean_y)
-    weights = xc.T @ alpha
-    return weights, mean_y - mean_x @ weights
-
-
 def _cell_features(cnn: Any, frames: dict[str, np.ndarray], resolution: int) -> np.ndarray:
     # The frozen tower's stride-16 cells of both cameras, flattened side by side per frame.
     from tacvla.model.preprocess import resize_with_pad
@@ -628,7 +620,8 @@ def localization_rollout(args: Args, task: str) -> dict[str, Any]:
         ("cells -> object, fitted on rendered frames", cells, "object", "train_rendered"),
         ("gripper -> offset", gripper, "target", "train"),
     ):
-        readout = _fit_readout(x[fitted_on], splits[fitted_on], target)
+        fit = splits[fitted_on]
+        readout = PoseReadout.fit(x[fitted_on], fit[target], fit["episode"])
         result[name] = {
             split: _scored(
                 readout(x[split]) - splits[split][target],
@@ -693,26 +686,6 @@ def codec_rollout(args: Args, task: str) -> dict[str, Any]:
     return result
 
 
-def _fit_readout(x: np.ndarray, train: dict[str, np.ndarray], target: str = "target") -> Any:
-    # Ridge readout of `train[target]` (by default the object-minus-gripper offset) from
-    # `x`; its penalty (per standardized input) chosen on the last fifth of the training
-    # episodes, then refit on all of them. Returns the fitted readout, frames -> targets.
-    scale = x.std(0) + 1e-6
-    x = x / scale
-    fit_rows = train["episode"] < np.percentile(train["episode"], 80)
-    target = train[target]
-
-    def median_cm(weights: np.ndarray, bias: np.ndarray) -> float:
-        errors = x[~fit_rows] @ weights + bias - target[~fit_rows]
-        return float(np.median(np.linalg.norm(errors, axis=1)))
-
-    choices = {}
-    for penalty in (1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0):
-        choices[penalty] = median_cm(*_ridge(x[fit_rows], target[fit_rows], penalty * len(x[0])))
-    weights, bias = _ridge(x, target, min(choices, key=choices.__getitem__) * len(x[0]))
-    return lambda frames: (frames / scale) @ weights + bias
-
-
 def _scored(
     errors: np.ndarray, episode: np.ndarray, truth: np.ndarray | None = None
 ) -> dict[str, Any]:
@@ -737,8 +710,10 @@ def _scored(
 def _readout(
     x: np.ndarray, train: dict[str, np.ndarray], x_held: np.ndarray, held: dict[str, np.ndarray]
 ) -> dict[str, Any]:
-    # `_fit_readout` on the training frames, scored on the held-out ones.
-    return _scored(_fit_readout(x, train)(x_held) - held["target"], held["episode"])
+    # A ridge readout of the offset (`PoseReadout`) fitted on the training frames, scored on
+    # the held-out ones.
+    readout = PoseReadout.fit(x, train["target"], train["episode"])
+    return _scored(readout(x_held) - held["target"], held["episode"])
 
 
 def with_sampler(model: Any, sampler: str) -> Any:
