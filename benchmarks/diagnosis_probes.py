@@ -67,7 +67,7 @@ from tacvla.data.lerobot_v3 import LeRobotV3Dataset
 from tacvla.data.seeds import SELECTION_SEED_START
 from tacvla.evaluate.grasp import trace_grasp
 from tacvla.evaluate.rollout import run_episode
-from tacvla.evaluate.runner import EnvNeeds, sim_env
+from tacvla.evaluate.runner import EnvNeeds, TransformedObservations, sim_env
 from tacvla.methods import load_exported
 from tacvla.pose_readout import PoseReadout
 from tacvla.provenance import write_result_json
@@ -633,27 +633,17 @@ def localization_rollout(args: Args, task: str) -> dict[str, Any]:
     return result
 
 
-class _CodecFrames:
+class _CodecFrames(TransformedObservations):
     """`env` with its camera frames passed through the recorder's codec (LeRobot's AV1,
     `tacvla.data.video.VideoEncoding()`) before the policy sees them, each as a one-frame
     video: a keyframe, as every other recorded frame is at GOP 2. Evaluation with the
     training images' artefacts."""
 
     def __init__(self, env: Any, scratch: Path) -> None:
-        self.env, self.scratch = env, scratch
+        super().__init__(env)
+        self.scratch = scratch
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        return self._coded(obs), info
-
-    def step(self, action: np.ndarray) -> tuple[Any, ...]:
-        obs, *rest = self.env.step(action)
-        return (self._coded(obs), *rest)
-
-    def _coded(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def transform(self, obs: dict[str, Any]) -> dict[str, Any]:
         from tacvla.data.video import decode_video, encode_video
 
         coded = dict(obs)

@@ -37,7 +37,7 @@ import pyarrow.parquet as pq
 from tacvla import keys
 from tacvla.data.features import FrameEncoder, cached_features
 from tacvla.data.lerobot_v3 import DECODE_CACHE_DIR, STATS_PATH, LeRobotV3Dataset
-from tacvla.evaluate.runner import EnvFactory, EnvNeeds, sim_env
+from tacvla.evaluate.runner import EnvFactory, EnvNeeds, TransformedObservations, sim_env
 
 READOUT_FILE = "pose_readout.npz"
 PENALTIES = (1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0)  # per standardized input feature
@@ -158,25 +158,15 @@ def write_estimated_pose_dataset(
     return summary
 
 
-class EstimatedPoseEnv:
+class EstimatedPoseEnv(TransformedObservations):
     """`env` reporting, as `keys.ENVIRONMENT_STATE`, `readout`'s estimate from the frames it
     renders instead of the simulator's true pose."""
 
     def __init__(self, env: Any, readout: PoseReadout, encoder: FrameEncoder) -> None:
-        self.env, self.readout, self.encoder = env, readout, encoder
+        super().__init__(env)
+        self.readout, self.encoder = readout, encoder
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.env, name)
-
-    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        return self._estimated(obs), info
-
-    def step(self, action: np.ndarray) -> tuple[Any, ...]:
-        obs, *rest = self.env.step(action)
-        return (self._estimated(obs), *rest)
-
-    def _estimated(self, obs: dict[str, Any]) -> dict[str, Any]:
+    def transform(self, obs: dict[str, Any]) -> dict[str, Any]:
         cells = [self.encoder.encode(np.asarray(obs[key])[None]) for key in CAMERAS]
         estimate = self.readout(cell_features(cells))[0].astype(np.float32)
         return {**obs, keys.ENVIRONMENT_STATE: estimate}

@@ -88,6 +88,28 @@ class EnvNeeds:
 EnvFactory = Callable[[str, str, int, EnvNeeds], tuple[Any, str]]
 
 
+class TransformedObservations:
+    """`env` whose observations pass through `transform` before the policy sees them (an
+    `EnvFactory` can return one); everything else is the env's own."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.env, name)
+
+    def transform(self, obs: dict[str, Any]) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def reset(self, **kwargs: Any) -> tuple[dict[str, Any], dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        return self.transform(obs), info
+
+    def step(self, action: Any) -> tuple[Any, ...]:
+        obs, *rest = self.env.step(action)
+        return (self.transform(obs), *rest)
+
+
 def sim_env(task: str, condition: str, image_size: int, needs: EnvNeeds) -> tuple[Any, str]:
     """The simulated task under `condition`, and the task's prompt."""
     from tacvla.sim import make_env
