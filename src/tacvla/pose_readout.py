@@ -116,7 +116,7 @@ def write_estimated_pose_dataset(
     """Copy `source` to `out` with `keys.ENVIRONMENT_STATE` replaced by the readout's
     out-of-fold estimate (videos and decoded caches linked, statistics recomputed on
     first use), and save the readout fitted on every episode as `out/READOUT_FILE`.
-    Returns the estimates' errors (cm, m for position) against the recorded pose."""
+    Returns how far the estimated positions are from the recorded ones (cm)."""
     dataset = LeRobotV3Dataset(source)
     x = cell_features([cached_features(dataset, key, encoder) for key in CAMERAS])
     pose = np.asarray(dataset.frames()[keys.ENVIRONMENT_STATE], np.float64)
@@ -128,22 +128,22 @@ def write_estimated_pose_dataset(
     if out.exists():
         shutil.rmtree(out)
     shutil.copytree(source / "meta", out / "meta")
-    (out / STATS_PATH).unlink()  # the environment state's statistics change
+    (out / STATS_PATH).unlink(missing_ok=True)  # the environment state's statistics change
     for linked in ("videos", DECODE_CACHE_DIR):
         (out / linked).symlink_to((source / linked).resolve(), target_is_directory=True)
-    start = 0
-    for path in sorted((source / "data").rglob("*.parquet")):
+    written = 0
+    for path in (source / "data").rglob("*.parquet"):
         table = pq.read_table(path)
-        rows = estimate[start : start + table.num_rows].astype(np.float32)
-        start += table.num_rows
+        rows = estimate[table.column("index").to_numpy()].astype(np.float32)  # global frames
+        written += table.num_rows
         column = table.schema.get_field_index(keys.ENVIRONMENT_STATE)
         kind = table.schema.field(column).type
         table = table.set_column(column, keys.ENVIRONMENT_STATE, pa.array(list(rows), kind))
         target = out / path.relative_to(source)
         target.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, target)
-    if start != len(estimate):
-        raise ValueError(f"{source}: parquet rows {start} != frames {len(estimate)}")
+    if written != len(estimate):
+        raise ValueError(f"{source}: parquet rows {written} != frames {len(estimate)}")
     readout.save(out / READOUT_FILE)
     error_cm = np.linalg.norm(estimate[:, :3] - pose[:, :3], axis=1) * 100
     summary = {
