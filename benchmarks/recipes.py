@@ -282,6 +282,9 @@ class Args:
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
     train_seed: int = 0
+    true_pose: bool = False
+    """eval / report: also roll `estimated_pose` recipes out given the simulator's true pose
+    instead of the readout's estimate (a counter-experiment: is the estimate what fails?)."""
     pose_dir: str = "cache/estimated_pose"
     """estimate_pose: where the datasets with the estimated pose go (`--data-dir` is read)."""
     """train: the run's seed (initialization, data order, flow noise); the benchmark's is 0.
@@ -330,19 +333,24 @@ def train(args: Args) -> None:
 class Variant:
     """How a snapshot is rolled out: the trained sampler and chunking (all defaults), another
     flow noise scale (`PolicySource.sampling_noise_scale`), another number of executed
-    actions per chunk (`EvalPlan.execute_steps`) or chunks started from committed actions
-    (`EvalPlan.commit_steps`). The same weights either way."""
+    actions per chunk (`EvalPlan.execute_steps`), chunks started from committed actions
+    (`EvalPlan.commit_steps`), or, for an `estimated_pose` recipe, the simulator's true pose
+    in place of the estimate it trained on. The same weights either way."""
 
     noise_scale: float | None = None
     execute_steps: int | None = None
     commit_steps: int = 0
+    true_pose: bool = False
 
     def suffix(self) -> str:
         noise = "" if self.noise_scale is None else f"_noise{self.noise_scale:g}"
         execute = "" if self.execute_steps is None else f"_exec{self.execute_steps}"
-        return noise + execute + (f"_commit{self.commit_steps}" if self.commit_steps else "")
+        commit = f"_commit{self.commit_steps}" if self.commit_steps else ""
+        return noise + execute + commit + ("_truepose" if self.true_pose else "")
 
     def label(self, recipe: str) -> str:
+        if self.true_pose:
+            return f"{recipe} (true pose)"
         if self.noise_scale is not None:
             return f"{recipe} (noise x{self.noise_scale:g})"
         if self.execute_steps is not None:
@@ -363,6 +371,7 @@ def _variants(args: Args, recipe: str) -> list[Variant]:
         *(Variant(noise_scale=s) for s in RECIPES[recipe].eval_noise_scales),
         *(Variant(execute_steps=k) for k in args.execute_steps),
         *(Variant(commit_steps=k) for k in args.commit_steps),
+        *([Variant(true_pose=True)] if args.true_pose and RECIPES[recipe].estimated_pose else []),
     ]
 
 
@@ -407,7 +416,7 @@ def evaluate_snapshots(args: Args) -> None:
                         execute_steps=variant.execute_steps,
                         commit_steps=variant.commit_steps,
                         method_label=label,
-                        env_factory=_env_factory(args, RECIPES[name]),
+                        env_factory=_env_factory(args, RECIPES[name], variant),
                     )
                     source = PolicySource(
                         checkpoint=str(policy), sampling_noise_scale=variant.noise_scale
@@ -425,11 +434,11 @@ def _frame_encoder(recipe: Recipe) -> Any:
     return frame_encoder(get_config(recipe.model_config or "tiny").vision)
 
 
-def _env_factory(args: Args, recipe: Recipe) -> Any:
+def _env_factory(args: Args, recipe: Recipe, variant: Variant) -> Any:
     from tacvla.evaluate.runner import sim_env
     from tacvla.pose_readout import estimated_pose_envs
 
-    if not recipe.estimated_pose:
+    if not recipe.estimated_pose or variant.true_pose:
         return sim_env
     return estimated_pose_envs(Path(args.data_dir), _frame_encoder(recipe))
 

@@ -23,3 +23,19 @@ def test_each_variant_rolls_out_into_its_own_folder():
     labels = [v.label("tacvla") for v in variants]
     assert len(set(labels)) == len(labels) and labels[-2] == "tacvla (k = 2)"
     assert folders[-1] == run / "eval_step006000_commit5" and labels[-1] == "tacvla (commit 5)"
+
+
+def test_the_true_pose_counter_experiment_swaps_only_the_env_of_estimated_pose_recipes(tmp_path):
+    from tacvla.evaluate.runner import sim_env
+
+    recipes = benchmark_scripts.load("recipes")
+    args = recipes.Args(stage="eval", recipes=("estimated_pose",), true_pose=True,
+                        data_dir=str(tmp_path))  # fmt: skip
+    assert recipes._variants(args, "tacvla") == [recipes.Variant()]  # reads no estimate
+    plain, true_pose = recipes._variants(args, "estimated_pose")
+    assert recipes.eval_dir(Path("run"), 3000, true_pose).name == "eval_step003000_truepose"
+    assert true_pose.label("estimated_pose") == "estimated_pose (true pose)"
+    recipe = recipes.RECIPES["estimated_pose"]
+    assert recipes._env_factory(args, recipe, true_pose) is sim_env
+    assert recipes._env_factory(args, recipe, plain) is not sim_env
+    assert recipes._env_factory(args, recipes.RECIPES["tacvla"], plain) is sim_env
