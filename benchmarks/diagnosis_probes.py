@@ -269,8 +269,8 @@ def expert_offsets(args: Args, task: str) -> dict[str, Any]:
                 env.close()
             held = [t for t in traces if t.held]
             rows.setdefault(name, {})[f"{offset_mm:g}"] = {
-                "successes": sum(t.success for t in traces),
-                "unlocked": sum(t.unlocked > 0 for t in traces),
+                "successes": sum(bool(t.success) for t in traces),
+                "unlocked": sum(bool(t.unlocked > 0) for t in traces),
                 "held": len(held),
                 "episodes": len(traces),
                 # where the first hold landed, mm (median over the episodes that held)
