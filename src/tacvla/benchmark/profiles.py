@@ -47,10 +47,6 @@ class Profile:
     # step of Gaussian noise on the expert's executed free-space moves, its recorded actions
     # unchanged. 0: the expert's own path. The held-out demonstrations stay unperturbed.
     demo_perturb_std: float = 0.0
-    # Cameras stored losslessly (`tacvla collect --lossless-video`) instead of in LeRobot's
-    # AV1, in the training and the held-out demonstrations alike: the frames the image
-    # methods train on are then the frames evaluation renders.
-    lossless_video: bool = False
     train_steps: int = 3000
     batch_size: int = 32
     warmup_steps: int = 100
@@ -101,8 +97,6 @@ class Profile:
         demos = f"{self.demos_per_task} demos per task"
         if self.demo_perturb_std > 0:
             demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
-        if self.lossless_video:
-            demos += ", cameras stored losslessly"
         return (
             f"{models}; {demos}, {self.train_steps} steps at "
             f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
