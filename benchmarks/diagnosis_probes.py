@@ -555,12 +555,13 @@ def _rollout_pre_contact_frames(args: Args, task: str) -> dict[str, np.ndarray]:
         if episode["touched"] or (episode["step"] - 1) % args.localization_every:
             return
         gripper = np.asarray(observation[keys.STATE][:3])
+        obj = np.asarray(observation[keys.ENVIRONMENT_STATE][:3])
         found = {
             "front": observation[keys.FRONT_IMAGE],
             "wrist": observation[keys.WRIST_IMAGE],
             "gripper": gripper,
-            "object": np.asarray(observation[keys.ENVIRONMENT_STATE][:3]),
-            "target": np.asarray(observation[keys.ENVIRONMENT_STATE][:3]) - gripper,
+            "object": obj,
+            "target": obj - gripper,
             "episode": index,
         }
         for key, value in found.items():
@@ -665,11 +666,11 @@ def codec_rollout(args: Args, task: str) -> dict[str, Any]:
     seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + args.episodes)
     result: dict[str, Any] = {"policy": args.rollout_policy.format(task=task)}
     with tempfile.TemporaryDirectory() as scratch:
+        k = method.execute_steps(model.config)
         for frames in ("rendered", "codec"):
             env, prompt = sim_env(task, "nominal", 96, needs)
             if frames == "codec":
                 env = _CodecFrames(env, Path(scratch) / "frame.mp4")
-            k = method.execute_steps(model.config)
             wins = [bool(run_episode(policy, env, seed, k, prompt)["success"]) for seed in seeds]
             env.close()
             result[frames] = {"successes": sum(wins), "episodes": len(wins), "won": wins}

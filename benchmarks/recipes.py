@@ -240,8 +240,6 @@ RECIPES["tacvla_h16"] = _full_tacvla_with(
     "action_horizon=16",
     "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
 )
-# Against the contact-place cue the press-clip trace measured: a 5 mm lower grasp moves the
-# contact 2 pad rows, and the model then never carries the freed clip to the bowl.
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
 RECIPES["estimated_pose"] = replace(
@@ -251,6 +249,8 @@ RECIPES["estimated_pose"] = replace(
     note="the full profile's tacvla reading, in its state token, the object pose a ridge "
     "readout of the frozen tower's cells estimates (out of fold in training)",
 )
+# Against the contact-place cue the press-clip trace measured: a 5 mm lower grasp moves the
+# contact 2 pad rows, and the model then never carries the freed clip to the bowl.
 RECIPES["tactile_shift"] = _full_tacvla_with(
     "tactile_shift_rows=3",
     "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
@@ -282,13 +282,13 @@ class Args:
     """eval: keep waiting for snapshots until every recipe's training has finished."""
     threads: int = 1
     train_seed: int = 0
+    """train: the run's seed (initialization, data order, flow noise); the benchmark's is 0.
+    Another seed, in another `--cache-dir`, repeats a recipe to measure its spread."""
     true_pose: bool = False
     """eval / report: also roll `estimated_pose` recipes out given the simulator's true pose
     instead of the readout's estimate (a counter-experiment: is the estimate what fails?)."""
     pose_dir: str = "cache/estimated_pose"
     """estimate_pose: where the datasets with the estimated pose go (`--data-dir` is read)."""
-    """train: the run's seed (initialization, data order, flow noise); the benchmark's is 0.
-    Another seed, in another `--cache-dir`, repeats a recipe to measure its spread."""
 
 
 def run_dir(args: Args, recipe: str, task: str) -> Path:

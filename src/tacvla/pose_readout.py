@@ -17,7 +17,8 @@ whether a policy given that position succeeds:
   readout's estimate, from the frames they render, in place of the true pose.
 
 With both, `tacvla_privileged` reads the pose from pixels alone, through a structure
-(position from the images, the gripper from its state) that cannot learn the shortcut.
+(position from the images, the gripper from its state) that the probes found far less
+prone to the shortcut than an offset read end to end.
 Training reads the recorded pose as the readout's target only; nothing here is a method
 of the benchmark.
 """

@@ -41,8 +41,8 @@ class VideoEncoding:
 
 
 # Exact frames: H.264 in RGB at CRF 0 (lossless), about 5x the bytes of the AV1 default at
-# 96 px. LeRobot's AV1 keeps colour at half resolution (yuv420p), which at 96 px moves the
-# pixels at an object's edges by up to ~150 levels: a policy trained on decoded frames then
+# 96 px (4.5x for T1's 50 demonstrations). LeRobot's AV1 keeps colour at half resolution
+# (yuv420p), which at 96 px blurs an object's edges: a policy trained on decoded frames then
 # meets other images in the simulator, whose frames are never encoded (`tacvla collect
 # --lossless-video`; `benchmarks/diagnosis_probes.py --probes localization_rollout`).
 LOSSLESS_VIDEO = VideoEncoding(vcodec="libx264rgb", pix_fmt="rgb24", crf=0, preset=None)
