@@ -249,6 +249,12 @@ RECIPES["estimated_pose"] = replace(
     note="the full profile's tacvla reading, in its state token, the object pose a ridge "
     "readout of the frozen tower's cells estimates (out of fold in training)",
 )
+# What touch adds once the pose is read: the same recipe without tactile tokens.
+RECIPES["estimated_pose_no_tactile"] = replace(
+    RECIPES["estimated_pose"],
+    method="no_tactile_privileged",
+    note="estimated_pose without tactile tokens (pi0.5 no tactile reading the estimated pose)",
+)
 # Against the contact-place cue the press-clip trace measured: a 5 mm lower grasp moves the
 # contact 2 pad rows, and the model then never carries the freed clip to the bowl.
 RECIPES["tactile_shift"] = _full_tacvla_with(

@@ -33,6 +33,7 @@ def test_registry_holds_the_papers_five_methods_with_their_data_needs():
         ("dp3", {"n_obs_steps": 3}, DataSpec(3, 16, point_cloud=True), 8),
         ("privileged_mlp", {"action_horizon": 4}, DataSpec(1, 4, environment_state=True), 2),
         ("tacvla_privileged", {}, DataSpec(1, 10, environment_state=True), 5),
+        ("no_tactile_privileged", {}, DataSpec(1, 10, environment_state=True), 5),
     ],
 )
 def test_the_data_spec_and_executed_steps_follow_the_model_config(
@@ -41,6 +42,15 @@ def test_the_data_spec_and_executed_steps_follow_the_model_config(
     config = get_method(method).model_config(overrides=overrides)
     assert get_method(method).data_spec(config) == spec
     assert get_method(method).execute_steps(config) == execute_steps
+
+
+def test_the_privileged_twins_differ_only_in_touch():
+    gated = get_method("tacvla_privileged").model_config()
+    untouched = get_method("no_tactile_privileged").model_config()
+    assert gated.privileged_state and untouched.privileged_state
+    assert (gated.tactile_mode, untouched.tactile_mode) == ("gated", "none")
+    assert untouched.num_tactile_tokens == 0 < gated.num_tactile_tokens
+    assert gated.replace(tactile_mode="none") == untouched
 
 
 def test_unknown_method_lists_the_known_ones():

@@ -441,22 +441,28 @@ register(
         gates_on_contact=False,  # reads the tactile map, has no gate
     )
 )
-register(
-    Method(
-        name="tacvla_privileged",
-        label="TacVLA + object pose (diagnostic)",
-        description="TacVLA with the privileged object pose appended to its state",
-        default_config="tiny",
-        optimizer=_PI05_OPTIMIZER,
-        build=_build_tacvla,
-        save=_save_tacvla,
-        load=_load_tacvla,
-        wrap=_wrap_tacvla,
-        resolve_config=_tacvla_config,
-        chunking=_tacvla_chunking,
-        environment_state=True,
-        supports_lora=True,
-        fixed_overrides={"tactile_mode": "gated", "privileged_state": True},
-        frame_encoder=_tacvla_frame_encoder,
+# The no-tactile twin measures what touch adds once the pose is given.
+for _name, _label, _mode in (
+    ("tacvla_privileged", "TacVLA + object pose (diagnostic)", "gated"),
+    ("no_tactile_privileged", "pi0.5 (no tactile) + object pose (diagnostic)", "none"),
+):
+    register(
+        Method(
+            name=_name,
+            label=_label,
+            description=f"{_label.split(' + ')[0]} with the privileged object pose appended to "
+            "its state",
+            default_config="tiny",
+            optimizer=_PI05_OPTIMIZER,
+            build=_build_tacvla,
+            save=_save_tacvla,
+            load=_load_tacvla,
+            wrap=_wrap_tacvla,
+            resolve_config=_tacvla_config,
+            chunking=_tacvla_chunking,
+            environment_state=True,
+            supports_lora=True,
+            fixed_overrides={"tactile_mode": _mode, "privileged_state": True},
+            frame_encoder=_tacvla_frame_encoder,
+        )
     )
-)
