@@ -1,7 +1,9 @@
 """`tacvla.evaluate.grasp.trace_grasp` on the press clip: the scripted expert's rollout must
 trace as held, unlocked and successful, and the same expert with its squeeze capped below
 the clip's force must hold the object without the lock ever opening (the distinction the
-trace exists to show); an expert made to open its hand once while holding is counted."""
+trace exists to show); an expert made to open its hand once while holding is counted. On
+the shaft rotation the expert's quarter turn shows in the hand's and the object's turn, and
+an expert that never turns its wrist holds the object without turning or unlocking it."""
 
 from __future__ import annotations
 
@@ -12,10 +14,15 @@ from tacvla.sim import make_env
 from tacvla.sim.tasks import make_demonstrator
 
 
-def _expert_trace(max_grip: float, let_go_at: int | None = None):
-    """The expert on seed 0, its command capped at `max_grip` and, if given, opened once
-    at its `let_go_at`-th step holding the object."""
-    env = make_env("press_clip", image_size=32)
+def _expert_trace(
+    max_grip: float = 1.0,
+    let_go_at: int | None = None,
+    task: str = "press_clip",
+    turn_wrist: bool = True,
+):
+    """The expert on seed 0, its command capped at `max_grip`, if given opened once at its
+    `let_go_at`-th step holding the object, and without `turn_wrist` never rotating."""
+    env = make_env(task, image_size=32)
     expert = make_demonstrator(env)
     expert.reset(0)
     holding = [0]
@@ -26,6 +33,8 @@ def _expert_trace(max_grip: float, let_go_at: int | None = None):
         holding[0] += env.object_in_hand()
         if holding[0] == let_go_at:
             action[6] = 0.0
+        if not turn_wrist:
+            action[3:6] = 0.0
         return action
 
     try:
@@ -53,3 +62,18 @@ def test_a_light_grip_holds_the_clip_without_unlocking_it():
 def test_letting_go_of_the_held_object_is_counted():
     grasp = _expert_trace(max_grip=1.0, let_go_at=3)
     assert grasp.opened == 1
+
+
+def test_the_quarter_turn_shows_in_the_hand_and_the_object():
+    grasp = _expert_trace(task="shaft_rotation")
+    assert grasp.success and grasp.unlocked > 0
+    assert np.deg2rad(85) <= grasp.object_turn <= np.deg2rad(100)  # the hinge stops at 90
+    assert grasp.hand_turn >= np.deg2rad(85)
+    clip = _expert_trace()
+    assert abs(clip.object_turn) < np.deg2rad(5) and abs(clip.hand_turn) < np.deg2rad(5)
+
+
+def test_a_hand_that_never_turns_holds_the_shaft_locked():
+    grasp = _expert_trace(task="shaft_rotation", turn_wrist=False)
+    assert grasp.held > 0 and grasp.unlocked == 0 and not grasp.success
+    assert grasp.object_turn < np.deg2rad(10) and grasp.hand_turn < np.deg2rad(10)

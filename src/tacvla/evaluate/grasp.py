@@ -18,7 +18,7 @@ OPEN_COMMAND = 0.05  # a gripper command below this opens the hand (the expert's
 
 @dataclass
 class GraspTrace:
-    """One rollout's grasp, in metres and control steps."""
+    """One rollout's grasp, in metres, radians and control steps."""
 
     steps: int = 0
     closest: float = np.inf  # hand-to-object distance, closest before the first hold
@@ -28,6 +28,8 @@ class GraspTrace:
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open (every held step without one)
     opened: int = 0  # steps commanded open (< 0.05) while holding, the object not in the bowl
+    hand_turn: float = 0.0  # the hand's largest yaw while holding, from its yaw at the first hold
+    object_turn: float = 0.0  # the object's largest yaw from its yaw at reset (T3's twist)
     off_mount: bool = False
     in_bowl: bool = False
     success: bool = False
@@ -38,6 +40,7 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
     episode ends, recording its `GraspTrace`."""
     trace, done = GraspTrace(), False
     obs, info = env.reset(seed=seed)
+    object_yaw, hand_yaw = _object_yaw(env), np.nan
     while not done:
         action = np.asarray(act(obs))
         letting_go = action[6] < OPEN_COMMAND and env.object_in_hand()
@@ -50,12 +53,30 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             if trace.held == 0:
                 gap = env.ee_pos() - env.task.object_pos(env.data)
                 trace.grasp_xy, trace.grasp_dz = float(np.linalg.norm(gap[:2])), float(gap[2])
+                hand_yaw = _yaw(env.ee_rot())
             trace.held += 1
+            trace.hand_turn = max(trace.hand_turn, _turn(_yaw(env.ee_rot()), hand_yaw))
             trace.max_grip = max(trace.max_grip, float(action[6]))
             trace.unlocked += env.task.unlocked(env.data)
+        trace.object_turn = max(trace.object_turn, _turn(_object_yaw(env), object_yaw))
         trace.off_mount |= env.task.released(env.data)
         trace.in_bowl |= env.task.in_bowl(env.data)
         trace.steps += 1
         done = info["success"] or terminated or truncated
     trace.success = bool(info["success"])
     return trace
+
+
+def _yaw(rotation: np.ndarray) -> float:
+    """The yaw about world z of a body whose x axis is horizontal (the downward hand, the
+    upright object), rad."""
+    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+
+
+def _object_yaw(env: Any) -> float:
+    return _yaw(env.data.xmat[env.task.ids["object"]].reshape(3, 3))
+
+
+def _turn(yaw: float, start: float) -> float:
+    """The signed turn from `start` to `yaw`, wrapped to [-pi, pi)."""
+    return float((yaw - start + np.pi) % (2 * np.pi) - np.pi)
