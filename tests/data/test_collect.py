@@ -65,13 +65,14 @@ class FakeEnv:
 
 
 class FakeExpert:
-    """Its moves are free-space ones except at step 1."""
+    """Its moves are free-space ones except at step 1, where it closes in on the object."""
 
     def reset(self, seed=None):
-        self.seed, self.free_motion = seed, True
+        self.seed, self.free_motion, self.closing_in = seed, True, False
 
     def act(self, obs):
         self.free_motion = obs[keys.STATE][1] != 1
+        self.closing_in = obs[keys.STATE][1] == 1
         return np.array([self.seed, obs[keys.STATE][1], 0, 0, 0, 0, 1], np.float32)
 
 
@@ -185,6 +186,28 @@ def test_perturbed_collection_records_the_experts_actions_and_says_so(tmp_path):
     assert "executed_action_noise_std" not in json.loads((plain / INFO_PATH).read_text())["tacvla"]
 
 
+def test_grasp_perturbation_moves_only_the_closing_in_and_says_so(tmp_path):
+    envs = []
+    collect(_config(tmp_path / "ds", 2, grasp_perturb_std=0.5), _fake_sim(envs))
+    dataset = LeRobotV3Dataset(tmp_path / "ds")
+    recorded = np.concatenate([dataset.episode(i)[keys.ACTION] for i in range(2)])
+    executed = np.stack(envs[0].executed)[: len(recorded)]
+    steps = np.concatenate([np.arange(3), np.arange(4)])
+    np.testing.assert_array_equal(recorded[:, 1], steps)  # the expert's actions are recorded
+    # step 1 closes in with nothing held: only its position moves; free space (step 0) and
+    # the held steps do not
+    closing = steps == 1
+    assert np.all(np.abs(executed[closing, :3] - recorded[closing, :3]) > 0)
+    np.testing.assert_array_equal(executed[closing, 3:], recorded[closing, 3:])
+    np.testing.assert_array_equal(executed[~closing], recorded[~closing])
+    info = json.loads((tmp_path / "ds" / INFO_PATH).read_text())["tacvla"]
+    assert info["grasp_action_noise_std"] == 0.5 and "executed_action_noise_std" not in info
+    with pytest.raises(ValueError, match=r"recorded with --grasp-perturb-std 0\.5, not 0\.0"):
+        collect(_config(tmp_path / "ds", 3), FAKE_SIM)
+    with pytest.raises(ValueError, match="grasp_perturb_std: expected >= 0"):
+        collect(_config(tmp_path / "bad", 1, grasp_perturb_std=-0.1), FAKE_SIM)
+
+
 class TexturedEnv(FakeEnv):
     """FakeEnv whose front camera shows coloured noise, fixed per (seed, step): edges in
     every channel, as a rendered object has, which 4:2:0 colour cannot keep."""
@@ -232,6 +255,13 @@ def test_collects_one_real_episode(tmp_path):
     perturbed = LeRobotV3Dataset(tmp_path / "dart").episode(0)
     assert not np.array_equal(
         perturbed[keys.STATE], LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.STATE]
+    )
+    # ... and the real expert says when it closes in on the object
+    out = tmp_path / "grasp"
+    collect(CollectConfig(task="tight_shaft", episodes=1, out=out, grasp_perturb_std=0.005))
+    assert not np.array_equal(
+        LeRobotV3Dataset(out).episode(0)[keys.STATE],
+        LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.STATE],
     )
 
 

@@ -14,7 +14,10 @@ rule (`"tacvla": {"contact_rule": ...}`), which training reads into the model.
 the `full_dart` benchmark profile's demonstrations, not `full`'s): during the expert's
 free-space moves (`Demonstrator.free_motion`) with nothing held, the executed action's
 position delta gets N(0, S^2) noise per step and axis, the recorded action stays the
-expert's, and info.json says so (`executed_action_noise_std`).
+expert's, and info.json says so (`executed_action_noise_std`). `--grasp-perturb-std G` does
+the same during the expert's descent onto the object and its grasp, until both pads hold
+it (`Demonstrator.closing_in`; `grasp_action_noise_std`), so that the demonstrations hold
+the object off its centre too and show what the expert does from there.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from tacvla.data.video import LOSSLESS_VIDEO
 from tacvla.threads import ThreadLimits, limit_process_threads
 
 PERTURB_KEY = "executed_action_noise_std"  # info.json, under INFO_KEY: DART-style data
+GRASP_PERTURB_KEY = "grasp_action_noise_std"  # info.json, under INFO_KEY: ... on the grasp
 LOSSLESS_KEY = "lossless_video"  # info.json, under INFO_KEY: cameras stored exactly
 PERTURB_STREAM = 7  # the perturbation's random stream per seed: np.random.default_rng([seed, 7])
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
@@ -47,13 +51,18 @@ INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
 
 
 def dataset_info(
-    rule: ContactRule, perturb_std: float = 0.0, lossless_video: bool = False
+    rule: ContactRule,
+    perturb_std: float = 0.0,
+    lossless_video: bool = False,
+    grasp_perturb_std: float = 0.0,
 ) -> dict[str, Any]:
     """Our info.json entry of a dataset: the pad's contact rule, the executed actions'
-    perturbation when there is one, and whether the cameras are stored losslessly."""
+    perturbations when there are any, and whether the cameras are stored losslessly."""
     entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
     if perturb_std > 0:
         entry[PERTURB_KEY] = perturb_std
+    if grasp_perturb_std > 0:
+        entry[GRASP_PERTURB_KEY] = grasp_perturb_std
     if lossless_video:
         entry[LOSSLESS_KEY] = True
     return {INFO_KEY: entry}
@@ -83,6 +92,10 @@ class CollectConfig:
     # expert corrects it the next step, so the episodes show the way back from states off
     # the demonstrated path; its precise moves (descend, grasp, extract) stay unperturbed.
     perturb_std: float = 0.0
+    # The same, m per step, during the expert's descent onto the object and its grasp until
+    # both pads hold it: the grasp then lands off the object's centre by about this much, and
+    # the episode shows the expert's mechanism and carry from there.
+    grasp_perturb_std: float = 0.0
     # Store the cameras losslessly (`tacvla.data.video.LOSSLESS_VIDEO`) instead of in
     # LeRobot's AV1: the frames a policy trains on are then the frames the simulator
     # renders for it at evaluation.
@@ -149,6 +162,7 @@ def _next_seed(out: Path, prompt: str, seed_start: int, config: CollectConfig) -
     recorded = existing.info.get(INFO_KEY, {})
     for flag, key, default, wanted in (
         ("--perturb-std", PERTURB_KEY, 0.0, config.perturb_std),
+        ("--grasp-perturb-std", GRASP_PERTURB_KEY, 0.0, config.grasp_perturb_std),
         ("--lossless-video", LOSSLESS_KEY, False, config.lossless_video),
     ):
         if existing.episodes and recorded.get(key, default) != wanted:
@@ -161,6 +175,16 @@ def _next_seed(out: Path, prompt: str, seed_start: int, config: CollectConfig) -
     if SEED_COLUMN not in existing.episodes[-1]:
         raise ValueError(f"{out} was not recorded by tacvla collect (no {SEED_COLUMN!r} column)")
     return int(existing.episodes[-1][SEED_COLUMN]) + 1
+
+
+def _perturbation(config: CollectConfig, expert: Any, holding: bool) -> float:
+    """The noise std (m) on the executed position of the expert's last action: 0 while the
+    object is held and outside the perturbed moves."""
+    if holding:
+        return 0.0
+    if expert.free_motion and config.perturb_std > 0:
+        return config.perturb_std
+    return config.grasp_perturb_std if expert.closing_in else 0.0
 
 
 def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectReport:
@@ -178,8 +202,9 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     # controller's tiny solves and 96 px frames gain nothing from threads and lose much
     # when the cores are shared; `tacvla.threads`). torch keeps its setting.
     limit_process_threads(ThreadLimits(torch=None))
-    if config.perturb_std < 0:
-        raise ValueError(f"perturb_std: expected >= 0 m, got {config.perturb_std}")
+    for name in ("perturb_std", "grasp_perturb_std"):
+        if getattr(config, name) < 0:
+            raise ValueError(f"{name}: expected >= 0 m, got {getattr(config, name)}")
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start), config)
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.
@@ -209,7 +234,9 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         features,
         ROBOT_TYPE,
         video=LOSSLESS_VIDEO if config.lossless_video else None,
-        extra_info=dataset_info(env.contact_rule, config.perturb_std, config.lossless_video),
+        extra_info=dataset_info(
+            env.contact_rule, config.perturb_std, config.lossless_video, config.grasp_perturb_std
+        ),
     ) as writer:
         progress = tqdm(
             total=config.episodes, initial=min(writer.num_episodes, config.episodes),
@@ -231,13 +258,10 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
                 action = np.asarray(expert.act(observation), dtype=np.float32)
                 writer.add_frame({**{k: observation[k] for k in feature_keys}, keys.ACTION: action})
                 executed = action
-                if (
-                    config.perturb_std > 0
-                    and expert.free_motion
-                    and not env.unwrapped.object_in_hand()
-                ):
+                std = _perturbation(config, expert, env.unwrapped.object_in_hand())
+                if std > 0:
                     executed = action.copy()
-                    executed[:3] += config.perturb_std * noise.standard_normal(3)
+                    executed[:3] += std * noise.standard_normal(3)
                     executed = np.clip(executed, low, high)
                 observation, _, terminated, truncated, info = env.step(executed)
                 done = terminated or truncated

@@ -63,6 +63,9 @@ class Demonstrator:
         # Whether the last action was a free-space move, the only kind the expert adds its
         # own motion noise to (`tacvla collect --perturb-std` perturbs only those).
         self.free_motion = True
+        # Whether it was the descent onto the object or the grasp (`tacvla collect
+        # --grasp-perturb-std` perturbs those).
+        self.closing_in = False
         self.grip = self.grip_strength
         self.reset_task()
 
@@ -143,6 +146,7 @@ class Demonstrator:
 
     def act(self, obs: dict) -> np.ndarray:
         """The next action (7,) float32."""
+        self.closing_in = self.phase in ("descend", "grasp")  # plan() may move the phase on
         goal = self.plan(obs)
         self.free_motion = goal.noisy
         dpos = goal.pos - self.env.target_pos
