@@ -254,6 +254,30 @@ _PI05_OPTIMIZER = OptimizerDefaults(
     lr=2.5e-5, betas=(0.9, 0.95), weight_decay=1e-10, ema_decay=None
 )
 
+
+def _tacvla_method(
+    name: str, label: str, description: str, fixed: Mapping[str, Any], **extra: Any
+) -> Method:
+    """A method on the TacVLA model that fixes `fixed` (its tactile mode, at least)."""
+    return Method(
+        name=name,
+        label=label,
+        description=description,
+        default_config="tiny",
+        optimizer=_PI05_OPTIMIZER,
+        build=_build_tacvla,
+        save=_save_tacvla,
+        load=_load_tacvla,
+        wrap=_wrap_tacvla,
+        resolve_config=_tacvla_config,
+        chunking=_tacvla_chunking,
+        supports_lora=True,
+        fixed_overrides=dict(fixed),
+        frame_encoder=_tacvla_frame_encoder,
+        **extra,
+    )
+
+
 for _name, _label, _mode, _text in (
     ("tacvla", "TacVLA", "gated", "tactile tokens behind the contact-aware gate"),
     ("no_gating", "pi0.5 + tactile, no gating", "ungated", "tactile tokens always attended"),
@@ -262,22 +286,8 @@ for _name, _label, _mode, _text in (
     ("tacvla_graded", "TacVLA, graded gate", "graded", "binary gate x learned touch weight"),
 ):
     register(
-        Method(
-            name=_name,
-            label=_label,
-            description=_text,
-            default_config="tiny",
-            optimizer=_PI05_OPTIMIZER,
-            build=_build_tacvla,
-            save=_save_tacvla,
-            load=_load_tacvla,
-            wrap=_wrap_tacvla,
-            resolve_config=_tacvla_config,
-            chunking=_tacvla_chunking,
-            supports_lora=True,
-            fixed_overrides={"tactile_mode": _mode},
-            frame_encoder=_tacvla_frame_encoder,
-            trains_on_pose=_tacvla_trains_on_pose,
+        _tacvla_method(
+            _name, _label, _text, {"tactile_mode": _mode}, trains_on_pose=_tacvla_trains_on_pose
         )
     )
 
@@ -447,22 +457,11 @@ for _name, _label, _mode in (
     ("no_tactile_privileged", "pi0.5 (no tactile) + object pose (diagnostic)", "none"),
 ):
     register(
-        Method(
-            name=_name,
-            label=_label,
-            description=f"{_label.split(' + ')[0]} with the privileged object pose appended to "
-            "its state",
-            default_config="tiny",
-            optimizer=_PI05_OPTIMIZER,
-            build=_build_tacvla,
-            save=_save_tacvla,
-            load=_load_tacvla,
-            wrap=_wrap_tacvla,
-            resolve_config=_tacvla_config,
-            chunking=_tacvla_chunking,
+        _tacvla_method(
+            _name,
+            _label,
+            f"{_label.split(' + ')[0]} with the privileged object pose appended to its state",
+            {"tactile_mode": _mode, "privileged_state": True},
             environment_state=True,
-            supports_lora=True,
-            fixed_overrides={"tactile_mode": _mode, "privileged_state": True},
-            frame_encoder=_tacvla_frame_encoder,
         )
     )
