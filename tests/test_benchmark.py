@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from tacvla.benchmark import PROFILES, format_plan, run_benchmark, write_results
+from tacvla.benchmark import PROFILES, format_plan, merge_reports, run_benchmark, write_results
 from tacvla.evaluate.report import append_record
 from tacvla.evaluate.rollout import EpisodeRecord
 
@@ -16,7 +16,8 @@ METHODS = {"tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3"}
 
 
 def _check_summary(summary: dict, profile: str):
-    assert set(summary) == {"profile", "commit", "command", "wall_s", "cells", "stage_commits"}
+    keys = {"profile", "commit", "command", "wall_s", "cells", "stage_commits", "fits"}
+    assert set(summary) == keys
     assert summary["profile"] == profile
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
     assert summary["commit"].removesuffix("-dirty") == head.stdout.strip()
@@ -209,6 +210,81 @@ def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
         "Every stage ran at commit `c0ffee`, as did this report."
         in (out / "results.md").read_text()
     )
+
+
+def _partial_report(tmp_path, name, method, task, wins, commit, monkeypatch):
+    # One partial run's report: `method` on `task`, `wins` of 3 seeds in every cell, a fit
+    # and a collection stage finished at `commit`.
+    from tacvla import provenance
+    from tacvla.benchmark import cache as benchmark_cache
+
+    monkeypatch.setattr(provenance, "git_commit", lambda: commit)
+    profile = dataclasses.replace(PROFILES["micro"], tasks=(task,), methods=(method,))
+    cache = tmp_path / name / "cache"
+    for task_, condition in profile.cells():
+        for seed in range(3):
+            record = EpisodeRecord(
+                method, task_, condition, 1_000_000 + seed, seed < wins, 10, None, 0, 0.1
+            )
+            append_record(cache / "eval" / method / "episodes.jsonl", record)
+    fit = {"train": {"mean": 0.25}, "held_out": {"mean": 0.5}, "frames_asked": 2}
+    (cache / "fit" / method).mkdir(parents=True)
+    (cache / "fit" / method / f"{task}.json").write_text(json.dumps(fit))
+    benchmark_cache.mark_done(cache / "data" / task)
+    return write_results(profile, cache, tmp_path / name / "results", "tacvla benchmark", 1.0, [])
+
+
+def test_merging_partial_reports_keeps_each_cell_fit_and_commit(tmp_path, monkeypatch):
+    from tacvla import provenance
+
+    t1 = _partial_report(tmp_path, "a", "tacvla", "tight_shaft", 2, "c1", monkeypatch)
+    box = _partial_report(tmp_path, "b", "dp3", "in_box", 1, "c2", monkeypatch)
+    again = _partial_report(tmp_path, "c", "tacvla", "tight_shaft", 2, "c3", monkeypatch)
+    monkeypatch.setattr(provenance, "git_commit", lambda: "c4")
+    profile = dataclasses.replace(
+        PROFILES["micro"], tasks=("tight_shaft", "in_box"), methods=("tacvla", "dp3")
+    )
+    out = merge_reports(profile, [t1, box, again], tmp_path / "merged", "tacvla benchmark --m")
+    summary = json.loads((out / "summary.json").read_text())
+    cells = {(c["method"], c["task"], c["condition"]): c["successes"] for c in summary["cells"]}
+    assert cells == {
+        ("tacvla", "tight_shaft", "nominal"): 2,
+        ("tacvla", "tight_shaft", "block_camera"): 2,
+        ("dp3", "in_box", "nominal"): 1,
+        ("dp3", "in_box", "human_disturbance"): 1,
+    }
+    assert sorted((f["method"], f["task"]) for f in summary["fits"]) == [
+        ("dp3", "in_box"),
+        ("tacvla", "tight_shaft"),
+    ]
+    # The same dataset collected at two commits is listed once per report.
+    collected = {k: v for k, v in summary["stage_commits"].items() if k.startswith("collect")}
+    assert collected == {
+        f"collect/tight_shaft ({t1.as_posix()})": "c1",
+        f"collect/tight_shaft ({again.as_posix()})": "c3",
+        "collect/in_box": "c2",
+    }
+    assert [s["commit"] for s in summary["sources"]] == ["c1", "c2", "c3"]
+    text = (out / "results.md").read_text()
+    assert "| TacVLA | 0.25 / 0.50 | - |" in text
+    assert "| 3D Diffusion Policy + tactile | - | 0.25 / 0.50 |" in text
+    assert "Assembled from 3 reports of partial runs" in text
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 12
+
+    other = _partial_report(tmp_path, "d", "tacvla", "tight_shaft", 3, "c5", monkeypatch)
+    with pytest.raises(ValueError, match="different episodes of tacvla/tight_shaft/nominal"):
+        merge_reports(profile, [t1, other], tmp_path / "bad", "x")
+    summary_path = t1 / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    summary_path.write_text(json.dumps({**summary, "profile": "full"}))
+    with pytest.raises(ValueError, match="reports profile 'full', not 'micro'"):
+        merge_reports(profile, [t1], tmp_path / "bad", "x")
+    del summary["fits"]
+    summary_path.write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match="has no `fits`"):
+        merge_reports(profile, [t1], tmp_path / "bad", "x")
+    with pytest.raises(ValueError, match="is not a benchmark report"):
+        merge_reports(profile, [tmp_path], tmp_path / "bad", "x")
 
 
 PIECES = ("tacvla.sim", "tacvla.data.collect", "tacvla.baselines", "tacvla.model.inference")

@@ -15,6 +15,8 @@ Stages (each cached under `cache/benchmark/<profile>/`, resumable after a kill):
     report    Table I (all methods, nominal), Table II (the ablation), the block-camera table and
               figure, the human-disturbance recovery rate, the fit table, `summary.json` and
               every episode record (`episodes.jsonl`)
+    merge     (`--merge REPORT ...`, instead of the stages) one report from the reports of
+              partial runs, each cell, fit and stage commit from the report that ran it
 A stage is skipped when its done-marker exists. Every method gets the same datasets, steps
 and batch size; only the ablated part differs. No setting is tuned on evaluation seeds.
 Each done-marker records the commit (`-dirty` for uncommitted code) its stage finished at,
@@ -25,6 +27,7 @@ recorded still resume (reported as "commit not recorded").
 
 from tacvla.benchmark.cli import BenchmarkArgs, main
 from tacvla.benchmark.costs import format_plan
+from tacvla.benchmark.merge import merge_reports
 from tacvla.benchmark.profiles import MODEL_OVERRIDES, PROFILES, Profile
 from tacvla.benchmark.report import write_results
 from tacvla.benchmark.stages import run_benchmark
@@ -36,6 +39,7 @@ __all__ = [
     "Profile",
     "format_plan",
     "main",
+    "merge_reports",
     "run_benchmark",
     "write_results",
 ]

@@ -11,6 +11,7 @@ from typing import Literal
 
 import tyro
 
+from tacvla.benchmark.merge import merge_reports
 from tacvla.benchmark.profiles import PROFILES
 from tacvla.benchmark.stages import run_benchmark
 from tacvla.task_facts import TASK_IDS
@@ -38,6 +39,9 @@ class BenchmarkArgs:
     require_clean: bool = False
     """Refuse to run from uncommitted code, or to reuse finished stages of another commit
     (the report would mix code versions; without the flag it says so)."""
+    merge: tuple[str, ...] | None = None
+    """Run no stage: write results/<profile>/ from these reports of partial runs of the
+    profile (folders holding summary.json and episodes.jsonl), refusing two that disagree."""
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -58,6 +62,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.eval_workers:
         profile = dataclasses.replace(profile, eval_workers=args.eval_workers)
     command = "tacvla benchmark " + shlex.join(argv)
+    if args.merge:
+        reports = [Path(r) for r in args.merge]
+        merge_reports(profile, reports, Path(args.results_dir) / profile.name, command)
+        return
     run_benchmark(
         profile,
         Path(args.cache_dir),
