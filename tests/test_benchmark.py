@@ -402,6 +402,31 @@ def test_full_dart_perturbs_only_the_training_demonstrations(tmp_path, monkeypat
     assert "DART" not in PROFILES["full"].protocol_text()
 
 
+def test_a_lossless_profile_records_every_demonstration_losslessly(tmp_path, monkeypatch):
+    import tacvla.data.collect as collect_module
+    from tacvla.benchmark.stages import _collect
+
+    recorded = []
+
+    def fake_collect(config):
+        recorded.append((config.out.parent.name, config.lossless_video))
+        return collect_module.CollectReport(0, 0, 0, 0.0, config.seed_start)
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    lossless = dataclasses.replace(PROFILES["full"], lossless_video=True)
+    for profile, expected in ((PROFILES["full"], False), (lossless, True)):
+        cache = tmp_path / str(expected)
+        _collect(profile, cache, "tight_shaft", tmp_path)
+        _collect(profile, cache, "tight_shaft", tmp_path, validation=True)
+        assert recorded[-2:] == [("data", expected), ("validation", expected)]
+    assert "losslessly" in lossless.protocol_text()
+    assert "losslessly" not in PROFILES["full"].protocol_text()
+    named = PROFILES["full_lossless"]  # `full` but for the recording
+    assert dataclasses.replace(
+        named, name="full", note=PROFILES["full"].note
+    ) == dataclasses.replace(PROFILES["full"], lossless_video=True)
+
+
 def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
 
@@ -415,3 +440,6 @@ def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     check_cache(PROFILES["full_dart"], tmp_path / "full_dart")
     dart = json.loads((tmp_path / "full_dart" / PROFILE_STAMP).read_text())
     assert dart["settings"]["demo_perturb_std"] == 0.02
+    assert "lossless_video" not in stamp["settings"]  # nor did they hold this one
+    with pytest.raises(SystemExit, match="different `full` configuration"):
+        check_cache(dataclasses.replace(PROFILES["full"], lossless_video=True), cache)

@@ -28,7 +28,7 @@ PER_METHOD_FIELDS = {
 }
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
-ADDED_SETTINGS = {"demo_perturb_std": 0.0}
+ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
 
 
 def check_cache(profile: Profile, cache: Path) -> None:

@@ -22,7 +22,8 @@ class BenchmarkArgs:
     """Run (or resume) a benchmark profile."""
 
     profile: str = "quick"
-    """micro (tests), quick (the README's first command) or full."""
+    """micro (tests), quick (the README's first command), full, or full on DART-style
+    (full_dart) or losslessly recorded (full_lossless) demonstrations."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

@@ -47,6 +47,10 @@ class Profile:
     # step of Gaussian noise on the expert's executed free-space moves, its recorded actions
     # unchanged. 0: the expert's own path. The held-out demonstrations stay unperturbed.
     demo_perturb_std: float = 0.0
+    # Cameras stored losslessly (`tacvla collect --lossless-video`) instead of in LeRobot's
+    # AV1, in the training and the held-out demonstrations alike: the frames the image
+    # methods train on are then the frames evaluation renders.
+    lossless_video: bool = False
     train_steps: int = 3000
     batch_size: int = 32
     warmup_steps: int = 100
@@ -97,6 +101,8 @@ class Profile:
         demos = f"{self.demos_per_task} demos per task"
         if self.demo_perturb_std > 0:
             demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
+        if self.lossless_video:
+            demos += ", cameras stored losslessly"
         return (
             f"{models}; {demos}, {self.train_steps} steps at "
             f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
@@ -170,4 +176,19 @@ PROFILES["full_dart"] = dataclasses.replace(
         "recorded (the same 50 seeds per task and the same evaluation)."
     ),
     demo_perturb_std=0.02,
+)
+# `full` with the cameras recorded losslessly (beyond the paper; see `Profile.lossless_video`
+# and the README's deviations). Chosen on validation seeds for T4 alone: there the `full`
+# TacVLA recipe solved 16 and 14 of 20 at 4,500 and 6,000 steps on lossless demonstrations
+# against 6 and 6 on AV1 ones; on T1 (DART data) and T3 it did not help
+# (`results/learning/lossless/`, `results/learning/full_t4/`).
+PROFILES["full_lossless"] = dataclasses.replace(
+    PROFILES["full"],
+    name="full_lossless",
+    note=(
+        "`full` with every demonstration's cameras stored losslessly (H.264 in RGB at CRF 0) "
+        "instead of in LeRobot's AV1: the image methods train on the frames evaluation "
+        "renders (the same seeds, expert, budget and evaluation)."
+    ),
+    lossless_video=True,
 )

@@ -78,6 +78,7 @@ def _collect(
                     image_size=profile.image_size,
                     point_cloud=True,  # one dataset serves every method, DP3 included
                     perturb_std=0.0 if validation else profile.demo_perturb_std,
+                    lossless_video=profile.lossless_video,
                 )
             )
         if report.saved:
