@@ -271,6 +271,11 @@ def test_merging_partial_reports_keeps_each_cell_fit_and_commit(tmp_path, monkey
     assert "Assembled from 3 reports of partial runs" in text
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 12
 
+    from tacvla.benchmark import main  # the command line: the same report, under the profile
+
+    main(["--profile", "micro", "--merge", str(t1), str(box), "--results-dir", str(tmp_path)])
+    assert len(json.loads((tmp_path / "micro" / "summary.json").read_text())["sources"]) == 2
+
     other = _partial_report(tmp_path, "d", "tacvla", "tight_shaft", 3, "c5", monkeypatch)
     with pytest.raises(ValueError, match="different episodes of tacvla/tight_shaft/nominal"):
         merge_reports(profile, [t1, other], tmp_path / "bad", "x")
