@@ -212,6 +212,29 @@ def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
     )
 
 
+def test_a_partial_runs_stage_time_counts_only_its_own_stages(tmp_path):
+    from tacvla.benchmark.cache import STAGE_SECONDS_FILE, stage_seconds
+
+    cache = tmp_path / "full"
+    cache.mkdir()
+    ledger = {
+        "collect/tight_shaft": 1.0,
+        "collect/in_box": 10.0,
+        "validation/tight_shaft": 2.0,
+        "train/tacvla/tight_shaft": 100.0,
+        "train/tacvla/in_box": 1000.0,
+        "train/dp3/tight_shaft": 10000.0,
+        "eval/tacvla/tight_shaft": 20.0,
+        "fit/tacvla/tight_shaft": 4.0,
+        "fit/tacvla/in_box": 40.0,
+    }
+    (cache / STAGE_SECONDS_FILE).write_text(json.dumps(ledger))
+    profile = dataclasses.replace(PROFILES["full"], tasks=("tight_shaft",), methods=("tacvla",))
+    assert stage_seconds(profile, cache) == (127.0, [])
+    both = dataclasses.replace(profile, tasks=("tight_shaft", "in_box"))
+    assert stage_seconds(both, cache)[0] == 127.0 + 10.0 + 1000.0 + 40.0
+
+
 def _partial_report(tmp_path, name, method, task, wins, commit, monkeypatch):
     # One partial run's report: `method` on `task`, `wins` of 3 seeds in every cell, a fit
     # and a collection stage finished at `commit`.

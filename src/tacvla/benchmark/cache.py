@@ -108,12 +108,20 @@ def stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
     # (seconds the ledger holds for this profile's stages, finished stages it has no entry for)
     ledger = read_json(cache / STAGE_SECONDS_FILE)
     finished = list(_finished_stages(profile, cache))
-    mine = [
-        k
-        for k in ledger
-        if k.startswith(("collect/", "validation/")) or k.split("/")[1] in profile.methods
+    return sum(v for k, v in ledger.items() if _ours(profile, k)), [
+        k for k in finished if k not in ledger
     ]
-    return sum(ledger[k] for k in mine), [k for k in finished if k not in ledger]
+
+
+def _ours(profile: Profile, stage: str) -> bool:
+    # Whether a ledger entry (collect/TASK, validation/TASK, train|eval/METHOD/UNIT or
+    # fit/METHOD/TASK) belongs to this profile's tasks and methods: a partial run of a
+    # shared per-task cache counts its own stages, not its neighbours'.
+    kind, *rest = stage.split("/")
+    if kind in ("collect", "validation"):
+        return rest[0] in profile.tasks
+    method, unit = rest
+    return method in profile.methods and unit in (*profile.unit_names(), *profile.tasks)
 
 
 def _finished_stages(profile: Profile, cache: Path) -> dict[str, Path]:

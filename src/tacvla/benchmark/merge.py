@@ -55,7 +55,6 @@ def merge_reports(profile: Profile, reports: Sequence[Path], out: Path, command:
                 "report": report.as_posix(),
                 "command": summary["command"],
                 "commit": summary["commit"],
-                "wall_s": summary.get("wall_s"),
             }
         )
     if not records:

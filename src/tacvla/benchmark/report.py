@@ -48,7 +48,7 @@ class Evidence:
     stage_commits: dict[str, str]
     timing: str
     wall_s: float | None
-    # Merged reports only: each source report's folder, command, commit and stage time.
+    # Merged reports only: each source report's folder, command and commit.
     sources: list[dict[str, object]] = field(default_factory=list)
 
 
@@ -172,17 +172,13 @@ def _sources_section(sources: list[dict[str, object]]) -> list[str]:
         "## Sources",
         "",
         "This report is assembled from the reports of partial runs below (`tacvla benchmark "
-        "--merge`); each cell, fit and stage comes from the one that ran it.",
+        "--merge`); each cell, fit and stage comes from the one that ran it. Each report's "
+        "own summary.json gives its stage time.",
         "",
-        "| report | command | commit | stage time (min) |",
-        "|---|---|---|---|",
+        "| report | command | commit |",
+        "|---|---|---|",
     ]
-    for source in sources:
-        wall = source["wall_s"]
-        minutes = "-" if wall is None else f"{float(wall) / 60:.1f}"  # type: ignore[arg-type]
-        lines.append(
-            f"| `{source['report']}` | `{source['command']}` | `{source['commit']}` | {minutes} |"
-        )
+    lines += [f"| `{s['report']}` | `{s['command']}` | `{s['commit']}` |" for s in sources]
     return lines
 
 
