@@ -175,8 +175,12 @@ def noise_scale(args: Args, task: str, recipe: str) -> dict[str, Any]:
     return results
 
 
-def _scaled_sample(sample: Any, model: Any, shape: tuple, scale: float, obs: Any, **kw: Any):
-    return sample(model, obs, noise=scale * torch.randn(shape), **kw)
+def _scaled_sample(
+    sample: Any, model: Any, shape: tuple, scale: float, obs: Any, noise: Any = None, **kw: Any
+):
+    """`model.sample` with the flow started from `scale` * N(0, I): the chunk policy passes
+    `noise` only when its caller gave one (None in a rollout), which this replaces."""
+    return sample(model, obs, scale * torch.randn(shape), **kw)
 
 
 def grip_modes(args: Args, task: str) -> dict[str, Any]:

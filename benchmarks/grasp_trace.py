@@ -17,8 +17,9 @@ the object, the horizontal hand-to-object distance and the hand's height above t
 centre when it first holds, the highest gripper command while holding, steps holding it
 with the task's lock open, steps holding it commanded open away from the bowl, the largest
 yaw the hand turned while holding and the largest yaw the object turned (T3's twist, which
-unlocks at 85 degrees), whether the object came off its mount and reached the bowl). On
-press clip the lock opens only with the pads on the tabs under a command above 0.55 (the
+unlocks at 85 degrees), steps the pad felt contact with the object not in hand (in-box: the
+box floor under an empty hand), whether the object came off its mount and reached the
+bowl). On press clip the lock opens only with the pads on the tabs under a command above 0.55 (the
 expert closes at 0.45, then squeezes at 0.55 and 0.65). `--state-z-floor` and
 `--blank-tactile` alter what the policy reads, as probes of what drives it;
 `--expert-until PHASE` hands the episode to the policy once the scripted expert reaches a
@@ -52,6 +53,9 @@ class Args:
     policy: tyro.conf.Positional[str]
     """Exported policy folder (`<train output>/policy`)."""
     task: str = "tight_shaft"
+    condition: str = "nominal"
+    """The episode's condition (`tacvla.sim.perturbations.CONDITIONS`), e.g. in-box's
+    `human_disturbance`."""
     seed: int = 0
     every: int = 5
     image_size: int = 96
@@ -148,15 +152,15 @@ def _row(seed: int, grasp: GraspTrace) -> str:
         f"{seed:>8} {grasp.steps:>5} {grasp.closest * 1000:>10.1f} {grasp.held:>5} "
         f"{grasp.grasp_xy * 1000:>8.1f} {grasp.grasp_dz * 1000:>8.1f} {grasp.max_grip:>8.2f} "
         f"{grasp.unlocked:>8} {grasp.opened:>6} {np.rad2deg(grasp.hand_turn):>9.0f} "
-        f"{np.rad2deg(grasp.object_turn):>9.0f} {grasp.off_mount!s:>9} {grasp.in_bowl!s:>7} "
-        f"{grasp.success!s:>7}"
+        f"{np.rad2deg(grasp.object_turn):>9.0f} {grasp.empty_touch:>11} "
+        f"{grasp.off_mount!s:>9} {grasp.in_bowl!s:>7} {grasp.success!s:>7}"
     )
 
 
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
     print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'grasp mm':>8} "
           f"{'dz mm':>8} {'max grip':>8} {'unlocked':>8} {'opened':>6} {'hand deg':>9} "
-          f"{'turn deg':>9} {'off mount':>9} "
+          f"{'turn deg':>9} {'empty touch':>11} {'off mount':>9} "
           f"{'in bowl':>7} {'success':>7}")  # fmt: skip
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
@@ -179,6 +183,7 @@ def _make(args: Args, method: Any) -> Any:
     return make_env(
         args.task,
         image_size=args.image_size,
+        condition=args.condition,
         point_cloud=method.point_cloud,
         privileged=method.environment_state,
     )

@@ -89,3 +89,20 @@ def test_the_pad_probe_moves_rows_and_fills_with_zeros():
     down, up = shift(2), shift(-1)
     assert np.array_equal(down[2:], pad[:13]) and not down[:2].any()
     assert np.array_equal(up[:14], pad[1:]) and not up[14:].any()
+
+
+def test_the_trace_runs_the_condition_it_is_given():
+    method = type("Method", (), {"point_cloud": False, "environment_state": False})
+    args = grasp_trace.Args(
+        policy="unused", task="in_box", condition="human_disturbance", image_size=32
+    )
+    env = grasp_trace._make(args, method)
+    try:
+        assert env.condition.human_disturbance
+    finally:
+        env.close()
+    env = grasp_trace._make(grasp_trace.Args(policy="unused", task="in_box", image_size=32), method)
+    try:
+        assert not env.condition.human_disturbance
+    finally:
+        env.close()

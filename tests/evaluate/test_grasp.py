@@ -77,3 +77,25 @@ def test_a_hand_that_never_turns_holds_the_shaft_locked():
     grasp = _expert_trace(task="shaft_rotation", turn_wrist=False)
     assert grasp.held > 0 and grasp.unlocked == 0 and not grasp.success
     assert grasp.object_turn < np.deg2rad(10) and grasp.hand_turn < np.deg2rad(10)
+
+
+def test_an_open_hand_pressed_on_the_box_floor_feels_contact_holding_nothing():
+    """The simulated pad reads the in-box floor under an empty hand (what a policy that
+    descends too low feels); the expert, which closes above it, feels contact only with the
+    object. Both episodes start at the expert's hover pose over the object."""
+    env = make_env("in_box", image_size=32)
+    expert = make_demonstrator(env)
+    expert.reset(0)
+
+    def descend_open(obs: dict) -> np.ndarray:
+        if expert.phase in ("approach", "descend"):
+            return np.asarray(expert.act(obs))
+        return np.array([0, 0, -0.01, 0, 0, 0, 0.0])  # then straight down, hand open
+
+    try:
+        pressed = trace_grasp(env, descend_open, seed=0)
+    finally:
+        env.close()
+    assert pressed.held == 0 and pressed.empty_touch > 10
+    clean = _expert_trace(task="in_box")
+    assert clean.success and clean.empty_touch <= 2

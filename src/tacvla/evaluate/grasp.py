@@ -1,6 +1,8 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
 before it first held the object, where it held it, how hard it squeezed, whether the task's
-lock opened and whether it let go before the bowl. Diagnosis only (`benchmarks/grasp_trace.py
+lock opened, whether it let go before the bowl, and how often the pad felt contact with
+nothing in hand (the simulated pad also reads what its edge presses, the box floor
+included). Diagnosis only (`benchmarks/grasp_trace.py
 --summary`, the `expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked
 number reads it.
 """
@@ -12,6 +14,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from tacvla import keys
+from tacvla.contact_rule import SIM_PAD
 
 OPEN_COMMAND = 0.05  # a gripper command below this opens the hand (the expert's open is 0)
 
@@ -30,6 +35,7 @@ class GraspTrace:
     opened: int = 0  # steps commanded open (< 0.05) while holding, the object not in the bowl
     hand_turn: float = 0.0  # the hand's largest yaw while holding, from its yaw at the first hold
     object_turn: float = 0.0  # the object's largest yaw from its yaw at reset (T3's twist)
+    empty_touch: int = 0  # steps the pad reads contact (SIM_PAD) with the object not in hand
     off_mount: bool = False
     in_bowl: bool = False
     success: bool = False
@@ -49,6 +55,8 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             gap = env.ee_pos() - env.task.object_pos(env.data)
             trace.closest = min(trace.closest, float(np.linalg.norm(gap)))
         obs, _, terminated, truncated, info = env.step(action)
+        touching = bool(SIM_PAD.contact(np.asarray(obs[keys.TACTILE])))
+        trace.empty_touch += touching and not info["object_in_hand"]
         if info["object_in_hand"]:
             if trace.held == 0:
                 gap = env.ee_pos() - env.task.object_pos(env.data)
