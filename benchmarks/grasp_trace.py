@@ -19,11 +19,11 @@ with the task's lock open, steps holding it commanded open away from the bowl, t
 yaw the hand turned while holding and the largest yaw the object turned (T3's twist, which
 unlocks at 85 degrees), steps the pad felt contact with the object not in hand (in-box: the
 box floor under an empty hand), whether the object came off its mount and reached the
-bowl). On press clip the lock opens only with the pads on the tabs under a command above 0.55 (the
-expert closes at 0.45, then squeezes at 0.55 and 0.65). `--state-z-floor` and
-`--blank-tactile` alter what the policy reads, as probes of what drives it;
-`--expert-until PHASE` hands the episode to the policy once the scripted expert reaches a
-phase (for example a grasp the policy did not have to find).
+bowl). On press clip the lock opens only with the pads on the tabs under a command above
+0.55 (the expert closes at 0.45, then squeezes at 0.55 and 0.65). `--state-z-floor`,
+`--blank-tactile` and `--pad-only-holding` alter what the policy reads, as probes of what
+drives it; `--expert-until PHASE` hands the episode to the policy once the scripted expert
+reaches a phase (for example a grasp the policy did not have to find).
 """
 
 from __future__ import annotations
@@ -66,6 +66,10 @@ class Args:
     images and the simulator are unchanged."""
     blank_tactile: bool = False
     """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
+    pad_only_holding: bool = False
+    """A probe (privileged): the policy reads an untouched pad whenever the object is not in
+    hand, as a pad that felt only the object would: what contact with anything else (the
+    in-box floor under an empty hand) does to it."""
     tactile_shift_rows: int = 0
     """A probe: the policy reads the pad image moved this many taxel rows (of 15) down, or up
     if negative, zero-filled: where on the pad the object touches, without moving it."""
@@ -136,7 +140,8 @@ def _policy(
             state = frame[keys.STATE].copy()
             state[STATE_Z] = max(state[STATE_Z], args.state_z_floor)
             frame[keys.STATE] = state
-        if args.blank_tactile and keys.TACTILE in frame:
+        blank = args.blank_tactile or (args.pad_only_holding and not env.object_in_hand())
+        if blank and keys.TACTILE in frame:
             frame[keys.TACTILE] = np.zeros_like(frame[keys.TACTILE])
         if args.tactile_shift_rows and keys.TACTILE in frame:
             pad = torch.as_tensor(np.asarray(frame[keys.TACTILE], np.float32))[None]

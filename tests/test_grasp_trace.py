@@ -106,3 +106,36 @@ def test_the_trace_runs_the_condition_it_is_given():
         assert not env.condition.human_disturbance
     finally:
         env.close()
+
+
+class _PressDownPolicy:
+    """Chunks of 4 steps straight down with the hand open; records the pad sums it reads."""
+
+    def __init__(self) -> None:
+        self.pads: list[float] = []
+
+    def reset(self) -> None:
+        pass
+
+    def infer(self, observation: Any) -> dict:
+        self.pads.append(float(np.sum(observation[keys.TACTILE])))
+        actions = np.zeros((4, 7), np.float32)
+        actions[:, 2] = -0.02
+        return {"actions": actions, "contact": False, "tactile_activity": 0.0}
+
+
+def _pads_pressing_the_box_floor(pad_only_holding: bool) -> list[float]:
+    args = grasp_trace.Args(policy="unused", task="in_box", pad_only_holding=pad_only_holding)
+    env, policy = make_env("in_box", image_size=32), _PressDownPolicy()
+    act = grasp_trace._policy(args, policy, 4, TASKS["in_box"].prompt, env, 0)
+    try:
+        grasp = trace_grasp(env, act, seed=0)
+    finally:
+        env.close()
+    assert grasp.held == 0 and grasp.empty_touch > 0  # the open hand presses the floor
+    return policy.pads
+
+
+def test_the_pad_only_holding_probe_hides_contact_with_anything_but_the_object():
+    assert max(_pads_pressing_the_box_floor(pad_only_holding=False)) > 0
+    assert max(_pads_pressing_the_box_floor(pad_only_holding=True)) == 0
