@@ -240,6 +240,20 @@ RECIPES["tacvla_h16"] = _full_tacvla_with(
     "action_horizon=16",
     "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
 )
+# Against the blocked-camera collapse `full_lossless` measured on T4 (every TacVLA variant
+# from 15 or fewer to 2 of 20 with the front camera black; no demonstration shows one):
+# training-only camera dropout, each camera's frame black in a quarter of the samples.
+RECIPES["camera_blank"] = _full_tacvla_with(
+    "camera_blank_prob=0.25",
+    "the full profile's tacvla with each training sample's frame of each camera replaced "
+    "by a black one with probability 0.25",
+)
+RECIPES["camera_blank_no_tactile"] = replace(
+    RECIPES["camera_blank"],
+    method="no_tactile",
+    overrides=(*RECIPES["no_tactile"].overrides, "camera_blank_prob=0.25"),
+    note="camera_blank without tactile tokens (the full profile's no_tactile, camera dropout)",
+)
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
 RECIPES["estimated_pose"] = replace(
@@ -293,6 +307,9 @@ class Args:
     true_pose: bool = False
     """eval / report: also roll `estimated_pose` recipes out given the simulator's true pose
     instead of the readout's estimate (a counter-experiment: is the estimate what fails?)."""
+    conditions: tuple[str, ...] = ()
+    """eval / report: also roll every snapshot out under each of these episode conditions
+    (`tacvla.sim.perturbations.CONDITIONS`, e.g. `block_camera`), on the same seeds."""
     pose_dir: str = "cache/estimated_pose"
     """estimate_pose: where the datasets with the estimated pose go (`--data-dir` is read)."""
 
@@ -340,21 +357,26 @@ class Variant:
     """How a snapshot is rolled out: the trained sampler and chunking (all defaults), another
     flow noise scale (`PolicySource.sampling_noise_scale`), another number of executed
     actions per chunk (`EvalPlan.execute_steps`), chunks started from committed actions
-    (`EvalPlan.commit_steps`), or, for an `estimated_pose` recipe, the simulator's true pose
-    in place of the estimate it trained on. The same weights either way."""
+    (`EvalPlan.commit_steps`), for an `estimated_pose` recipe the simulator's true pose in
+    place of the estimate it trained on, or another episode condition (`block_camera`). The
+    same weights either way."""
 
     noise_scale: float | None = None
     execute_steps: int | None = None
     commit_steps: int = 0
     true_pose: bool = False
+    condition: str = "nominal"
 
     def suffix(self) -> str:
         noise = "" if self.noise_scale is None else f"_noise{self.noise_scale:g}"
         execute = "" if self.execute_steps is None else f"_exec{self.execute_steps}"
         commit = f"_commit{self.commit_steps}" if self.commit_steps else ""
-        return noise + execute + commit + ("_truepose" if self.true_pose else "")
+        condition = "" if self.condition == "nominal" else f"_{self.condition}"
+        return noise + execute + commit + ("_truepose" if self.true_pose else "") + condition
 
     def label(self, recipe: str) -> str:
+        if self.condition != "nominal":
+            return f"{recipe} ({self.condition.replace('_', ' ')})"
         if self.true_pose:
             return f"{recipe} (true pose)"
         if self.noise_scale is not None:
@@ -378,6 +400,7 @@ def _variants(args: Args, recipe: str) -> list[Variant]:
         *(Variant(execute_steps=k) for k in args.execute_steps),
         *(Variant(commit_steps=k) for k in args.commit_steps),
         *([Variant(true_pose=True)] if args.true_pose and RECIPES[recipe].estimated_pose else []),
+        *(Variant(condition=c) for c in args.conditions),
     ]
 
 
@@ -417,7 +440,7 @@ def evaluate_snapshots(args: Args) -> None:
                     label = variant.label(name)
                     print(f"== eval {label} on {task} at step {step}", flush=True)
                     plan = EvalPlan(
-                        cells=((task, "nominal"),),
+                        cells=((task, variant.condition),),
                         seeds=seeds,
                         execute_steps=variant.execute_steps,
                         commit_steps=variant.commit_steps,

@@ -39,3 +39,18 @@ def test_the_true_pose_counter_experiment_swaps_only_the_env_of_estimated_pose_r
     assert recipes._env_factory(args, recipe, true_pose) is sim_env
     assert recipes._env_factory(args, recipe, plain) is not sim_env
     assert recipes._env_factory(args, recipes.RECIPES["tacvla"], plain) is sim_env
+
+
+def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_path):
+    recipes = benchmark_scripts.load("recipes")
+    args = recipes.Args(stage="eval", recipes=("camera_blank",), conditions=("block_camera",))
+    plain, blocked = recipes._variants(args, "camera_blank")
+    assert plain == recipes.Variant() and blocked.condition == "block_camera"
+    assert recipes.eval_dir(Path("run"), 1500, blocked).name == "eval_step001500_block_camera"
+    assert blocked.label("camera_blank") == "camera_blank (block camera)"
+    # the camera-dropout recipes differ from their method's full-profile recipe by it alone
+    for recipe, method in (("camera_blank", "tacvla"), ("camera_blank_no_tactile", "no_tactile")):
+        dropout, full = recipes.RECIPES[recipe], recipes.RECIPES[method]
+        assert dropout.method == method
+        assert dropout.overrides == (*full.overrides, "camera_blank_prob=0.25")
+        assert recipes.replace(dropout, overrides=full.overrides, note=full.note) == full

@@ -216,6 +216,13 @@ class ModelConfig:
     # grasp 5 mm lower moves the contact 2 rows and the T2 model then never carries the
     # freed clip to the bowl. 0 turns it off. Inference never shifts.
     tactile_shift_rows: int = field(default=0, metadata=NON_NEGATIVE)
+    # Beyond the paper: training-only camera dropout. Each training sample's frame from each
+    # camera is replaced, with this probability and independently per camera, by an
+    # all-black frame, what a blocked camera sends. Against what the benchmark measured: no
+    # demonstration shows a blocked camera, and with the front camera blocked every TacVLA
+    # variant fell from 15 to 2 of 20 on T4 (`results/full_lossless/`), the wrist camera and
+    # the pad unused. In [0, 1); 0 turns it off. Inference never blanks.
+    camera_blank_prob: float = field(default=0.0, metadata=NON_NEGATIVE)
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
     vision_pretrained: bool = False
@@ -223,6 +230,11 @@ class ModelConfig:
     expert_pretrained: bool = False
 
     def __post_init__(self) -> None:
+        if not self.camera_blank_prob < 1:
+            raise ValueError(
+                f"config {self.name!r}: camera_blank_prob must lie in [0, 1), got "
+                f"{self.camera_blank_prob}"
+            )
         lm, ex = self.language, self.expert
         shared = ("depth", "num_heads", "num_kv_heads", "head_dim")
         mismatched = [f for f in shared if getattr(lm, f) != getattr(ex, f)]

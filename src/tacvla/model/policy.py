@@ -358,7 +358,8 @@ class TacVLAPolicyModel(nn.Module):
         `config.pose_auxiliary_weight` times the pose regression's MSE when it is on.
         `noise` (B, H, A_max) and `time` (B,) are drawn when None; fixing them gives a
         deterministic loss."""
-        observation = self._shifted_tactile(self._noised_state(self.make_observation(batch)))
+        observation = self._noised_state(self.make_observation(batch))
+        observation = self._blanked_cameras(self._shifted_tactile(observation))
         actions = as_tensor(batch, keys.ACTION, self.device).float()
         expected = (observation.batch_size, self.config.action_horizon, self.action_dim)
         if tuple(actions.shape) != expected:
@@ -410,6 +411,36 @@ class TacVLAPolicyModel(nn.Module):
         tactile = observation.tactile  # (B, R, C)
         shift = torch.randint(-n, n + 1, (tactile.shape[0],), device=tactile.device)
         return dataclasses.replace(observation, tactile=shift_rows(tactile, shift))
+
+    def _blanked_cameras(self, observation: Observation) -> Observation:
+        """`observation` with each sample's frame from each camera replaced, with probability
+        `config.camera_blank_prob` and independently per camera, by an all-black frame (-1 in
+        [-1, 1]; for cached frozen-tower cells, the tower's cells of that frame). Training
+        only; unchanged when the probability is 0."""
+        p = self.config.camera_blank_prob
+        if p == 0:
+            return observation
+        batch, device = observation.batch_size, self.device
+
+        def blanked(frames: torch.Tensor, black: torch.Tensor) -> torch.Tensor:
+            hit = torch.rand(batch, device=device) < p
+            return torch.where(hit.view(-1, *[1] * (frames.dim() - 1)), black, frames)
+
+        images = {
+            cam: blanked(image, torch.full_like(image[:1], -1.0))
+            for cam, image in observation.images.items()
+        }
+        features = {}
+        if observation.image_features:
+            tower = self.paligemma_with_expert.paligemma.model.vision_tower
+            resolution = self.config.vision.image_size
+            black = torch.full((1, 3, resolution, resolution), -1.0, device=device)
+            black_cells = tower.features(black)  # (1, h, w, C)
+            features = {
+                cam: blanked(cells, black_cells.to(cells.dtype))
+                for cam, cells in observation.image_features.items()
+            }
+        return dataclasses.replace(observation, images=images, image_features=features)
 
     def pose_loss(self, batch: Mapping[str, Any], state_token: torch.Tensor) -> torch.Tensor:
         """MSE of the normalized object pose regressed from the state token's features
