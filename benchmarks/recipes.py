@@ -254,6 +254,12 @@ RECIPES["camera_blank_no_tactile"] = replace(
     overrides=(*RECIPES["no_tactile"].overrides, "camera_blank_prob=0.25"),
     note="camera_blank without tactile tokens (the full profile's no_tactile, camera dropout)",
 )
+RECIPES["camera_blank_no_gating"] = replace(
+    RECIPES["camera_blank"],
+    method="no_gating",
+    overrides=(*RECIPES["no_gating"].overrides, "camera_blank_prob=0.25"),
+    note="camera_blank without the contact gate (the full profile's no_gating, camera dropout)",
+)
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
 RECIPES["estimated_pose"] = replace(

@@ -49,7 +49,8 @@ def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_pat
     assert recipes.eval_dir(Path("run"), 1500, blocked).name == "eval_step001500_block_camera"
     assert blocked.label("camera_blank") == "camera_blank (block camera)"
     # the camera-dropout recipes differ from their method's full-profile recipe by it alone
-    for recipe, method in (("camera_blank", "tacvla"), ("camera_blank_no_tactile", "no_tactile")):
+    for method in ("tacvla", "no_tactile", "no_gating"):
+        recipe = "camera_blank" if method == "tacvla" else f"camera_blank_{method}"
         dropout, full = recipes.RECIPES[recipe], recipes.RECIPES[method]
         assert dropout.method == method
         assert dropout.overrides == (*full.overrides, "camera_blank_prob=0.25")
