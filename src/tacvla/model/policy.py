@@ -30,6 +30,7 @@ from torch import nn
 
 from tacvla import keys
 from tacvla.model.attention import attention_mask, positions_from_valid
+from tacvla.model.backbone import FrozenCNNTower
 from tacvla.model.configs import ModelConfig
 from tacvla.model.expert import sincos_time_embedding
 from tacvla.model.gate import ContactGate
@@ -433,6 +434,7 @@ class TacVLAPolicyModel(nn.Module):
         features = {}
         if observation.image_features:
             tower = self.paligemma_with_expert.paligemma.model.vision_tower
+            assert isinstance(tower, FrozenCNNTower)  # cached cells come from one (Observation)
             resolution = self.config.vision.image_size
             black = torch.full((1, 3, resolution, resolution), -1.0, device=device)
             black_cells = tower.features(black)  # (1, h, w, C)
