@@ -1,10 +1,10 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
-before it first held the object, where it held it, how hard it squeezed, whether the task's
-lock opened, whether it let go before the bowl, and how often the pad felt contact with
-nothing in hand (the simulated pad also reads what its edge presses, the box floor
-included). Diagnosis only (`benchmarks/grasp_trace.py
---summary`, the `expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked
-number reads it.
+before it first held the object, where it held it, how hard it squeezed, whether the
+task's lock opened, whether it let go before the bowl, and how often the pad felt
+contact with nothing in hand (the simulated pad also reads what its edge presses, the
+box floor included). Diagnosis only (`benchmarks/grasp_trace.py --summary`, the
+`expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked number reads
+it.
 """
 
 from __future__ import annotations

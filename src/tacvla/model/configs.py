@@ -220,8 +220,8 @@ class ModelConfig:
     # camera is replaced, with this probability and independently per camera, by an
     # all-black frame, what a blocked camera sends. Against what the benchmark measured: no
     # demonstration shows a blocked camera, and with the front camera blocked every TacVLA
-    # variant fell from 15 to 2 of 20 on T4 (`results/full_lossless/`), the wrist camera and
-    # the pad unused. In [0, 1); 0 turns it off. Inference never blanks.
+    # variant fell to 2 of 20 on T4 (`results/full_lossless/`; TacVLA from 15), the wrist
+    # camera and the pad unused. In [0, 1); 0 turns it off. Inference never blanks.
     camera_blank_prob: float = field(default=0.0, metadata=NON_NEGATIVE)
     # Which parts start from pretrained weights (`weights.load_pretrained_weights`). LoRA
     # adapts only pretrained transformers; whatever starts from scratch trains fully.
