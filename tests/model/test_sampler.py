@@ -10,6 +10,7 @@ import torch
 
 from tacvla import keys
 from tacvla.model import sampler
+from tacvla.model.attention import attention_mask
 from tacvla.model.bench import _frame as bench_frame
 from tacvla.model.fakes import fake_batch
 from tacvla.model.lora import apply_lora, merge_lora
@@ -65,7 +66,7 @@ def test_plan_precomputes_one_modulation_per_norm_and_step(make_model, make_batc
     depth, horizon = model.config.expert.depth, model.config.action_horizon
     assert plan.times == [1.0, 0.75, 0.5, 0.25]
     assert len(plan.modulation) == 4 and all(len(m) == 2 * depth + 1 for m in plan.modulation)
-    assert plan.bias.shape == (2, 1, horizon, prefix.tokens.shape[1] + horizon)
+    assert plan.bias.shape == (2, 1, 1, prefix.tokens.shape[1] + horizon)  # one row, shared
     # The buffers start with the cache: the prefix's keys are not recomputed per step.
     for (k, v), keys_, values in zip(cache, plan.keys, plan.values, strict=True):
         torch.testing.assert_close(keys_[:, :, : k.shape[2]], k)
@@ -81,13 +82,21 @@ def test_plan_precomputes_one_modulation_per_norm_and_step(make_model, make_batc
 
 
 def test_kv_cache_fill_skips_only_what_nothing_reads(make_model, make_batch):
+    """The fill's last layer gives keys only and its mask is one shared row: every cache
+    entry a later query can attend to is what the full pass under the dense mask gives."""
     model = make_model()
-    prefix = model.embed_prefix(model.make_observation(make_batch(model, 2)))
-    mask = sampler.attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+    batch = make_batch(model, 2, touching=False)  # closed gate: tactile tokens kept, masked
+    batch[keys.PROMPT] = ["Pick.", "Press the clip and pull the object out."]  # padding
+    prefix = model.embed_prefix(model.make_observation(batch))
+    attendable = prefix.attendable  # (B, P)
+    assert not attendable.all()
+    mask = attention_mask(torch.zeros_like(prefix.positions), attendable)  # (B, P, P)
     _, _, full = model.paligemma_with_expert(prefix.tokens, None, mask, prefix.positions)
     for (k, v), (k_full, v_full) in zip(sampler.fill_kv_cache(model, prefix), full, strict=True):
-        torch.testing.assert_close(k, k_full)
-        torch.testing.assert_close(v, v_full)
+        for cached, reference in ((k, k_full), (v, v_full)):  # (B, KV, P, hd)
+            torch.testing.assert_close(
+                cached.transpose(1, 2)[attendable], reference.transpose(1, 2)[attendable]
+            )
 
 
 def test_planned_sampling_goes_through_lora_adapters(make_model, make_batch):

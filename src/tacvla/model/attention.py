@@ -134,7 +134,8 @@ def joint_layer(
 ) -> tuple[list[torch.Tensor | None], tuple[torch.Tensor, torch.Tensor]]:
     """Run one layer over the present streams [(layer, x (B, T_i, D_i), cond)].
 
-    bias: (B, 1, sum T_i, P + sum T_i) additive mask, P = cached length (0 without a cache).
+    bias: (B, 1, sum T_i, P + sum T_i) additive mask, P = cached length (0 without a cache),
+    or (B, 1, 1, P + sum T_i), one row every query shares.
     cos, sin: (B, 1, sum T_i, hd), sin as `signed_sin` makes it. Returns the new hidden
     states and this layer's (k, v) over the cached keys and the streams' keys, for a KV
     cache.
@@ -167,7 +168,8 @@ def joint_layer(
     )  # (B, H, T - first, hd)
     q = apply_rotary(q, cos[:, :, first:], sin[:, :, first:])
     # Gemma scales by head_dim ** -0.5 (Gemma 3's query_pre_attn_scalar equals head_dim here).
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias[:, :, first:], enable_gqa=True)
+    query_bias = bias if bias.shape[2] == 1 else bias[:, :, first:]  # a shared row broadcasts
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=query_bias, enable_gqa=True)
     out = merge_heads(out)  # (B, T - first, H * hd)
     lengths = [x.shape[1] for _, x, _ in queried]
     new_states += [

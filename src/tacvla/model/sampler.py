@@ -35,7 +35,6 @@ from torch import nn
 from tacvla.model.attention import (
     KVCache,
     apply_rotary,
-    attention_mask,
     mask_to_bias,
     merge_heads,
     rotary_for_heads,
@@ -66,8 +65,16 @@ def expert_layers(model: TacVLAPolicyModel) -> list[ExpertLayer]:
 
 
 def fill_kv_cache(model: TacVLAPolicyModel, prefix: Prefix) -> KVCache:
-    """Run the prefix once: per backbone layer (k, v), each (B, KV, P, hd)."""
-    mask = attention_mask(torch.zeros_like(prefix.positions), prefix.attendable)
+    """Run the prefix once: per backbone layer (k, v), each (B, KV, P, hd).
+
+    The prefix attends bidirectionally, so every query sees the same keys: the mask is one
+    row per sample, (B, 1, P), not the (B, P, P) that `attention_mask` builds. A query that
+    is not attendable itself (padding, a closed gate's tactile tokens) then attends to the
+    attendable keys instead of to none; no attendable token ever reads its output, so the
+    cache's attendable entries are unchanged, and building and reading the dense mask cost
+    as much as a sixth of the fill at pi0.5's token proportions.
+    """
+    mask = prefix.attendable[:, None, :]  # (B, 1, P): the same keys for every query
     _, _, cache = model.paligemma_with_expert(
         prefix.tokens, None, mask, prefix.positions, key_bias=prefix.key_bias, prefix_output=False
     )
@@ -155,7 +162,8 @@ class SuffixPlan:
     """What every denoising step of one chunk shares (B = batch, H = action tokens,
     C = cached prefix length, De = expert width).
 
-    bias: (B, 1, H, C + H) additive logits of the action queries (mask and graded key bias);
+    bias: (B, 1, 1, C + H) additive logits of the keys, the same for every action query (mask
+    and graded key bias);
     rope: per layer (cos, signed sin), each (B, 1, H, hd); keys / values: per layer (B, KV, C + H,
     hd), the prefix's cache followed by the current step's action keys and values;
     projections: per expert layer;
@@ -182,8 +190,7 @@ class SuffixPlan:
         # The action tokens open a new causal segment: each sees every attendable prefix
         # token and every action token (what `_suffix_layout` derives from the ar flags).
         keys_valid = F.pad(prefix.attendable, (0, horizon), value=True)  # (B, C + H)
-        mask = keys_valid[:, None, :].expand(-1, horizon, -1)  # (B, H, C + H)
-        bias = mask_to_bias(mask, dtype)  # (B, 1, H, C + H)
+        bias = mask_to_bias(keys_valid[:, None, :], dtype)  # (B, 1, 1, C + H), every query's
         key_bias = prefix.padded_key_bias(horizon)
         if key_bias is not None:
             bias = bias + key_bias[:, None, None, :].to(dtype)

@@ -43,7 +43,8 @@ class PaliGemmaWithExpert(nn.Module):
         """Run the present streams through every layer.
 
         prefix: (B, P, D) backbone tokens or None; suffix: (B, S, De) action tokens or None.
-        mask: (B, P + S, C + P + S) bool, C = cached prefix length (0 without `kv_cache`).
+        mask: (B, P + S, C + P + S) bool, C = cached prefix length (0 without `kv_cache`),
+        or (B, 1, C + P + S) when every query attends to the same keys.
         positions: (B, P + S). cond: (B, De) time embedding (needed with a suffix).
         key_bias: (B, C + P + S) additive logits per key, for every query (the graded gate's
         log g on the tactile keys), or None.
@@ -59,7 +60,7 @@ class PaliGemmaWithExpert(nn.Module):
         if not hidden:
             raise ValueError("PaliGemmaWithExpert: got neither a prefix nor a suffix")
         dtype = hidden[0].dtype
-        bias = mask_to_bias(mask, dtype)  # (B, 1, T, C + T)
+        bias = mask_to_bias(mask, dtype)  # (B, 1, T or 1, C + T)
         if key_bias is not None:
             bias = bias + key_bias[:, None, None, :].to(dtype)
         tables = {
