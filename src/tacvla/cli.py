@@ -21,6 +21,7 @@ from tacvla.threads import limit_process_threads, process_defaults
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("tacvla.train:main", "fine-tune a policy on LeRobot v3 datasets"),
     "eval": ("tacvla.evaluate:main", "evaluate a policy on the simulated tasks"),
+    "compare": ("tacvla.evaluate.compare:main", "success rates side by side, with exact tests"),
     "benchmark": ("tacvla.benchmark:main", "collect, train and evaluate every method"),
     "collect": ("tacvla.data.collect:main", "record scripted demonstrations (LeRobot v3)"),
     "sim": ("tacvla.sim.cli:main", "render episodes and benchmark the simulator"),

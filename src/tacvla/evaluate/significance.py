@@ -1,0 +1,52 @@
+"""Exact tests for "is policy A's success rate different from policy B's?".
+
+At 20 episodes per cell, differences of 5-7 successes are common between two training runs
+of one recipe, so a table of rates says little without a test. Both tests are exact
+(integer arithmetic over binomial coefficients: no normal approximation, no SciPy):
+
+- `fisher_exact`: two independent samples (k1 of n1 against k2 of n2), two-sided, as
+  SciPy's `fisher_exact` computes it: the probability, under equal rates and the observed
+  margins, of every table no more probable than the observed one.
+- `mcnemar_exact`: the same episode seeds rolled out by both policies; only the seeds on
+  which they disagree carry information, and under equal rates each disagreement falls
+  either way with probability 1/2 (a two-sided exact binomial test). Pairing removes the
+  seeds' own difficulty from the comparison, so it can find a difference Fisher's test on
+  the same episodes cannot.
+"""
+
+from __future__ import annotations
+
+from math import comb
+
+
+def _check(successes: int, trials: int) -> None:
+    if trials <= 0 or not 0 <= successes <= trials:
+        raise ValueError(f"expected 0 <= successes <= trials, trials > 0; got {successes}/{trials}")
+
+
+def fisher_exact(successes_a: int, trials_a: int, successes_b: int, trials_b: int) -> float:
+    """Two-sided p-value of Fisher's exact test on [[k_a, n_a - k_a], [k_b, n_b - k_b]]."""
+    _check(successes_a, trials_a)
+    _check(successes_b, trials_b)
+    total = successes_a + successes_b
+
+    def weight(x: int) -> int:  # hypergeometric probability of k_a = x, times comb(n, total)
+        return comb(trials_a, x) * comb(trials_b, total - x)
+
+    observed = weight(successes_a)
+    tables = range(max(0, total - trials_b), min(trials_a, total) + 1)
+    extreme = sum(w for w in map(weight, tables) if w <= observed)
+    return min(1.0, extreme / comb(trials_a + trials_b, total))
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact p-value for paired outcomes: `only_a` seeds solved by A and not by B,
+    `only_b` the reverse (seeds both or neither solved do not enter). 1.0 when they never
+    disagree."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"expected counts >= 0, got {only_a} and {only_b}")
+    disagreements = only_a + only_b
+    if disagreements == 0:
+        return 1.0
+    tail = sum(comb(disagreements, i) for i in range(min(only_a, only_b) + 1))
+    return min(1.0, 2 * tail / 2**disagreements)

@@ -1,0 +1,106 @@
+"""`tacvla compare` and its exact tests, against textbook values."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+
+import pytest
+
+from tacvla.evaluate.compare import compare, load_outcomes, main
+from tacvla.evaluate.report import append_record
+from tacvla.evaluate.rollout import EpisodeRecord
+from tacvla.evaluate.significance import fisher_exact, mcnemar_exact
+
+
+def test_fisher_exact_matches_textbook_values():
+    # Fisher's tea tasting, [[3, 1], [1, 3]]: p = 34/70.
+    assert fisher_exact(3, 4, 1, 4) == pytest.approx(34 / 70)
+    # Wikipedia's dieting example, [[1, 9], [11, 3]] by sex: two-sided p = 0.002759.
+    assert fisher_exact(1, 12, 9, 12) == pytest.approx(0.002759, abs=5e-7)
+    # Only the two most extreme tables are as improbable as 20/20 against 0/20.
+    assert fisher_exact(20, 20, 0, 20) == pytest.approx(2 / math.comb(40, 20))
+    assert fisher_exact(7, 20, 7, 20) == 1.0
+    assert fisher_exact(15, 20, 8, 20) == fisher_exact(8, 20, 15, 20)
+
+
+def test_mcnemar_exact_is_a_binomial_test_on_the_disagreements():
+    assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 2**10)
+    assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
+    assert mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(0, 0) == 1.0
+
+
+@pytest.mark.parametrize("bad", [(-1, 20), (21, 20), (0, 0)])
+def test_counts_outside_their_range_are_refused(bad):
+    with pytest.raises(ValueError, match="successes"):
+        fisher_exact(*bad, 3, 20)
+
+
+def _write(path, method, outcomes, task="in_box", condition="nominal"):
+    seeds = list(outcomes)
+    random.Random(0).shuffle(seeds)  # a pool finishes episodes out of order
+    for seed in seeds:
+        record = EpisodeRecord(method, task, condition, seed, outcomes[seed], 10, None, 0, 0.1)
+        append_record(path / "episodes.jsonl", record)
+    return path
+
+
+def test_paired_seeds_find_what_independent_samples_miss(tmp_path):
+    # 40 shared seeds: both solve the same 20, and a also solves 8 that b fails.
+    seeds = range(1_000_000, 1_000_040)
+    a = {s: s < 1_000_028 for s in seeds}
+    b = {s: s < 1_000_020 for s in seeds}
+    _write(tmp_path / "a", "tacvla", a)
+    _write(tmp_path / "b", "no_tactile", b)
+    outcomes = load_outcomes((str(tmp_path / "a"), str(tmp_path / "b")))
+    (c,) = compare(outcomes)
+    assert (c.a, c.b, c.successes_a, c.successes_b) == ("tacvla", "no_tactile", 28, 20)
+    assert (c.paired_seeds, c.only_a, c.only_b) == (40, 8, 0)
+    assert c.fisher_p > 0.05  # 28 vs 20 of 40 as independent samples
+    assert c.mcnemar_p == pytest.approx(2 / 2**8)  # 8 of 8 disagreements one way
+
+
+def test_first_keeps_the_lowest_seeds_and_labels_name_sources(tmp_path, capsys):
+    seeds = range(1_000_000, 1_000_100)
+    _write(tmp_path / "s0", "tacvla", {s: s % 2 == 0 for s in seeds})
+    _write(tmp_path / "s1", "tacvla", {s: s < 1_000_010 for s in seeds})
+    with pytest.raises(ValueError, match="two sources"):
+        load_outcomes((str(tmp_path / "s0"), str(tmp_path / "s1")))
+    out = tmp_path / "compare.json"
+    main(
+        [
+            f"seed0={tmp_path / 's0'}",
+            f"seed1={tmp_path / 's1'}",
+            "--first",
+            "20",
+            "--json",
+            str(out),
+        ]
+    )
+    printed = capsys.readouterr().out
+    assert "| seed0 | in_box | nominal | 10/20 |" in printed
+    assert "| seed1 | in_box | nominal | 10/20 |" in printed
+    result = json.loads(out.read_text())
+    (c,) = result["comparisons"]
+    assert (c["paired_seeds"], c["only_a"], c["only_b"]) == (20, 5, 5)
+    assert result["cells"][1]["solved_seeds"] == list(range(1_000_000, 1_000_010))
+    assert "commit" in result["provenance"]
+
+
+def test_cells_of_other_tasks_or_conditions_are_not_compared(tmp_path):
+    _write(tmp_path / "a", "tacvla", {1: True, 2: False})
+    _write(tmp_path / "b", "tacvla", {1: True, 2: True}, condition="block_camera")
+    _write(tmp_path / "c", "dp", {1: False, 2: False}, task="slide_pull")
+    sources = tuple(str(tmp_path / name) for name in "abc")
+    assert compare(load_outcomes(sources)) == []
+
+
+def test_bad_sources_say_what_is_wrong(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no episodes\.jsonl"):
+        load_outcomes((str(tmp_path / "missing"),))
+    _write(tmp_path / "mixed", "tacvla", {1: True})
+    _write(tmp_path / "mixed", "no_tactile", {1: False})
+    with pytest.raises(ValueError, match="names one method"):
+        load_outcomes((f"x={tmp_path / 'mixed'}",))
