@@ -76,7 +76,9 @@ def load_outcomes(
         raise ValueError(f"--first must be positive, got {first}")
     outcomes: dict[CellKey, dict[int, bool]] = {}
     for source in sources:
-        label, _, path = source.rpartition("=")
+        label, named, path = source.partition("=")
+        if not named:  # a bare path (which may itself hold "=" only after a label)
+            label, path = "", source
         records = read_records(_episodes_file(Path(path)))
         if not records:
             raise ValueError(f"{path}: no complete episode records")
