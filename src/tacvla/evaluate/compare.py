@@ -77,7 +77,7 @@ def load_outcomes(
     outcomes: dict[CellKey, dict[int, bool]] = {}
     for source in sources:
         label, named, path = source.partition("=")
-        if not named:  # a bare path (which may itself hold "=" only after a label)
+        if not named:  # a bare path
             label, path = "", source
         records = read_records(_episodes_file(Path(path)))
         if not records:
