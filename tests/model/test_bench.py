@@ -36,6 +36,18 @@ def test_latency_smoke_writes_spreads_and_ratios(tmp_path, capsys):
     assert "gate_closed_skip_ratio" in capsys.readouterr().out
 
 
+def test_latency_at_pi05_proportions_times_the_prefix_the_cached_steps_follow(tmp_path):
+    out = tmp_path / "latency.json"
+    latency(LatencyArgs(repeats=1, warmup=0, num_steps=2, train=False, threads=1, json=out))
+    results = json.loads(out.read_text())
+    wall = results["wall_ms"]["current"]
+    assert {"kv-cached", "kv-recompute", "kv-cached-no-tactile", "kv-prefix"} <= set(wall)
+    ratios = results["ratios"]["current"]
+    for key in ("kv_cache_speedup", "kv_cache_bound", "tactile_overhead_pi05_proportions"):
+        assert ratios[key]["value"] > 0
+    assert ratios["kv_cache_bound"]["target"] is None  # a diagnostic, not a goal
+
+
 def test_spread_and_ratio_verdicts():
     assert spread([3.0, 1.0, 2.0]) == {
         "min": 1.0,

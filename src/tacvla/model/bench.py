@@ -7,7 +7,8 @@ Variants (each one call per round):
 - `kv-cached` / `kv-recompute`: sampling at pi0.5's token proportions (2 images x 256 tokens,
   ~200 prompt tokens, 36 tactile tokens, H = 50 action tokens) at the config's widths, with
   the prefix in a KV cache vs recomputed at every Euler step; `kv-cached-no-tactile` the
-  same without tactile tokens;
+  same without tactile tokens; `kv-prefix` only what the cached path pays before its steps
+  (the prefix embedding, vision tower included, and the cache fill);
 - `train-step`: one training step (loss, backward, AdamW) of the full benchmark profile's
   TacVLA model at batch 32 (`bench_worker.training_step`; the step the benchmark's
   training stages repeat 6,000 times per model).
@@ -16,7 +17,8 @@ Every round runs every variant once, in an order rotated from round to round, so
 load hits them alike. Each call records wall time and CPU time (all threads of the process).
 Times are summarized by min, median and p90. A ratio (tactile_overhead = gate-open /
 no-tactile, gate_closed_skip_ratio = gate-closed-skip / no-tactile, kv_cache_speedup =
-kv-recompute / kv-cached, tactile_overhead_pi05_proportions = kv-cached /
+kv-recompute / kv-cached, kv_cache_bound = kv-recompute / kv-prefix: the speed-up if the
+cached steps cost nothing, tactile_overhead_pi05_proportions = kv-cached /
 kv-cached-no-tactile) is the ratio of the medians; its spread is the p10-p90 range of the
 per-round ratios (the two calls of one round ran back to back), and a target counts as met
 only when that whole range lies on the target's side ("unclear" when it straddles it).
@@ -57,6 +59,7 @@ from tacvla.model.bench_worker import REPLY_TAG, TRAIN_STEP, timed_call, trainin
 from tacvla.model.configs import get_config
 from tacvla.model.fakes import fake_batch
 from tacvla.model.inference import random_policy
+from tacvla.model.sampler import fill_kv_cache
 from tacvla.provenance import write_result_json
 
 # ~190 ascii tokens once the state is appended: pi0.5's 200-token prompt budget.
@@ -78,6 +81,7 @@ RATIOS: dict[str, tuple[str, str, Literal["<=", ">="], float | None]] = {
     "gate_closed_masked_ratio": ("gate-closed-masked", "no-tactile", "<=", None),
     "compiled_speedup": ("gate-open", "gate-open-compiled", ">=", None),
     "kv_cache_speedup": ("kv-recompute", "kv-cached", ">=", 5.0),
+    "kv_cache_bound": ("kv-recompute", "kv-prefix", ">=", None),
     "tactile_overhead_pi05_proportions": ("kv-cached", "kv-cached-no-tactile", "<=", 1.05),
 }
 CHUNK_TARGET_MS = 10.0  # median wall time per chunk of each `tiny` variant at 1 thread
@@ -147,6 +151,12 @@ def _variants(args: LatencyArgs) -> dict[str, Callable[[], Any]]:
             obs, num_steps=args.num_steps, use_kv_cache=False
         )
         variants["kv-cached-no-tactile"] = lambda: plain_model.sample(obs, num_steps=args.num_steps)
+
+        @torch.no_grad()
+        def prefix_only() -> Any:
+            return fill_kv_cache(model, model.embed_prefix(obs))
+
+        variants["kv-prefix"] = prefix_only
     return variants
 
 
