@@ -1,5 +1,6 @@
 import io
 import re
+import time
 
 import numpy as np
 import pytest
@@ -26,6 +27,14 @@ def test_render_pad_draws_every_taxel_on_an_absolute_scale():
     assert lines[0].count("██") == 8
 
 
+def read_until_pressed(reader: TactileSerialReader, counts: int = 100, timeout_s: float = 5):
+    """Frames sent before a press can still wait on the line (a loaded machine delays the
+    reader): read until one shows the press."""
+    deadline = time.monotonic() + timeout_s
+    while reader.read().max() < counts:
+        assert time.monotonic() < deadline, "no pressed frame reached the reader"
+
+
 def test_monitor_records_calibrated_frames_with_contact(tmp_path):
     record = tmp_path / "pad.arrows"
     device = FakeTactileDevice(fps=200).start()
@@ -36,6 +45,7 @@ def test_monitor_records_calibrated_frames_with_contact(tmp_path):
             out = io.StringIO()
             run_monitor(reader, calibrator, max_frames=5, record=record, out=out)
             device.press(150.0, (7, 4))
+            read_until_pressed(reader)
             run_monitor(reader, calibrator, max_frames=5, record=tmp_path / "p2.arrows", out=out)
     finally:
         device.disappear()
