@@ -71,8 +71,9 @@ def fill_kv_cache(model: TacVLAPolicyModel, prefix: Prefix) -> KVCache:
     row per sample, (B, 1, P), not the (B, P, P) that `attention_mask` builds. A query that
     is not attendable itself (padding, a closed gate's tactile tokens) then attends to the
     attendable keys instead of to none; no attendable token ever reads its output, so the
-    cache's attendable entries are unchanged, and building and reading the dense mask cost
-    as much as a sixth of the fill at pi0.5's token proportions.
+    cache's attendable entries are unchanged. With the steps' one-row bias (`SuffixPlan`),
+    dropping the dense masks took the cached chunk at pi0.5's token proportions from 84 to
+    70 ms (`results/bench/latency_kv_epyc.json`).
     """
     mask = prefix.attendable[:, None, :]  # (B, 1, P): the same keys for every query
     _, _, cache = model.paligemma_with_expert(
