@@ -368,21 +368,42 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
 @pytest.mark.skipif(
     any(importlib.util.find_spec(p) is None for p in PIECES), reason="needs every piece"
 )
-def test_micro_profile_per_task_protocol(tmp_path):
+def test_micro_profile_per_task_protocol_in_a_worker_pool(tmp_path):
+    import torch
+
+    from tacvla.evaluate.open_loop import method_open_loop_fit
+    from tacvla.methods import load_exported
+
     profile = dataclasses.replace(
         PROFILES["micro"],
         tasks=("tight_shaft", "in_box"),
         protocol="per_task",
         methods=("tacvla", "diffusion_policy"),
+        eval_workers=2,  # one pool collects, evaluates and fits for the whole run
     )
     out = run_benchmark(profile, tmp_path / "cache", tmp_path / "results", "per-task test")
     summary = json.loads((Path(out) / "summary.json").read_text())
     assert {(c["method"], c["task"]) for c in summary["cells"]} == {
         (m, t) for m in profile.methods for t in profile.tasks
     }
+    cache = tmp_path / "cache" / "micro"
+    ledger = json.loads((cache / "stage_seconds.json").read_text())
+    assert set(ledger) == set(summary["stage_commits"])
+    assert {k for k in ledger if k.startswith(("collect", "validation", "fit"))} == {
+        f"{stage}/{task}" for stage in ("collect", "validation") for task in profile.tasks
+    } | {f"fit/{m}/{t}" for m in profile.methods for t in profile.tasks}
     for method in profile.methods:  # one model per task
         for task in profile.tasks:
-            assert (tmp_path / "cache" / "micro" / "train" / method / task / "policy").is_dir()
+            policy = cache / "train" / method / task / "policy"
+            assert policy.is_dir()
+            # A worker's fit is the one this process computes: sampling depends on no
+            # process's state (TacVLA's noise included).
+            fit = json.loads((cache / "fit" / method / f"{task}.json").read_text())
+            torch.manual_seed(12345)  # whatever this process drew before
+            here = method_open_loop_fit(
+                *load_exported(policy), cache / "data" / task, frames=profile.fit_frames
+            )
+            assert fit["train"]["relative_mse"] == list(here.relative_mse)
 
 
 def _add_keys(path: str, prefix: str, count: int) -> None:
@@ -471,3 +492,17 @@ def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     assert "lossless_video" not in stamp["settings"]  # nor did they hold this one
     with pytest.raises(SystemExit, match="different `full` configuration"):
         check_cache(dataclasses.replace(PROFILES["full"], lossless_video=True), cache)
+
+
+def test_stages_in_the_pool_return_in_order_and_raise_here():
+    import operator
+
+    from tacvla.benchmark.stages import _in_pool
+    from tacvla.evaluate.runner import worker_pool
+
+    calls = [(base, 2) for base in range(6)]
+    assert _in_pool(None, pow, calls, "serial") == [0, 1, 4, 9, 16, 25]
+    with worker_pool(2) as pool:
+        assert _in_pool(pool, pow, calls, "pooled") == [0, 1, 4, 9, 16, 25]
+        with pytest.raises(ZeroDivisionError):
+            _in_pool(pool, operator.truediv, [(1, 1), (1, 0)], "failing")

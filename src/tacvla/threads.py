@@ -29,7 +29,7 @@ import ctypes
 import os
 import sys
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,12 +109,16 @@ def limit_process_threads(limits: ThreadLimits = ThreadLimits()) -> None:
 
 
 @contextlib.contextmanager
-def child_environment(limits: ThreadLimits) -> Iterator[None]:
+def child_environment(
+    limits: ThreadLimits, extra: Mapping[str, str | None] | None = None
+) -> Iterator[None]:
     """Processes started inside the block (a spawned pool) load their libraries with
-    `limits`; this process's environment is restored afterwards."""
-    saved = {name: os.environ.get(name) for name in limits.environment()}
+    `limits` and see the `extra` variables (None: unset); this process's environment is
+    restored afterwards."""
+    variables = {**limits.environment(), **(extra or {})}
+    saved = {name: os.environ.get(name) for name in variables}
     try:
-        for name, value in limits.environment().items():
+        for name, value in variables.items():
             if value is None:
                 os.environ.pop(name, None)
             else:

@@ -51,6 +51,17 @@ def reach_env(task: str, condition: str, image_size: int, needs):
     return ReachEnv(), f"reach ({task}, {condition})"
 
 
+ENV_LOG = "envs_built.txt"
+
+
+def logged_reach_env(task: str, condition: str, image_size: int, needs):
+    """`reach_env` that appends `<pid>/<task>/<condition>` to `$TACVLA_TEST_CENSUS_DIR/`
+    `ENV_LOG` for every env it builds."""
+    with open(Path(os.environ[CENSUS_DIR_VARIABLE]) / ENV_LOG, "a") as log:
+        log.write(f"{os.getpid()}/{task}/{condition}\n")
+    return reach_env(task, condition, image_size, needs)
+
+
 class ScriptedPolicy:
     """Always moves forward by STEP; reports contact from the tactile frame."""
 

@@ -6,11 +6,21 @@ import sys
 from dataclasses import replace
 
 import pytest
-from eval_fakes import SCRIPTED, HistoryPolicy, ReachEnv, ScriptedPolicy, reach_env
+from eval_fakes import (
+    CENSUS_DIR_VARIABLE,
+    ENV_LOG,
+    SCRIPTED,
+    HistoryPolicy,
+    ReachEnv,
+    ScriptedPolicy,
+    logged_reach_env,
+    reach_env,
+)
 
 from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
+from tacvla.evaluate.runner import worker_pool
 from tacvla.task_facts import TASK_IDS
 
 
@@ -193,12 +203,33 @@ def test_the_sampling_noise_scale_can_be_chosen_at_evaluation(tmp_path, exported
 
 
 def test_a_pool_worker_that_cannot_open_the_policy_fails_its_jobs(tmp_path):
-    # A pool re-spawns a worker whose initializer raises, forever: the error must reach the
-    # parent through the jobs instead.
+    # A worker opens the policy with its first job of an evaluation, so the error reaches
+    # the parent through that job (a pool re-spawns a worker whose initializer raises,
+    # forever: a damaged policy once hung `tacvla eval --workers 2`).
     from tacvla.evaluate import runner
 
     missing = PolicySource(checkpoint=str(tmp_path / "nowhere"))
     untouched = runner.ThreadLimits(torch=None, blas=None, render=None)
-    runner._init_pool_worker(missing, _plan(), tmp_path, untouched)
+    run = runner._Run(missing, _plan(worker_threads=untouched), tmp_path)
     with pytest.raises(FileNotFoundError):
-        runner._run_job(("tight_shaft", "nominal", 100))
+        runner._run_job((run, ("tight_shaft", "nominal", 100)))
+
+
+def test_one_pool_serves_several_evaluations_and_keeps_its_envs(tmp_path, exported, monkeypatch):
+    monkeypatch.setenv(CENSUS_DIR_VARIABLE, str(tmp_path))
+    plan = _plan(conditions=("nominal",), env_factory=logged_reach_env)
+    source = PolicySource(checkpoint=exported)
+    serial = evaluate(source, plan, tmp_path / "serial")
+    (tmp_path / ENV_LOG).unlink()
+    with worker_pool(2) as pool:
+        first = evaluate(source, replace(plan, method_label="first"), tmp_path / "a", pool=pool)
+        second = evaluate(source, replace(plan, method_label="second"), tmp_path / "b", pool=pool)
+
+    def key(r):
+        return (r.task, r.seed, r.success, r.steps, r.first_contact_step)
+
+    assert sorted(map(key, first)) == sorted(map(key, second)) == sorted(map(key, serial))
+    assert {r.method for r in first} == {"first"} and {r.method for r in second} == {"second"}
+    built = (tmp_path / ENV_LOG).read_text().split()
+    assert len(built) == len(set(built))  # no worker built an env twice: the second reused
+    assert 2 <= len(built) <= 4  # two tasks, in one or both of the same two workers

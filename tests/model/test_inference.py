@@ -37,13 +37,32 @@ def test_infer_returns_an_unnormalized_chunk(make_model, make_batch):
         assert result["contact"] is touching
         assert result["tactile_activity"] == (16.0 if touching else 0.0)
         # Same noise through the model with the tactile tokens kept (masked or open).
-        torch.manual_seed(3)
-        fast = policy.infer(frame)["actions"]
-        torch.manual_seed(3)
+        shape = (1, model.config.action_horizon, model.config.max_action_dim)
+        noise = torch.randn(shape, generator=torch.Generator().manual_seed(3))
+        fast = policy.infer(frame, noise)["actions"]
         batch = {k: (v if k == keys.PROMPT else np.asarray(v)[None]) for k, v in frame.items()}
         batch[keys.PROMPT] = [frame[keys.PROMPT]]
-        slow = model.sample_actions(batch)[0].numpy()
+        slow = model.sample_actions(batch, noise)[0].numpy()
         np.testing.assert_allclose(fast, slow, atol=1e-5)
+
+
+def test_an_episode_samples_the_same_chunks_whatever_else_drew_random_numbers(
+    make_model, make_batch
+):
+    model = make_model()
+    frame = _frame(make_batch, model, touching=True)
+    policy = TacVLAChunkPolicy(model, seed=7)
+    policy.reset()
+    first = [policy.infer(frame)["actions"] for _ in range(2)]
+    assert not np.allclose(first[0], first[1])  # the noise moves on within an episode
+    torch.manual_seed(123)  # another process's state of the global generator
+    torch.randn(5)
+    policy.reset()
+    again = [policy.infer(frame)["actions"] for _ in range(2)]
+    np.testing.assert_array_equal(np.stack(again), np.stack(first))
+    other = TacVLAChunkPolicy(model, seed=8)
+    other.reset()
+    assert not np.allclose(other.infer(frame)["actions"], first[0])
 
 
 def test_debounced_contact_and_reset(make_model, make_batch):
@@ -73,9 +92,7 @@ def test_load_policy_and_random_policy(tmp_path, make_model, make_batch):
     loaded = load_policy(tmp_path / "ckpt", prompt="Pick.")
     assert loaded.metadata["prompt"] == "Pick."
     frame = _frame(make_batch, model, touching=True)
-    torch.manual_seed(0)
     expected = TacVLAChunkPolicy(model).infer(frame)["actions"]
-    torch.manual_seed(0)
     np.testing.assert_array_equal(loaded.infer(frame)["actions"], expected)
     policy = random_policy("tiny", state_dim=model.state_dim, action_dim=3, prompt="Pick.")
     frame.pop(keys.PROMPT)

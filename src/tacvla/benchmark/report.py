@@ -64,7 +64,8 @@ def write_results(
     ]
     staged, unclocked = stage_seconds(profile, cache)
     timing = (
-        f"Stage time {staged / 60:.1f} min summed over every invocation, "
+        f"Stage time {staged / 60:.1f} min summed over every invocation and stage (stages "
+        "that ran side by side in the worker pool each count), "
         f"{wall_s / 60:.1f} min in this one"
         + (
             f" (not clocked, run before the stage ledger: {', '.join(unclocked)})"

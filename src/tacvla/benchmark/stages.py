@@ -1,11 +1,19 @@
 """The stages of one benchmark run: collect, train, evaluate and fit, each skipped when its
-done-marker exists, then the report."""
+done-marker exists, then the report. With more than one evaluation worker, one pool of
+them (`worker_pool`) serves the whole run: it collects the tasks' datasets side by side,
+runs every method's episodes and its open-loop fits; training runs in this process."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
+from collections.abc import Callable
+from multiprocessing.pool import Pool
 from pathlib import Path
+from typing import TypeVar
+
+from tqdm import tqdm
 
 from tacvla import provenance
 from tacvla.benchmark.cache import (
@@ -22,7 +30,9 @@ from tacvla.benchmark.profiles import Profile
 from tacvla.benchmark.report import write_results
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
 from tacvla.evaluate.report import read_records
-from tacvla.evaluate.runner import EPISODES_FILE
+from tacvla.evaluate.runner import EPISODES_FILE, worker_pool
+
+T = TypeVar("T")
 
 
 def run_benchmark(
@@ -46,17 +56,44 @@ def run_benchmark(
     check_cache(profile, cache)
     if require_clean:
         check_clean(profile, cache)
-    datasets = {task: _collect(profile, cache, task, cache_root) for task in available}
-    held_out = {task: _collect(profile, cache, task, cache_root, True) for task in available}
-    for method in profile.methods:
-        for unit, roots in _training_units(profile, datasets):
-            policy = _train(profile, cache, method, unit, roots, cache_root)
-            _evaluate(profile, cache, method, unit, policy, cache_root)
-            for task, root in datasets.items():
-                if unit in ("all", task):
-                    _fit(profile, cache, method, task, policy, (root, held_out[task]))
+    workers = eval_workers(profile)
+    with contextlib.ExitStack() as stack:
+        # One pool for the whole run: its workers import torch and the simulator once (5-10 s
+        # a process) and collect, evaluate and fit side by side; training runs here.
+        pool = stack.enter_context(worker_pool(workers)) if workers > 1 else None
+        collections = [(task, validation) for validation in (False, True) for task in available]
+        roots = _in_pool(
+            pool,
+            _collect,
+            [(profile, cache, task, cache_root, validation) for task, validation in collections],
+            "collect",
+        )
+        datasets = dict(zip(available, roots[: len(available)], strict=True))
+        held_out = dict(zip(available, roots[len(available) :], strict=True))
+        for method in profile.methods:
+            for unit, unit_roots in _training_units(profile, datasets):
+                policy = _train(profile, cache, method, unit, unit_roots, cache_root)
+                _evaluate(profile, cache, method, unit, policy, cache_root, pool)
+                fits = [
+                    (profile, cache, method, task, policy, (root, held_out[task]))
+                    for task, root in datasets.items()
+                    if unit in ("all", task)
+                ]
+                _in_pool(pool, _fit, fits, f"fit {method}")
     wall_s = time.perf_counter() - started
     return write_results(profile, cache, results_root / profile.name, command, wall_s, skipped)
+
+
+def _in_pool(pool: Pool | None, stage: Callable[..., T], calls: list[tuple], desc: str) -> list[T]:
+    # `stage(*args)` for every args in `calls`, in the pool's workers when there is one (the
+    # stages clock and mark themselves: the ledger is locked, the markers are files).
+    if pool is None:
+        return [stage(*args) for args in calls]
+    with tqdm(total=len(calls), desc=desc, dynamic_ncols=True) as bar:
+        pending = [
+            pool.apply_async(stage, args, callback=lambda _: bar.update(1)) for args in calls
+        ]
+        return [result.get() for result in pending]
 
 
 def _collect(
@@ -131,7 +168,13 @@ def _train(
 
 
 def _evaluate(
-    profile: Profile, cache: Path, method: str, unit: str, policy: Path, root: Path
+    profile: Profile,
+    cache: Path,
+    method: str,
+    unit: str,
+    policy: Path,
+    root: Path,
+    pool: Pool | None,
 ) -> None:
     output = cache / "eval" / method
     marker = output / unit
@@ -149,7 +192,7 @@ def _evaluate(
     before = len(read_records(output / EPISODES_FILE))
     started = time.perf_counter()
     with stage_clock(cache, f"eval/{method}/{unit}"):
-        evaluate(PolicySource(checkpoint=str(policy)), plan, output)
+        evaluate(PolicySource(checkpoint=str(policy)), plan, output, pool)
     stage_s = time.perf_counter() - started
     new = read_records(output / EPISODES_FILE)[before:]
     steps = sum(r.steps for r in new)

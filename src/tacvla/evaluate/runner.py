@@ -2,18 +2,21 @@
 
 Each (task, condition, seed) is one job. Finished jobs are appended to `episodes.jsonl` as
 they complete, and a rerun skips the ones already there, so a killed evaluation continues
-per episode. With `workers > 1` jobs run in spawned processes, each loading the policy once
-and each with one thread for torch, one for numpy's BLAS and none for the renderer
-(`tacvla.threads`: without these limits the pool stalled, its workers' BLAS threads
-spinning on each other). One worker runs in this process, with the same limits.
+per episode. With `workers > 1` jobs run in spawned processes (`worker_pool`, which the
+benchmark keeps open across its stages), each with one thread for torch, one for numpy's
+BLAS and none for the renderer (`tacvla.threads`: without these limits the pool stalled,
+its workers' BLAS threads spinning on each other); a worker opens the policy with the first
+job of an evaluation that reaches it. One worker runs in this process, with the same limits.
 `default_workers` is one worker per core.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from multiprocessing.pool import Pool
 from pathlib import Path
 from typing import Any
 
@@ -151,60 +154,87 @@ class EvalPlan:
     env_factory: EnvFactory = field(default=sim_env)
 
 
-def evaluate(source: PolicySource, plan: EvalPlan, output_dir: str | Path) -> list[EpisodeRecord]:
+def evaluate(
+    source: PolicySource, plan: EvalPlan, output_dir: str | Path, pool: Pool | None = None
+) -> list[EpisodeRecord]:
     """Run every job of `plan` missing from `output_dir/episodes.jsonl`; returns all records
-    of this plan's jobs (earlier ones included)."""
+    of this plan's jobs (earlier ones included). In `pool` (`worker_pool`, kept across
+    evaluations) when given, else in a pool of `plan.workers` started for this call, else
+    (one worker) in this process."""
     output = Path(output_dir)
     path = output / EPISODES_FILE
     jobs = [(t, c, s) for t, c in plan.cell_list() for s in plan.seeds]
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
-    if todo and plan.workers <= 1:  # before the progress bar: a bad policy is one line alone
+    run = _Run(source, plan, output)
+    in_process = pool is None and plan.workers <= 1
+    if todo and in_process:  # before the progress bar: a bad policy is one line alone
         # In this process, with the workers' limits: torch on every core spun in its OpenMP
         # barriers whenever another process shared the cores (22 s episodes instead of 1 s
         # in benchmarks/eval_throughput.py).
-        _init_worker(source, plan, output, plan.worker_threads)
+        _ENVS.clear()  # this process's envs live for one evaluation, a pool's for the pool's
+        _open_run(run)
     elif todo:  # a policy that cannot open fails here, in one line, before any worker starts
         source.open()
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval", dynamic_ncols=True)
-    pool = None
-    try:
-        if todo:
-            if plan.workers <= 1:
-                results: Iterator[EpisodeRecord] = map(_run_job, todo)
-            else:
-                context = multiprocessing.get_context("spawn")
-                # The limits are in the environment before a worker imports numpy or torch,
-                # and set again at runtime by its initializer.
-                with child_environment(plan.worker_threads):
-                    pool = context.Pool(
-                        plan.workers,
-                        _init_pool_worker,
-                        (source, plan, output, plan.worker_threads),
-                    )
-                results = pool.imap_unordered(_run_job, todo)
-            successes = sum(
-                r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs
-            )
-            for record in results:
-                append_record(path, record)
-                done[(record.task, record.condition, record.seed)] = record
-                successes += record.success
-                bar.update(1)
-                bar.set_postfix(success=f"{successes}/{bar.n}")
-            if pool is not None:
-                pool.close()
-                pool.join()
-    finally:  # an error during the episodes then starts on a line of its own
-        bar.close()
-        if pool is not None:  # after an error: no worker outlives the evaluation
-            pool.terminate()
+    with contextlib.ExitStack() as stack:
+        stack.callback(bar.close)  # an error during the episodes starts on a line of its own
+        if todo and in_process:
+            results: Iterator[EpisodeRecord] = (_run_job((run, job)) for job in todo)
+        elif todo:
+            if pool is None:
+                pool = stack.enter_context(worker_pool(plan.workers, plan.worker_threads))
+            results = pool.imap_unordered(_run_job, [(run, job) for job in todo])
+        else:
+            results = iter(())
+        successes = sum(r.success for r in done.values() if (r.task, r.condition, r.seed) in jobs)
+        for record in results:
+            append_record(path, record)
+            done[(record.task, record.condition, record.seed)] = record
+            successes += record.success
+            bar.update(1)
+            bar.set_postfix(success=f"{successes}/{bar.n}")
     return [done[job] for job in jobs]
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int, threads: ThreadLimits | None = None) -> Iterator[Pool]:
+    """`workers` spawned processes that load numpy, torch and the renderer with `threads`
+    (the limits are in their environment before they import anything, and set again at
+    runtime by each evaluation), their progress bars off (the parent shows the jobs'). One
+    pool serves many `evaluate(..., pool=)` calls (the benchmark's stages): each worker
+    pays the imports once, keeps its simulated envs, and opens a policy when a job of
+    another evaluation reaches it. Terminated on leaving the block, an error included.
+    `threads`: None, one thread each (`ThreadLimits()`)."""
+    threads = threads or ThreadLimits()
+    context = multiprocessing.get_context("spawn")
+    with child_environment(threads, {"TQDM_DISABLE": "1"}):
+        pool = context.Pool(workers, limit_process_threads, (threads,))
+    try:
+        yield pool
+        pool.close()
+        pool.join()
+    finally:
+        pool.terminate()
 
 
 # --- worker side: one policy and a cache of envs per process --------------------------------
 
+
+@dataclass(frozen=True)
+class _Run:
+    """One `evaluate` call, as its jobs carry it to a worker."""
+
+    source: PolicySource
+    plan: EvalPlan
+    output: Path
+
+
+# The open evaluation's policy and what it needs (`_open_run`), in this process.
 _WORKER: dict[str, Any] = {}
+# (env factory, task, condition, image size, env needs) -> (env, prompt): kept across the
+# evaluations a pool worker runs (an env is reset with each episode's seed).
+_ENVS: dict[tuple[Any, ...], tuple[Any, str]] = {}
 
 
 def default_workers(jobs: int | None = None) -> int:
@@ -223,49 +253,36 @@ def _check_commits(policy: ChunkPolicy, method: str, commit_steps: int) -> None:
         )
 
 
-def _init_worker(source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits):
-    limit_process_threads(threads)  # before the policy or an env starts a thread pool
-    policy, method, execute_steps, needs = source.open()
-    if plan.commit_steps:
-        _check_commits(policy, method, plan.commit_steps)
+def _open_run(run: _Run) -> None:
+    # This process's policy for `run`, replacing the last evaluation's.
     _WORKER.clear()
+    limit_process_threads(run.plan.worker_threads)  # before the policy or an env starts a pool
+    policy, method, execute_steps, needs = run.source.open()
+    if run.plan.commit_steps:
+        _check_commits(policy, method, run.plan.commit_steps)
     _WORKER.update(
+        run=run,
         policy=policy,
-        method=plan.method_label or method,
-        execute_steps=plan.execute_steps or execute_steps,
+        method=run.plan.method_label or method,
+        execute_steps=run.plan.execute_steps or execute_steps,
         needs=needs,
-        plan=plan,
-        output=output,
-        envs={},
+        checked_cells=set(),
     )
 
 
-def _init_pool_worker(
-    source: PolicySource, plan: EvalPlan, output: Path, threads: ThreadLimits
-) -> None:
-    """`_init_worker` for a pool: a pool replaces a worker whose initializer raises, forever
-    (a damaged policy hung `tacvla eval --workers 2`), so the error is kept and raised by
-    the first job instead, which the parent re-raises."""
-    try:
-        _init_worker(source, plan, output, threads)
-    except Exception as error:
-        _WORKER.clear()
-        _WORKER["error"] = error
-
-
-def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
-    if "error" in _WORKER:
-        raise _WORKER["error"]
-    task, condition, seed = job
-    plan: EvalPlan = _WORKER["plan"]
-    envs: dict[tuple[str, str], tuple[Any, str]] = _WORKER["envs"]
-    if (task, condition) not in envs:
-        envs[(task, condition)] = plan.env_factory(
-            task, condition, plan.image_size, _WORKER["needs"]
-        )
+def _run_job(item: tuple[_Run, tuple[str, str, int]]) -> EpisodeRecord:
+    run, (task, condition, seed) = item
+    if _WORKER.get("run") != run:  # a pool worker's first job of this evaluation
+        _open_run(run)
+    plan = run.plan
+    key = (plan.env_factory, task, condition, plan.image_size, _WORKER["needs"])
+    if key not in _ENVS:
+        _ENVS[key] = plan.env_factory(task, condition, plan.image_size, _WORKER["needs"])
+    env, prompt = _ENVS[key]
+    if (task, condition) not in _WORKER["checked_cells"]:
         policy_rule = metadata_rule(_WORKER["policy"].metadata)
-        check_pad_rule(policy_rule, envs[(task, condition)][0].contact_rule, f"eval {task}")
-    env, prompt = envs[(task, condition)]
+        check_pad_rule(policy_rule, env.contact_rule, f"eval {task}")
+        _WORKER["checked_cells"].add((task, condition))
     video = _video_recorder(plan, task, condition, seed)
     fields = run_episode(
         _WORKER["policy"],
@@ -278,7 +295,7 @@ def _run_job(job: tuple[str, str, int]) -> EpisodeRecord:
         commit_steps=plan.commit_steps,
     )
     if video is not None:
-        video.write(_WORKER["output"] / "videos" / f"{task}_{condition}_seed{seed}.mp4")
+        video.write(run.output / "videos" / f"{task}_{condition}_seed{seed}.mp4")
     return EpisodeRecord(method=_WORKER["method"], task=task, condition=condition, **fields)
 
 

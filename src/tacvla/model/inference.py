@@ -32,7 +32,9 @@ class TacVLAChunkPolicy:
     prompt: used when an observation carries no `keys.PROMPT`. debounce_on / debounce_off:
     consecutive frames needed to switch the contact flag on / off (1 = no debouncing).
     compiled: denoise through `torch.compile` (`TacVLAPolicyModel.sample`): faster per chunk
-    once the first chunk has compiled, for a server that runs for long.
+    once the first chunk has compiled, for a server that runs for long. seed: the flow's
+    noise comes from a generator seeded with it at `reset`, as the diffusion baselines' does:
+    an episode samples the same chunks in any process, whatever else drew random numbers.
     """
 
     def __init__(
@@ -44,8 +46,11 @@ class TacVLAChunkPolicy:
         debounce_off: int = 1,
         drop_closed_tactile: bool = True,
         compiled: bool = False,
+        seed: int = 0,
     ) -> None:
         self.model = model.eval()
+        self.seed = seed
+        self._generator = torch.Generator(model.device).manual_seed(seed)
         self.compiled = compiled
         self.prompt = prompt
         self.num_steps = num_steps
@@ -80,6 +85,7 @@ class TacVLAChunkPolicy:
 
     def reset(self) -> None:
         self.debouncer.reset()
+        self._generator.manual_seed(self.seed)
 
     def infer(
         self, observation: Mapping[str, Any], noise: torch.Tensor | None = None
@@ -142,6 +148,7 @@ class TacVLAChunkPolicy:
             drop_closed_tactile=self.drop_closed_tactile,
             compiled=self.compiled,
             action_prefix=action_prefix,
+            generator=self._generator,
         )
         actions = sample.actions.float().cpu().numpy()  # (B, H, A)
         results: list[InferResult] = []

@@ -477,10 +477,12 @@ class TacVLAPolicyModel(nn.Module):
         fast: bool = True,
         compiled: bool = False,
         action_prefix: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> Sample:
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
-        noise: (B, H, A_max) or None (`config.sampling_noise_scale` * N(0, I)). The prefix
+        noise: (B, H, A_max) or None (`config.sampling_noise_scale` * N(0, I), drawn from
+        `generator`, else from torch's global one). The prefix
         runs once into a KV cache and each step runs only the suffix, with what the steps
         share computed once (`tacvla.model.sampler`). `fast=False` sends every step through
         `predict_velocity` instead, and `use_kv_cache=False` recomputes the prefix at every
@@ -496,7 +498,8 @@ class TacVLAPolicyModel(nn.Module):
         batch, horizon = observation.batch_size, self.config.action_horizon
         shape = (batch, horizon, self.config.max_action_dim)
         if noise is None:
-            noise = self.config.sampling_noise_scale * torch.randn(shape, device=self.device)
+            drawn = torch.randn(shape, device=self.device, generator=generator)
+            noise = self.config.sampling_noise_scale * drawn
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
         prefix = self.embed_prefix(observation, drop_closed_tactile)
