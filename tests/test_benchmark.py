@@ -56,6 +56,20 @@ def test_the_plan_evaluates_on_every_core_at_the_measured_pool_cost():
     assert 5.0 < minutes < 10.0
 
 
+def test_the_plan_counts_held_out_demos_training_set_up_and_fits_in_the_pool():
+    costs = {f"collect/{task}": 4.0 for task in TASKS}
+    costs |= {"train/tacvla/batch8": 0.0, "train_setup/tacvla": 30.0, "fit_frame/tacvla": 0.75}
+    costs |= {"train_setup/tacvla_graded": 600.0, "fit_frame/tacvla_graded": 60.0}  # not ours
+    quick = dataclasses.replace(PROFILES["quick"], methods=("tacvla",), eval_workers=1)
+    # 5 tasks x (2 + 1) demos x 4 s; 20 steps at no cost + 30 s set-up; 5 x 2 x 8 frames
+    # x 0.75 s: one minute each, then two at a time in a pool of two.
+    serial = format_plan(quick, costs, [])
+    assert "collect  5 x 2 demos + 1 held out ~1.0 min" in serial
+    assert "train 1 x 20 steps ~0.5 min" in serial and "fit ~1.0 min" in serial
+    pooled = format_plan(dataclasses.replace(quick, eval_workers=2), costs, [])
+    assert "held out ~0.5 min" in pooled and "fit ~0.5 min" in pooled
+
+
 def test_task_and_method_overrides_shape_the_plan(capsys):
     from tacvla.benchmark import main
 
@@ -354,6 +368,9 @@ def test_micro_profile_end_to_end_and_resumes(tmp_path):
     assert set(summary["stage_commits"]) == set(ledger)  # every stage names its commit
     assert set(summary["stage_commits"].values()) == {summary["commit"]}
     assert "not clocked" not in text
+    costs = json.loads((cache / "costs.json").read_text())  # what the next plan estimates from
+    for method in METHODS:
+        assert costs[f"fit_frame/{method}"] > 0 and costs[f"train_setup/{method}"] >= 0
 
     # A rerun finds every stage done and only rewrites the report: no stage clocks more time,
     # and the summary still reports the first run's stage time.

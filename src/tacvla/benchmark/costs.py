@@ -14,7 +14,15 @@ COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for e
 # runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per
 # control step of an evaluation episode in one process (`results/full/episodes.jsonl`:
 # 0.010-0.036 s per method, median 0.012).
-DEFAULT_COSTS = {"collect": 3.0, "train": 0.5, "eval_step": 0.015}
+# Also: seconds a training stage spends outside its steps (building the model, decoding
+# the frames, exporting), and per frame of the open-loop fit (loading the policy included).
+DEFAULT_COSTS = {
+    "collect": 3.0,
+    "train": 0.5,
+    "eval_step": 0.015,
+    "train_setup": 10.0,
+    "fit_frame": 0.1,
+}
 # Each extra worker's share of one process's episodes/s, until a stage has measured its
 # pool (`pool_key`): `results/bench/eval_throughput.json` measured 2 workers at 1.50x one
 # after start-up on the quiet 2-core machine.
@@ -53,13 +61,34 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
         b0 = min(measured, key=lambda b: abs(b - profile.batch_size))
         return measured[b0] * profile.batch_size / b0
 
-    collect_s = sum(
-        mean_cost(f"collect/{t}", DEFAULT_COSTS["collect"]) * profile.demos_per_task
-        for t in profile.tasks
-    )
-    train_s = {m: units * profile.train_steps * step_cost(m) for m in profile.methods}
-    steps = profile.max_steps or LONGEST_EPISODE
     workers = eval_workers(profile)
+
+    def side_by_side(jobs: int) -> int:
+        # How many of `jobs` equal pool jobs run at once (the pool collects and fits).
+        return max(1, min(workers, jobs))
+
+    collect_s = sum(
+        mean_cost(f"collect/{t}", DEFAULT_COSTS["collect"])
+        * (profile.demos_per_task + profile.validation_demos)
+        for t in profile.tasks
+    ) / side_by_side(2 * len(profile.tasks))
+    train_s = {
+        m: units
+        * (
+            profile.train_steps * step_cost(m)
+            + costs.get(f"train_setup/{m}", DEFAULT_COSTS["train_setup"])
+        )
+        for m in profile.methods
+    }
+    fit_s = {
+        m: len(profile.tasks)
+        * 2
+        * profile.fit_frames
+        * costs.get(f"fit_frame/{m}", DEFAULT_COSTS["fit_frame"])
+        / side_by_side(len(profile.tasks) if units == 1 else 1)
+        for m in profile.methods
+    }
+    steps = profile.max_steps or LONGEST_EPISODE
 
     def eval_step_cost(method: str) -> float:
         # A stage measured with this many workers, else one worker's cost over the pool.
@@ -69,18 +98,19 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
         return single / (1 + (workers - 1) * DEFAULT_EVAL_EFFICIENCY)
 
     eval_s = {m: len(cells) * profile.episodes * steps * eval_step_cost(m) for m in profile.methods}
-    total = collect_s + sum(train_s.values()) + sum(eval_s.values())
+    total = collect_s + sum(train_s.values()) + sum(eval_s.values()) + sum(fit_s.values())
     lines = [
         f"benchmark `{profile.name}`: {profile.protocol_text()}",
         f"  tasks {', '.join(profile.tasks)}"
         + (f" (skipped: {', '.join(skipped)})" if skipped else ""),
         f"  collect  {len(profile.tasks)} x {profile.demos_per_task} demos"
-        f" ~{collect_s / 60:.1f} min",
+        f" + {profile.validation_demos} held out ~{collect_s / 60:.1f} min",
     ]
     for m in profile.methods:
         lines.append(
             f"  {m:<17} train {units} x {profile.train_steps} steps ~{train_s[m] / 60:.1f} min, "
-            f"eval {len(cells)} cells x {profile.episodes} ~{eval_s[m] / 60:.1f} min"
+            f"eval {len(cells)} cells x {profile.episodes} ~{eval_s[m] / 60:.1f} min, "
+            f"fit ~{fit_s[m] / 60:.1f} min"
         )
     lines.append(f"  evaluation in {workers} worker process{'es' if workers > 1 else ''}")
     lines.append(f"  estimated total ~{total / 60:.0f} min (finished stages are skipped)")

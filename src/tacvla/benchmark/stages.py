@@ -75,7 +75,7 @@ def run_benchmark(
                 policy = _train(profile, cache, method, unit, unit_roots, cache_root)
                 _evaluate(profile, cache, method, unit, policy, cache_root, pool)
                 fits = [
-                    (profile, cache, method, task, policy, (root, held_out[task]))
+                    (profile, cache, method, task, policy, (root, held_out[task]), cache_root)
                     for task, root in datasets.items()
                     if unit in ("all", task)
                 ]
@@ -157,12 +157,18 @@ def _train(
             log_every=max(1, min(10, profile.train_steps // 10)),
             resume=True,
         )
+        from_scratch = not (output / "metrics.jsonl").exists()
+        started = time.perf_counter()
         with stage_clock(cache, f"train/{method}/{unit}"):
             train_on_datasets(config)
+        stage_s = time.perf_counter() - started
         rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
         if rates:
             per_step = profile.batch_size / (sum(rates) / len(rates))
             record_cost(root, f"train/{method}/batch{profile.batch_size}", per_step)
+            if from_scratch:  # building the model, decoding the frames, exporting
+                setup_s = max(0.0, stage_s - profile.train_steps * per_step)
+                record_cost(root, f"train_setup/{method}", setup_s)
         mark_done(output)
     return output / POLICY_DIR
 
@@ -203,7 +209,13 @@ def _evaluate(
 
 
 def _fit(
-    profile: Profile, cache: Path, method: str, task: str, policy: Path, data: tuple[Path, Path]
+    profile: Profile,
+    cache: Path,
+    method: str,
+    task: str,
+    policy: Path,
+    data: tuple[Path, Path],
+    root: Path,
 ) -> None:
     # The open-loop fit on the (training, held-out) demonstrations of one task.
     from tacvla.evaluate.open_loop import method_open_loop_fit
@@ -217,11 +229,14 @@ def _fit(
         "frames_asked": profile.fit_frames,
         "commit": provenance.git_commit(),
     }
+    started, frames = time.perf_counter(), 0
     with stage_clock(cache, f"fit/{method}/{task}"):
         spec, model = load_exported(policy)
-        for split, root in zip(("train", "held_out"), data, strict=True):
-            fit = method_open_loop_fit(spec, model, root, frames=profile.fit_frames)
+        for split, dataset in zip(("train", "held_out"), data, strict=True):
+            fit = method_open_loop_fit(spec, model, dataset, frames=profile.fit_frames)
             record[split] = {**dataclasses.asdict(fit), "mean": fit.mean}
+            frames += fit.frames
+    record_cost(root, f"fit_frame/{method}", (time.perf_counter() - started) / frames)
     write_json(output, record)
 
 
