@@ -46,7 +46,7 @@ def test_the_plan_evaluates_on_every_core_at_the_measured_pool_cost():
     cores = available_cores()
     assert f"evaluation in {cores} worker process" in format_plan(full, {}, [])
     two = dataclasses.replace(full, eval_workers=2)
-    single = {"eval_step/tacvla": 0.02}
+    single = {"eval_step/tacvla": 0.02, "eval_step/tacvla_graded": 2.0}  # another method's
     estimated = format_plan(two, single, [])
     measured = format_plan(two, {**single, pool_key("tacvla", 2): 0.01}, [])
     # 10 cells x 20 episodes x 150 steps: 0.01 s per step of the pool is 5.0 min; one

@@ -45,10 +45,6 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
     units = len(profile.unit_names())
     cells = profile.cells()
 
-    def mean_cost(prefix: str, default: float) -> float:
-        found = [v for k, v in costs.items() if k.startswith(prefix)]
-        return sum(found) / len(found) if found else default
-
     def step_cost(method: str) -> float:
         # Measured at some batch size b0: scale linearly to the profile's batch.
         measured = {
@@ -68,7 +64,7 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
         return max(1, min(workers, jobs))
 
     collect_s = sum(
-        mean_cost(f"collect/{t}", DEFAULT_COSTS["collect"])
+        costs.get(f"collect/{t}", DEFAULT_COSTS["collect"])
         * (profile.demos_per_task + profile.validation_demos)
         for t in profile.tasks
     ) / side_by_side(2 * len(profile.tasks))
@@ -94,7 +90,7 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
         # A stage measured with this many workers, else one worker's cost over the pool.
         if pool_key(method, workers) in costs:
             return costs[pool_key(method, workers)]
-        single = mean_cost(f"eval_step/{method}", DEFAULT_COSTS["eval_step"])
+        single = costs.get(f"eval_step/{method}", DEFAULT_COSTS["eval_step"])
         return single / (1 + (workers - 1) * DEFAULT_EVAL_EFFICIENCY)
 
     eval_s = {m: len(cells) * profile.episodes * steps * eval_step_cost(m) for m in profile.methods}
