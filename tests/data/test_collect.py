@@ -11,6 +11,7 @@ import pytest
 from tacvla import keys
 from tacvla.contact_rule import ContactRule
 from tacvla.data.collect import (
+    DISTURBED_COLUMN,
     SEED_COLUMN,
     CollectConfig,
     collect,
@@ -245,6 +246,53 @@ def test_lossless_collection_stores_the_rendered_frames_exactly(tmp_path):
         collect(_config(tmp_path / "lossless_True", 2), sim)
 
 
+class DisturbableEnv(FakeEnv):
+    """FakeEnv built for a condition: under the human disturbance its episodes run two steps
+    longer (the re-grasp) and say they were disturbed."""
+
+    def __init__(self, image_size, point_cloud, condition):
+        super().__init__(image_size, point_cloud)
+        self.condition = condition
+
+    def reset(self, seed=None):
+        observation, info = super().reset(seed)
+        self.disturbed = self.condition == "human_disturbance"
+        self.length += 2 * self.disturbed
+        return observation, info
+
+
+def test_disturbed_fraction_runs_each_seed_in_its_drawn_env_and_says_so(tmp_path):
+    envs = {}
+
+    def make_env(task, image_size, point_cloud, privileged, condition="nominal"):
+        envs[condition] = DisturbableEnv(image_size, point_cloud, condition)
+        return envs[condition]
+
+    sim = SimpleNamespace(**{**vars(FAKE_SIM), "make_env": make_env})
+    collect(_config(tmp_path / "ds", 12, disturb_fraction=0.5), sim)
+    dataset = LeRobotV3Dataset(tmp_path / "ds")
+    marked = {ep[SEED_COLUMN]: ep[DISTURBED_COLUMN] for ep in dataset.episodes}
+    assert 0 < sum(marked.values()) < len(marked)  # both kinds, drawn per seed
+    for ep in dataset.episodes:  # each episode ran in the env of its kind: 2 steps longer
+        assert ep["length"] == 3 + ep[SEED_COLUMN] % 3 + 2 * ep[DISTURBED_COLUMN]
+    # the draw is the seed's: a resumed run records the same episodes
+    collect(_config(tmp_path / "resumed", 5, disturb_fraction=0.5), sim)
+    collect(_config(tmp_path / "resumed", 12, disturb_fraction=0.5), sim)
+    resumed = LeRobotV3Dataset(tmp_path / "resumed").episodes
+    assert {ep[SEED_COLUMN]: ep[DISTURBED_COLUMN] for ep in resumed} == marked
+    info = json.loads((tmp_path / "ds" / INFO_PATH).read_text())["tacvla"]
+    assert info["disturbed_fraction"] == 0.5
+    with pytest.raises(ValueError, match=r"recorded with --disturb-fraction 0\.5, not 0\.0"):
+        collect(_config(tmp_path / "ds", 13), sim)
+    with pytest.raises(ValueError, match=r"disturb_fraction: expected in \[0, 1\]"):
+        collect(_config(tmp_path / "bad", 1, disturb_fraction=1.5), sim)
+    plain = tmp_path / "plain"  # without the flag: no disturbed env, no column
+    envs.clear()
+    collect(_config(plain, 2), sim)
+    assert set(envs) == {"nominal"}
+    assert DISTURBED_COLUMN not in LeRobotV3Dataset(plain).episodes[0]
+
+
 @pytest.mark.slow
 def test_collects_one_real_episode(tmp_path):
     report = collect(CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "ds"))
@@ -263,6 +311,14 @@ def test_collects_one_real_episode(tmp_path):
         LeRobotV3Dataset(out).episode(0)[keys.STATE],
         LeRobotV3Dataset(tmp_path / "ds").episode(0)[keys.STATE],
     )
+    # ... and the real in-box expert grasps again after the disturbance
+    out = tmp_path / "recovery"
+    collect(CollectConfig(task="in_box", episodes=1, out=out, disturb_fraction=1.0))
+    assert LeRobotV3Dataset(out).episodes[0][DISTURBED_COLUMN]
+    with pytest.raises(ValueError, match="defined for the in-box task"):
+        collect(
+            CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "no", disturb_fraction=1.0)
+        )
 
 
 # --- a full disk (issue 11): one line, nothing half-written, a rerun with space finishes ----

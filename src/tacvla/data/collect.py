@@ -18,6 +18,11 @@ expert's, and info.json says so (`executed_action_noise_std`). `--grasp-perturb-
 the same during the expert's descent onto the object and its grasp, until both pads hold
 it (`Demonstrator.closing_in`; `grasp_action_noise_std`), so that the demonstrations hold
 the object off its centre too and show what the expert does from there.
+
+`--disturb-fraction F` (in-box only; beyond the paper) runs a fraction F of the attempts,
+drawn per seed, under the human-disturbance condition: once lifting begins the object is put
+back in the box at a new place, and the expert, finding its hand empty, grasps it again.
+Each episode row says whether it was disturbed (`tacvla/disturbed`), info.json the fraction.
 """
 
 from __future__ import annotations
@@ -44,8 +49,11 @@ from tacvla.threads import ThreadLimits, limit_process_threads
 PERTURB_KEY = "executed_action_noise_std"  # info.json, under INFO_KEY: DART-style data
 GRASP_PERTURB_KEY = "grasp_action_noise_std"  # info.json, under INFO_KEY: ... on the grasp
 LOSSLESS_KEY = "lossless_video"  # info.json, under INFO_KEY: cameras stored exactly
+DISTURB_KEY = "disturbed_fraction"  # info.json, under INFO_KEY: recovery demonstrations
 PERTURB_STREAM = 7  # the perturbation's random stream per seed: np.random.default_rng([seed, 7])
+DISTURB_STREAM = 8  # whether a seed's attempt is disturbed: np.random.default_rng([seed, 8])
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
+DISTURBED_COLUMN = "tacvla/disturbed"  # extra episode-row column with --disturb-fraction
 ROBOT_TYPE = "panda"
 INFO_KEY = "tacvla"  # our namespace in meta/info.json: {"contact_rule": {...}}
 
@@ -55,14 +63,18 @@ def dataset_info(
     perturb_std: float = 0.0,
     lossless_video: bool = False,
     grasp_perturb_std: float = 0.0,
+    disturb_fraction: float = 0.0,
 ) -> dict[str, Any]:
     """Our info.json entry of a dataset: the pad's contact rule, the executed actions'
-    perturbations when there are any, and whether the cameras are stored losslessly."""
+    perturbations and the disturbed fraction when there are any, and whether the cameras
+    are stored losslessly."""
     entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
     if perturb_std > 0:
         entry[PERTURB_KEY] = perturb_std
     if grasp_perturb_std > 0:
         entry[GRASP_PERTURB_KEY] = grasp_perturb_std
+    if disturb_fraction > 0:
+        entry[DISTURB_KEY] = disturb_fraction
     if lossless_video:
         entry[LOSSLESS_KEY] = True
     return {INFO_KEY: entry}
@@ -100,6 +112,11 @@ class CollectConfig:
     # LeRobot's AV1: the frames a policy trains on are then the frames the simulator
     # renders for it at evaluation.
     lossless_video: bool = False
+    # In-box only (beyond the paper): this fraction of the attempts, drawn per seed, runs
+    # under the human-disturbance condition (the object put back in the box at a new place
+    # once lifting begins), so that the demonstrations show the expert finding its hand
+    # empty and grasping again.
+    disturb_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -164,6 +181,7 @@ def _next_seed(out: Path, prompt: str, seed_start: int, config: CollectConfig) -
         ("--perturb-std", PERTURB_KEY, 0.0, config.perturb_std),
         ("--grasp-perturb-std", GRASP_PERTURB_KEY, 0.0, config.grasp_perturb_std),
         ("--lossless-video", LOSSLESS_KEY, False, config.lossless_video),
+        ("--disturb-fraction", DISTURB_KEY, 0.0, config.disturb_fraction),
     ):
         if existing.episodes and recorded.get(key, default) != wanted:
             raise ValueError(
@@ -187,6 +205,11 @@ def _perturbation(config: CollectConfig, expert: Any, holding: bool) -> float:
     return config.grasp_perturb_std if expert.closing_in else 0.0
 
 
+def _disturbed(seed: int, fraction: float) -> bool:
+    """Whether the attempt with this seed runs under the human disturbance."""
+    return fraction > 0 and bool(np.random.default_rng([seed, DISTURB_STREAM]).random() < fraction)
+
+
 def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectReport:
     """Run the expert until `config.out` holds `config.episodes` successful episodes.
     `sim` provides make_env / make_demonstrator / TASKS / STATE_NAMES / ACTION_NAMES
@@ -205,6 +228,8 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
     for name in ("perturb_std", "grasp_perturb_std"):
         if getattr(config, name) < 0:
             raise ValueError(f"{name}: expected >= 0 m, got {getattr(config, name)}")
+    if not 0 <= config.disturb_fraction <= 1:
+        raise ValueError(f"disturb_fraction: expected in [0, 1], got {config.disturb_fraction}")
     seed = _next_seed(config.out, prompt, check_demo_seed(config.seed_start), config)
     # The object's pose is recorded too (a few bytes per frame): diagnostic policies read it;
     # no benchmarked method does.
@@ -214,7 +239,16 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         point_cloud=config.point_cloud,
         privileged=True,
     )
-    expert = sim.make_demonstrator(env)
+    experts = {False: (env, sim.make_demonstrator(env))}
+    if config.disturb_fraction > 0:  # raises for a task without the disturbance
+        disturbed = sim.make_env(
+            config.task,
+            image_size=config.image_size,
+            point_cloud=config.point_cloud,
+            privileged=True,
+            condition="human_disturbance",
+        )
+        experts[True] = (disturbed, sim.make_demonstrator(disturbed))
     observation, _ = env.reset(seed=seed)
     features = dataset_features(
         observation,
@@ -235,7 +269,11 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         ROBOT_TYPE,
         video=LOSSLESS_VIDEO if config.lossless_video else None,
         extra_info=dataset_info(
-            env.contact_rule, config.perturb_std, config.lossless_video, config.grasp_perturb_std
+            env.contact_rule,
+            config.perturb_std,
+            config.lossless_video,
+            config.grasp_perturb_std,
+            config.disturb_fraction,
         ),
     ) as writer:
         progress = tqdm(
@@ -249,7 +287,8 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
                     f"{writer.num_episodes} of {config.episodes} episodes recorded"
                 )
             check_demo_seed(seed)
-            if saved + failed > 0:
+            env, expert = experts[_disturbed(seed, config.disturb_fraction)]
+            if saved + failed > 0 or env is not experts[False][0]:
                 observation, _ = env.reset(seed=seed)
             expert.reset(seed=seed)
             noise = np.random.default_rng([seed, PERTURB_STREAM])
@@ -266,7 +305,10 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
                 observation, _, terminated, truncated, info = env.step(executed)
                 done = terminated or truncated
             if info.get("success", False):
-                writer.save_episode(prompt, extra={SEED_COLUMN: seed})
+                extra: dict[str, Any] = {SEED_COLUMN: seed}
+                if config.disturb_fraction > 0:
+                    extra[DISTURBED_COLUMN] = bool(env.unwrapped.disturbed)
+                writer.save_episode(prompt, extra=extra)
                 saved += 1
                 progress.update(1)
             else:
