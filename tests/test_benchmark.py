@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from tacvla.benchmark import PROFILES, format_plan, merge_reports, run_benchmark, write_results
+from tacvla.benchmark.profiles import TACVLA_FAMILY
 from tacvla.evaluate.report import append_record
 from tacvla.evaluate.rollout import EpisodeRecord
 
@@ -491,6 +492,20 @@ def test_a_lossless_profile_records_every_demonstration_losslessly(tmp_path, mon
     assert dataclasses.replace(
         named, name="full", note=PROFILES["full"].note
     ) == dataclasses.replace(PROFILES["full"], lossless_video=True)
+
+
+def test_full_dart_lossless_is_full_on_both_recordings_with_pad_shifts_for_tacvla_only():
+    both = PROFILES["full_dart_lossless"]
+    full = PROFILES["full"]
+    assert (both.demo_perturb_std, both.lossless_video) == (0.02, True)
+    for method, overrides in full.model_overrides.items():
+        extra = ("tactile_shift_rows=3",) if method in TACVLA_FAMILY else ()
+        assert both.model_overrides[method] == (*overrides, *extra)
+    assert "DART" in both.protocol_text() and "losslessly" in both.protocol_text()
+    rest = dict(name="full", note=full.note, model_overrides=full.model_overrides)
+    assert dataclasses.replace(both, **rest) == dataclasses.replace(
+        full, demo_perturb_std=0.02, lossless_video=True
+    )
 
 
 def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):

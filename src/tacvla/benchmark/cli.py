@@ -23,7 +23,8 @@ class BenchmarkArgs:
 
     profile: str = "quick"
     """micro (tests), quick (the README's first command), full, or full on DART-style
-    (full_dart) or losslessly recorded (full_lossless) demonstrations."""
+    (full_dart), losslessly recorded (full_lossless) or both, with pad shifts
+    (full_dart_lossless), demonstrations."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

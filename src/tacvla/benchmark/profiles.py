@@ -192,3 +192,27 @@ PROFILES["full_lossless"] = dataclasses.replace(
     ),
     lossless_video=True,
 )
+# `full` on DART-style and losslessly recorded demonstrations at once, with training-only
+# pad shifts for the TacVLA family (`tactile_shift_rows=3`; a no-op without tactile tokens;
+# beyond the paper, see the README's deviations). Chosen on validation seeds for T2 alone,
+# where neither change of data alone moved it: the `tactile_shift` recipe solved 1, 6, 5, 4
+# of 20 at 1,500-6,000 steps on these demonstrations against 2, 0, 0, 0 on AV1 ones, and
+# the `full` TacVLA recipe on them 1, 0, 0, 0 (`results/learning/dart_lossless_t2_t3/`,
+# `results/learning/tactile_shift/`); on T3 it solved 0 of 20 at every snapshot.
+PROFILES["full_dart_lossless"] = dataclasses.replace(
+    PROFILES["full_lossless"],
+    name="full_dart_lossless",
+    note=(
+        "`full` with every method trained on DART-style demonstrations (2 cm of Gaussian "
+        "noise per step on the expert's free-space moves) whose cameras are stored "
+        "losslessly, and the TacVLA family's pad images shifted a random 0-3 rows per "
+        "training sample (the same seeds, expert, budget and evaluation)."
+    ),
+    demo_perturb_std=PROFILES["full_dart"].demo_perturb_std,
+    model_overrides={
+        **PROFILES["full"].model_overrides,
+        **{
+            m: (*PROFILES["full"].model_overrides[m], "tactile_shift_rows=3") for m in TACVLA_FAMILY
+        },
+    },
+)
