@@ -180,6 +180,23 @@ def test_summary_and_tables_from_episode_records(tmp_path):
     assert (out / "block_camera.png").is_file()
 
 
+def test_the_stage_clock_returns_this_invocations_seconds_and_the_ledger_sums_them(
+    tmp_path, monkeypatch
+):
+    from tacvla.benchmark import cache as benchmark_cache
+
+    ticks = iter([10.0, 12.5, 20.0, 21.0])
+    monkeypatch.setattr(benchmark_cache.time, "perf_counter", lambda: next(ticks))
+    seconds = []
+    for _ in range(2):  # a stage interrupted once and resumed
+        with benchmark_cache.stage_clock(tmp_path, "train/tacvla/all") as clock:
+            pass
+        seconds.append(clock.seconds)
+    assert seconds == [2.5, 1.0]
+    ledger = json.loads((tmp_path / benchmark_cache.STAGE_SECONDS_FILE).read_text())
+    assert ledger == {"train/tacvla/all": 3.5}
+
+
 def test_the_report_names_every_stages_commit_and_require_clean_refuses_a_mix(
     tmp_path, monkeypatch
 ):

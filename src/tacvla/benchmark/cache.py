@@ -194,15 +194,24 @@ def update_json(path: Path, change: Callable[[dict], None]) -> None:
         write_json(path, data)
 
 
+@dataclasses.dataclass
+class StageTime:
+    """What `stage_clock` measured of this invocation (set when the block exits)."""
+
+    seconds: float = 0.0
+
+
 @contextmanager
-def stage_clock(cache: Path, stage: str) -> Iterator[None]:
+def stage_clock(cache: Path, stage: str) -> Iterator[StageTime]:
     # Adds the stage's seconds to the ledger even when it is interrupted, so a stage resumed
     # over several invocations is counted in full and the summary's wall time spans them all.
-    started = time.perf_counter()
+    # The yielded StageTime holds this invocation's seconds alone (for the cost model).
+    clock, started = StageTime(), time.perf_counter()
     try:
-        yield
+        yield clock
     finally:
         seconds, commit = time.perf_counter() - started, provenance.git_commit()
+        clock.seconds = seconds
 
         def add_seconds(ledger: dict) -> None:
             ledger[stage] = round(ledger.get(stage, 0.0) + seconds, 1)

@@ -158,10 +158,9 @@ def _train(
             resume=True,
         )
         from_scratch = not (output / "metrics.jsonl").exists()
-        started = time.perf_counter()
-        with stage_clock(cache, f"train/{method}/{unit}"):
+        with stage_clock(cache, f"train/{method}/{unit}") as clock:
             train_on_datasets(config)
-        stage_s = time.perf_counter() - started
+        stage_s = clock.seconds
         rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
         if rates:
             per_step = profile.batch_size / (sum(rates) / len(rates))
@@ -196,10 +195,9 @@ def _evaluate(
         videos=2,  # the first seed of the first two nominal cells
     )
     before = len(read_records(output / EPISODES_FILE))
-    started = time.perf_counter()
-    with stage_clock(cache, f"eval/{method}/{unit}"):
+    with stage_clock(cache, f"eval/{method}/{unit}") as clock:
         evaluate(PolicySource(checkpoint=str(policy)), plan, output, pool)
-    stage_s = time.perf_counter() - started
+    stage_s = clock.seconds
     new = read_records(output / EPISODES_FILE)[before:]
     steps = sum(r.steps for r in new)
     if steps > 0:  # seconds per control step: one worker's (policy + simulation), the pool's
@@ -229,14 +227,14 @@ def _fit(
         "frames_asked": profile.fit_frames,
         "commit": provenance.git_commit(),
     }
-    started, frames = time.perf_counter(), 0
-    with stage_clock(cache, f"fit/{method}/{task}"):
+    frames = 0
+    with stage_clock(cache, f"fit/{method}/{task}") as clock:
         spec, model = load_exported(policy)
         for split, dataset in zip(("train", "held_out"), data, strict=True):
             fit = method_open_loop_fit(spec, model, dataset, frames=profile.fit_frames)
             record[split] = {**dataclasses.asdict(fit), "mean": fit.mean}
             frames += fit.frames
-    record_cost(root, f"fit_frame/{method}", (time.perf_counter() - started) / frames)
+    record_cost(root, f"fit_frame/{method}", clock.seconds / frames)
     write_json(output, record)
 
 
