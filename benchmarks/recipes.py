@@ -353,9 +353,27 @@ def train(args: Args) -> None:
             # while it trains must not change what its record says it ran.
             started, commit = time.perf_counter(), git_commit()
             train_on_datasets(config)
-            (out / "train_seconds.json").write_text(
-                json.dumps({"seconds": time.perf_counter() - started, "commit": commit})
-            )
+            record = {"seconds": time.perf_counter() - started, "commit": commit}
+            record["data"] = dataset_record(Path(args.data_dir) / task)
+            (out / "train_seconds.json").write_text(json.dumps(record))
+
+
+def dataset_record(root: Path) -> dict[str, Any]:
+    """What a run trained on, for its report: the dataset, its episodes and their seeds."""
+    from tacvla.data.collect import SEED_COLUMN
+    from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+
+    seeds = [int(e[SEED_COLUMN]) for e in LeRobotV3Dataset(root).episodes]
+    return {"path": str(root), "episodes": len(seeds), "seeds": [min(seeds), max(seeds)]}
+
+
+def data_cell(train_record: dict[str, Any] | None) -> str:
+    """A run's demonstrations as the report's Data table gives them."""
+    data = (train_record or {}).get("data")
+    if data is None:
+        return "not recorded (trained before runs recorded their data)"
+    first, last = data["seeds"]
+    return f"`{data['path']}`, {data['episodes']} episodes, seeds {first}-{last}"
 
 
 @dataclass(frozen=True)
@@ -573,9 +591,10 @@ def report(args: Args) -> None:
     lines = [
         f"# Recipes on validation rollouts (`{out.name}`)",
         "",
-        f"Command: `{command}`. Commit `{commit}`. Per task: 50 demonstrations (seeds 0-49), "
-        f"rollouts on the first N validation seeds from {SELECTION_SEED_START:,} (never the "
-        "evaluation seeds; N per cell). Cells: k/N, rate, [95% Wilson interval].",
+        f"Command: `{command}`. Commit `{commit}`. Each run trained on the demonstrations "
+        "the Data table names; rollouts on the first N validation seeds from "
+        f"{SELECTION_SEED_START:,} (never the evaluation seeds; N per cell). Cells: k/N, "
+        "rate, [95% Wilson interval].",
         "",
         "| recipe | what it is | method | model config | overrides | steps | batch | EMA |",
         "|---|---|---|---|---|---|---|---|",
@@ -596,6 +615,15 @@ def report(args: Args) -> None:
         "| recipe | task | step | success | fit |",
         "|---|---|---|---|---|",
         *rows,
+        "",
+        "Data: the demonstrations each run trained on.",
+        "",
+        "| recipe | task | demonstrations |",
+        "|---|---|---|",
+        *[
+            f"| {name} | {task} | {data_cell(curves[(name, task)]['train_seconds'])} |"
+            for name, task in itertools.product(args.recipes, args.tasks)
+        ],
         "",
     ]
     (out / "results.md").write_text("\n".join(lines) + "\n")

@@ -55,3 +55,25 @@ def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_pat
         assert dropout.method == method
         assert dropout.overrides == (*full.overrides, "camera_blank_prob=0.25")
         assert recipes.replace(dropout, overrides=full.overrides, note=full.note) == full
+
+
+def test_a_run_records_the_demonstrations_it_trained_on_and_the_report_names_them(tmp_path):
+    import numpy as np
+
+    from tacvla import keys
+    from tacvla.data.collect import SEED_COLUMN
+    from tacvla.data.lerobot_v3 import LeRobotV3Writer
+
+    recipes = benchmark_scripts.load("recipes")
+    features = {key: {"dtype": "float32", "shape": [2]} for key in (keys.STATE, keys.ACTION)}
+    with LeRobotV3Writer(tmp_path / "in_box", keys.FPS, features) as writer:
+        for seed in (3, 51, 7):  # a resumed collection that dropped failed attempts
+            frame = {keys.STATE: np.zeros(2, np.float32), keys.ACTION: np.ones(2, np.float32)}
+            writer.add_frame(frame)
+            writer.save_episode("Take it.", extra={SEED_COLUMN: seed})
+    record = recipes.dataset_record(tmp_path / "in_box")
+    assert record == {"path": str(tmp_path / "in_box"), "episodes": 3, "seeds": [3, 51]}
+    cell = recipes.data_cell({"seconds": 1.0, "commit": "c0ffee", "data": record})
+    assert cell == f"`{tmp_path / 'in_box'}`, 3 episodes, seeds 3-51"
+    for older in (None, {"seconds": 1.0, "commit": "c0ffee"}):  # runs from before the record
+        assert recipes.data_cell(older).startswith("not recorded")
