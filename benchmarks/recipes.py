@@ -363,8 +363,9 @@ def dataset_record(root: Path) -> dict[str, Any]:
     from tacvla.data.collect import SEED_COLUMN
     from tacvla.data.lerobot_v3 import LeRobotV3Dataset
 
-    seeds = [int(e[SEED_COLUMN]) for e in LeRobotV3Dataset(root).episodes]
-    return {"path": str(root), "episodes": len(seeds), "seeds": [min(seeds), max(seeds)]}
+    seeds = [e.get(SEED_COLUMN) for e in LeRobotV3Dataset(root).episodes]
+    span = None if None in seeds else [int(min(seeds)), int(max(seeds))]  # None: not recorded
+    return {"path": str(root), "episodes": len(seeds), "seeds": span}
 
 
 def data_cell(train_record: dict[str, Any] | None) -> str:
@@ -372,8 +373,8 @@ def data_cell(train_record: dict[str, Any] | None) -> str:
     data = (train_record or {}).get("data")
     if data is None:
         return "not recorded (trained before runs recorded their data)"
-    first, last = data["seeds"]
-    return f"`{data['path']}`, {data['episodes']} episodes, seeds {first}-{last}"
+    seeds = "seeds not recorded" if data["seeds"] is None else "seeds {}-{}".format(*data["seeds"])
+    return f"`{data['path']}`, {data['episodes']} episodes, {seeds}"
 
 
 @dataclass(frozen=True)

@@ -75,5 +75,10 @@ def test_a_run_records_the_demonstrations_it_trained_on_and_the_report_names_the
     assert record == {"path": str(tmp_path / "in_box"), "episodes": 3, "seeds": [3, 51]}
     cell = recipes.data_cell({"seconds": 1.0, "commit": "c0ffee", "data": record})
     assert cell == f"`{tmp_path / 'in_box'}`, 3 episodes, seeds 3-51"
+    with LeRobotV3Writer(tmp_path / "own", keys.FPS, features) as writer:  # no seed column
+        writer.add_frame(frame)
+        writer.save_episode("Take it.")
+    own = recipes.dataset_record(tmp_path / "own")
+    assert recipes.data_cell({"data": own}).endswith("1 episodes, seeds not recorded")
     for older in (None, {"seconds": 1.0, "commit": "c0ffee"}):  # runs from before the record
         assert recipes.data_cell(older).startswith("not recorded")
