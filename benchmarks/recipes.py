@@ -282,6 +282,15 @@ RECIPES["tactile_shift"] = _full_tacvla_with(
     "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
     "rows up or down",
 )
+# Against the seed-to-seed spread of that recipe (T2, 6,000 steps: 4, 1, 1 of 20 over three
+# training seeds): pi0.5's own EMA of the weights (openpi's TrainConfig default, 0.99),
+# exported in place of the raw weights. It leaves the optimization untouched, so each
+# snapshot is the same training run as `tactile_shift`'s of that seed, averaged.
+RECIPES["tactile_shift_ema"] = replace(
+    RECIPES["tactile_shift"],
+    ema_decay=0.99,
+    note="tactile_shift exporting openpi's EMA of the weights (decay 0.99)",
+)
 
 
 @dataclass(frozen=True)
