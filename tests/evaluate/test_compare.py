@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import random
 
 import pytest
 
-from tacvla.evaluate.compare import compare, load_outcomes, main
+from tacvla.evaluate.compare import compare, load_outcomes, main, one_rate
 from tacvla.evaluate.report import append_record
 from tacvla.evaluate.rollout import EpisodeRecord
-from tacvla.evaluate.significance import fisher_exact, mcnemar_exact
+from tacvla.evaluate.significance import fisher_exact, mcnemar_exact, one_rate_exact
 
 
 def test_fisher_exact_matches_textbook_values():
@@ -30,6 +31,37 @@ def test_mcnemar_exact_is_a_binomial_test_on_the_disagreements():
     assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
     assert mcnemar_exact(3, 3) == 1.0
     assert mcnemar_exact(0, 0) == 1.0
+
+
+def _one_rate_by_brute_force(cells):
+    # Every filling of the k cells with the observed total, over the whole grid.
+    total, trials = sum(k for k, _ in cells), [n for _, n in cells]
+
+    def weight(ks):
+        return math.prod(math.comb(n, k) for k, n in zip(ks, trials, strict=True))
+
+    observed = weight([k for k, _ in cells])
+    grid = itertools.product(*(range(n + 1) for n in trials))
+    extreme = sum(weight(ks) for ks in grid if sum(ks) == total and weight(ks) <= observed)
+    return extreme / math.comb(sum(trials), total)
+
+
+@pytest.mark.parametrize(
+    "cells",
+    [[(4, 20), (1, 20), (1, 20)], [(6, 20), (0, 20), (6, 20)], [(3, 5), (0, 7), (2, 4), (5, 6)]],
+)
+def test_one_rate_exact_sums_every_table_no_more_probable_than_the_observed(cells):
+    assert one_rate_exact(cells) == pytest.approx(_one_rate_by_brute_force(cells), rel=1e-12)
+
+
+def test_one_rate_exact_is_fishers_test_for_two_cells_and_one_for_equal_cells():
+    assert one_rate_exact([(1, 12), (9, 12)]) == pytest.approx(fisher_exact(1, 12, 9, 12))
+    assert one_rate_exact([(27, 40), (9, 40)]) == pytest.approx(fisher_exact(27, 40, 9, 40))
+    assert one_rate_exact([(5, 20)] * 4) == 1.0
+    with pytest.raises(ValueError, match="at least two"):
+        one_rate_exact([(5, 20)])
+    with pytest.raises(ValueError, match="too large"):
+        one_rate_exact([(50, 100)] * 6, max_tables=1000)
 
 
 @pytest.mark.parametrize("bad", [(-1, 20), (21, 20), (0, 0)])
@@ -104,3 +136,22 @@ def test_bad_sources_say_what_is_wrong(tmp_path):
     _write(tmp_path / "mixed", "no_tactile", {1: False})
     with pytest.raises(ValueError, match="names one method"):
         load_outcomes((f"x={tmp_path / 'mixed'}",))
+
+
+def test_three_training_seeds_of_one_recipe_are_tested_for_one_rate(tmp_path, capsys):
+    seeds = range(2_000_000, 2_000_020)
+    for name, solved in (("s0", 4), ("s1", 1), ("s2", 1)):
+        _write(tmp_path / name, "tacvla", {s: s < 2_000_000 + solved for s in seeds})
+    _write(tmp_path / "other", "tacvla", {s: True for s in seeds}, task="slide_pull")
+    sources = [f"{name}={tmp_path / name}" for name in ("s0", "s1", "s2", "other")]
+    outcomes = load_outcomes(tuple(sources))
+    (test,) = one_rate(outcomes)  # slide_pull has one cell: nothing to test there
+    assert (test.task, test.labels, test.successes) == ("in_box", ["s0", "s1", "s2"], [4, 1, 1])
+    assert test.p == pytest.approx(_one_rate_by_brute_force([(4, 20), (1, 20), (1, 20)]))
+    out = tmp_path / "compare.json"
+    main([*sources, "--json", str(out)])
+    assert (
+        f"| in_box | nominal | s0, s1, s2 | 4/20, 1/20, 1/20 | {test.p:.3f} |"
+        in capsys.readouterr().out
+    )
+    assert json.loads(out.read_text())["one_rate"][0]["successes"] == [4, 1, 1]

@@ -8,20 +8,23 @@ benchmark's `results/<profile>/`, a recipe snapshot's evaluation folder). Cells 
 (label, task, condition); the label is the records' method unless `LABEL=PATH` names it.
 Every two cells of one task and condition are compared by Fisher's exact test (the
 episodes as independent samples) and, over the seeds both rolled out, by the exact
-McNemar test (the same seeds paired; `tacvla.evaluate.significance`).
+McNemar test (the same seeds paired; `tacvla.evaluate.significance`). Where three or more
+cells share a task and condition (training seeds of one recipe, say), one exact test asks
+whether a single success rate could have produced them all.
 """
 
 from __future__ import annotations
 
 import itertools
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import tyro
 
 from tacvla.evaluate.report import CONDITION_LABELS, read_records
-from tacvla.evaluate.significance import fisher_exact, mcnemar_exact
+from tacvla.evaluate.significance import fisher_exact, mcnemar_exact, one_rate_exact
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.provenance import write_result_json
 
@@ -58,6 +61,18 @@ class Comparison:
     only_a: int  # of those, solved by a and not by b
     only_b: int
     mcnemar_p: float | None  # None when no seed is shared
+
+
+@dataclass(frozen=True)
+class OneRate:
+    """Three or more cells of one task and condition, tested together."""
+
+    task: str
+    condition: str
+    labels: list[str]
+    successes: list[int]
+    episodes: list[int]
+    p: float | None  # Freeman-Halton exact test; None when too large to enumerate
 
 
 def _episodes_file(path: Path) -> Path:
@@ -126,13 +141,44 @@ def compare(outcomes: dict[CellKey, dict[int, bool]]) -> list[Comparison]:
     return comparisons
 
 
+def one_rate(outcomes: dict[CellKey, dict[int, bool]]) -> list[OneRate]:
+    """Each task and condition with three or more cells, in first-seen order."""
+    groups: dict[tuple[str, str], list[tuple[str, dict[int, bool]]]] = {}
+    for (label, task, condition), by_seed in outcomes.items():
+        groups.setdefault((task, condition), []).append((label, by_seed))
+    tests = []
+    for (task, condition), cells in groups.items():
+        if len(cells) < 3:
+            continue
+        counts = [(sum(by_seed.values()), len(by_seed)) for _, by_seed in cells]
+        try:
+            p = one_rate_exact(counts)
+        except ValueError:  # too many tables to enumerate
+            p = None
+        tests.append(
+            OneRate(
+                task=task,
+                condition=condition,
+                labels=[label for label, _ in cells],
+                successes=[k for k, _ in counts],
+                episodes=[n for _, n in counts],
+                p=p,
+            )
+        )
+    return tests
+
+
 def _p(value: float | None) -> str:
     if value is None:
         return "-"
     return f"{value:.2g}" if value < 0.01 else f"{value:.3f}"
 
 
-def format_tables(outcomes: dict[CellKey, dict[int, bool]], comparisons: list[Comparison]) -> str:
+def format_tables(
+    outcomes: dict[CellKey, dict[int, bool]],
+    comparisons: list[Comparison],
+    one_rates: Sequence[OneRate] = (),
+) -> str:
     lines = [
         "| label | task | condition | successes | rate [95% Wilson] | seeds |",
         "|---|---|---|---|---|---|",
@@ -160,6 +206,18 @@ def format_tables(outcomes: dict[CellKey, dict[int, bool]], comparisons: list[Co
                 f" | {_p(c.fisher_p)} | {c.paired_seeds} | {c.only_a} | {c.only_b}"
                 f" | {_p(c.mcnemar_p)} |"
             )
+    if one_rates:
+        lines += [
+            "",
+            "| task | condition | cells | successes | one rate for all, exact p (Freeman-Halton) |",
+            "|---|---|---|---|---|",
+        ]
+        for t in one_rates:
+            counts = ", ".join(f"{k}/{n}" for k, n in zip(t.successes, t.episodes, strict=True))
+            lines.append(
+                f"| {t.task} | {CONDITION_LABELS.get(t.condition, t.condition)}"
+                f" | {', '.join(t.labels)} | {counts} | {_p(t.p)} |"
+            )
     return "\n".join(lines)
 
 
@@ -168,8 +226,8 @@ def main(argv: list[str] | None = None) -> None:
     if not args.sources:
         raise ValueError("name at least one source: an episodes.jsonl or its folder")
     outcomes = load_outcomes(args.sources, args.first)
-    comparisons = compare(outcomes)
-    print(format_tables(outcomes, comparisons))
+    comparisons, one_rates = compare(outcomes), one_rate(outcomes)
+    print(format_tables(outcomes, comparisons, one_rates))
     if args.json is not None:
         cells = [
             {
@@ -184,4 +242,7 @@ def main(argv: list[str] | None = None) -> None:
             for (label, task, condition), by_seed in outcomes.items()
         ]
         comparisons_ = [asdict(c) for c in comparisons]
-        write_result_json(args.json, {"cells": cells, "comparisons": comparisons_})
+        one_rates_ = [asdict(t) for t in one_rates]
+        write_result_json(
+            args.json, {"cells": cells, "comparisons": comparisons_, "one_rate": one_rates_}
+        )

@@ -12,10 +12,15 @@ of one recipe, so a table of rates says little without a test. Both tests are ex
   either way with probability 1/2 (a two-sided exact binomial test). Pairing removes the
   seeds' own difficulty from the comparison, so it can find a difference Fisher's test on
   the same episodes cannot.
+- `one_rate_exact`: k independent samples at once (the Freeman-Halton extension of Fisher's
+  test to a 2 x k table): could one success rate have produced every cell? The question
+  behind "is the spread between training seeds of one recipe more than what 20 episodes
+  draw by chance?". For two cells it is `fisher_exact`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from math import comb
 
 
@@ -50,3 +55,39 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
         return 1.0
     tail = sum(comb(disagreements, i) for i in range(min(only_a, only_b) + 1))
     return min(1.0, 2 * tail / 2**disagreements)
+
+
+def one_rate_exact(cells: Sequence[tuple[int, int]], max_tables: int = 2_000_000) -> float:
+    """Two-sided p-value of the Freeman-Halton exact test on the 2 x k table of `cells`, each
+    (successes, trials): under one success rate and the observed margins, the probability of
+    every table no more probable than the observed one. Refuses a table with more than
+    `max_tables` fillings rather than run for minutes."""
+    if len(cells) < 2:
+        raise ValueError(f"expected at least two cells, got {len(cells)}")
+    for successes, trials in cells:
+        _check(successes, trials)
+    trials = [n for _, n in cells]
+    total = sum(k for k, _ in cells)
+    observed = 1
+    for k, n in cells:
+        observed *= comb(n, k)
+    # capacity[i]: the most successes cells i.. can hold, to prune fillings that cannot
+    # reach the total.
+    capacity = [sum(trials[i:]) for i in range(len(trials))] + [0]
+    extreme, tables = 0, 0
+
+    def fill(i: int, left: int, weight: int) -> None:
+        nonlocal extreme, tables
+        if i == len(trials):
+            tables += 1
+            if tables > max_tables:
+                raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
+            if weight <= observed:
+                extreme += weight
+            return
+        low = max(0, left - capacity[i + 1])
+        for k in range(low, min(trials[i], left) + 1):
+            fill(i + 1, left - k, weight * comb(trials[i], k))
+
+    fill(0, total, 1)
+    return min(1.0, extreme / comb(sum(trials), total))
