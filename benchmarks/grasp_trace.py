@@ -18,9 +18,12 @@ centre when it first holds, the highest gripper command while holding, steps hol
 with the task's lock open, steps holding it commanded open away from the bowl, the largest
 yaw the hand turned while holding and the largest yaw the object turned (T3's twist, which
 unlocks at 85 degrees), steps the pad felt contact with the object not in hand (in-box: the
-box floor under an empty hand), whether the object came off its mount and reached the
-bowl). On press clip the lock opens only with the pads on the tabs under a command above
-0.55 (the expert closes at 0.45, then squeezes at 0.55 and 0.65). `--state-z-floor`,
+box floor under an empty hand), whether the object came off its mount, the hand's highest
+point holding it once off (`top mm`, world frame; the expert carries at about 200), the
+object's closest horizontal approach to the bowl's centre once off (`bowl mm`; the bowl's
+inner half-width is 75), and whether it reached the bowl). On press clip the lock opens
+only with the pads on the tabs under a command above 0.55 (the expert closes at 0.45, then
+squeezes at 0.55 and 0.65). `--state-z-floor`,
 `--blank-tactile` and `--pad-only-holding` alter what the policy reads, as probes of what
 drives it; `--expert-until PHASE` hands the episode to the policy once the scripted expert
 reaches a phase (for example a grasp the policy did not have to find).
@@ -158,15 +161,16 @@ def _row(seed: int, grasp: GraspTrace) -> str:
         f"{grasp.grasp_xy * 1000:>8.1f} {grasp.grasp_dz * 1000:>8.1f} {grasp.max_grip:>8.2f} "
         f"{grasp.unlocked:>8} {grasp.opened:>6} {np.rad2deg(grasp.hand_turn):>9.0f} "
         f"{np.rad2deg(grasp.object_turn):>9.0f} {grasp.empty_touch:>11} "
-        f"{grasp.off_mount!s:>9} {grasp.in_bowl!s:>7} {grasp.success!s:>7}"
+        f"{grasp.off_mount!s:>9} {grasp.carry_top * 1000:>6.0f} {grasp.bowl_gap * 1000:>7.0f} "
+        f"{grasp.in_bowl!s:>7} {grasp.success!s:>7}"
     )
 
 
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
     print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'grasp mm':>8} "
           f"{'dz mm':>8} {'max grip':>8} {'unlocked':>8} {'opened':>6} {'hand deg':>9} "
-          f"{'turn deg':>9} {'empty touch':>11} {'off mount':>9} "
-          f"{'in bowl':>7} {'success':>7}")  # fmt: skip
+          f"{'turn deg':>9} {'empty touch':>11} {'off mount':>9} {'top mm':>6} "
+          f"{'bowl mm':>7} {'in bowl':>7} {'success':>7}")  # fmt: skip
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)

@@ -3,7 +3,8 @@ trace as held, unlocked and successful, and the same expert with its squeeze cap
 the clip's force must hold the object without the lock ever opening (the distinction the
 trace exists to show); an expert made to open its hand once while holding is counted. On
 the shaft rotation the expert's quarter turn shows in the hand's and the object's turn, and
-an expert that never turns its wrist holds the object without turning or unlocking it."""
+an expert that never turns its wrist holds the object without turning or unlocking it. An
+expert that never moves sideways once the clip is free carries it nowhere near the bowl."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 
 from tacvla.evaluate.grasp import trace_grasp
 from tacvla.sim import make_env
+from tacvla.sim.scene import BOWL_RADIUS
 from tacvla.sim.tasks import make_demonstrator
 
 
@@ -19,9 +21,11 @@ def _expert_trace(
     let_go_at: int | None = None,
     task: str = "press_clip",
     turn_wrist: bool = True,
+    carry_sideways: bool = True,
 ):
     """The expert on seed 0, its command capped at `max_grip`, if given opened once at its
-    `let_go_at`-th step holding the object, and without `turn_wrist` never rotating."""
+    `let_go_at`-th step holding the object, without `turn_wrist` never rotating, and without
+    `carry_sideways` moving only up or down once the object is off its mount."""
     env = make_env(task, image_size=32)
     expert = make_demonstrator(env)
     expert.reset(0)
@@ -35,6 +39,8 @@ def _expert_trace(
             action[6] = 0.0
         if not turn_wrist:
             action[3:6] = 0.0
+        if not carry_sideways and env.task.released(env.data):
+            action[:2] = 0.0
         return action
 
     try:
@@ -49,6 +55,7 @@ def test_the_expert_squeezes_the_clip_open_and_succeeds():
     assert grasp.held > 0 and grasp.unlocked > 0
     assert grasp.max_grip >= 0.6 and grasp.opened == 0  # it opens only over the bowl
     assert grasp.grasp_xy < 0.01 and abs(grasp.grasp_dz) < 0.01  # m: at the object's centre
+    assert grasp.bowl_gap < BOWL_RADIUS and 0.1 < grasp.carry_top < 0.3  # m: lifted, over the bowl
 
 
 def test_a_light_grip_holds_the_clip_without_unlocking_it():
@@ -57,11 +64,18 @@ def test_a_light_grip_holds_the_clip_without_unlocking_it():
     # it times out holding the locked object and pulling on it, never letting go
     assert grasp.opened == 0
     assert grasp.unlocked == 0 and not grasp.off_mount and not grasp.success
+    assert np.isnan(grasp.bowl_gap) and np.isnan(grasp.carry_top)  # nothing was carried
 
 
 def test_letting_go_of_the_held_object_is_counted():
     grasp = _expert_trace(max_grip=1.0, let_go_at=3)
     assert grasp.opened == 1
+
+
+def test_a_carry_that_never_moves_sideways_stays_far_from_the_bowl():
+    grasp = _expert_trace(carry_sideways=False)
+    assert grasp.off_mount and not grasp.in_bowl and not grasp.success
+    assert grasp.bowl_gap > 0.15 and grasp.carry_top > 0.1  # m: lifted where it was freed
 
 
 def test_the_quarter_turn_shows_in_the_hand_and_the_object():

@@ -1,10 +1,10 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
 before it first held the object, where it held it, how hard it squeezed, whether the
-task's lock opened, whether it let go before the bowl, and how often the pad felt
-contact with nothing in hand (the simulated pad also reads what its edge presses, the
-box floor included). Diagnosis only (`benchmarks/grasp_trace.py --summary`, the
-`expert_offsets` probe of `benchmarks/diagnosis_probes.py`); no benchmarked number reads
-it.
+task's lock opened, whether it let go before the bowl, where it carried the freed object
+(how high, how close to the bowl), and how often the pad felt contact with nothing in hand
+(the simulated pad also reads what its edge presses, the box floor included). Diagnosis
+only (`benchmarks/grasp_trace.py --summary`, the `expert_offsets` probe of
+`benchmarks/diagnosis_probes.py`); no benchmarked number reads it.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 
 from tacvla import keys
 from tacvla.contact_rule import SIM_PAD
+from tacvla.sim.scene import BOWL_CENTER
 
 OPEN_COMMAND = 0.05  # a gripper command below this opens the hand (the expert's open is 0)
 
@@ -37,6 +38,8 @@ class GraspTrace:
     object_turn: float = 0.0  # the object's largest yaw from its yaw at reset (T3's twist)
     empty_touch: int = 0  # steps the pad reads contact (SIM_PAD) with the object not in hand
     off_mount: bool = False
+    carry_top: float = np.nan  # the hand's highest z holding the object off its mount
+    bowl_gap: float = np.nan  # the object's closest horizontal approach to the bowl's centre, off
     in_bowl: bool = False
     success: bool = False
 
@@ -68,6 +71,11 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             trace.unlocked += env.task.unlocked(env.data)
         trace.object_turn = max(trace.object_turn, _turn(_object_yaw(env), object_yaw))
         trace.off_mount |= env.task.released(env.data)
+        if trace.off_mount:
+            gap = np.linalg.norm(env.task.object_pos(env.data)[:2] - BOWL_CENTER[:2])
+            trace.bowl_gap = float(np.fmin(trace.bowl_gap, gap))
+            if info["object_in_hand"]:
+                trace.carry_top = float(np.fmax(trace.carry_top, env.ee_pos()[2]))
         trace.in_bowl |= env.task.in_bowl(env.data)
         trace.steps += 1
         done = info["success"] or terminated or truncated
