@@ -67,6 +67,9 @@ class Args:
     state_z_floor: float | None = None
     """A probe: the policy reads max(z, this) as its hand's height (m) in the state; the
     images and the simulator are unchanged."""
+    state_clip: bool = False
+    """A probe: the policy reads its state clipped to its demonstrations' [q01, q99] (the
+    normalized [-1, 1], where pi0.5's 256 state bins saturate); the simulator is unchanged."""
     blank_tactile: bool = False
     """A probe: the policy reads an untouched pad (all zeros; a TacVLA gate stays closed)."""
     pad_only_holding: bool = False
@@ -106,6 +109,29 @@ class _ChunkPrinter:
         print(f"  chunk grip {np.array2string(actions[:, 6], precision=2)}")
         print(f"  chunk dz mm {np.array2string(actions[:, 2] * 1000, precision=1)}")
         return chunk
+
+
+class _StateClipper:
+    """A policy that reads `observation[keys.STATE]` clipped to [low, high]."""
+
+    def __init__(self, policy: Any, low: np.ndarray, high: np.ndarray) -> None:
+        self.policy, self.low, self.high = policy, low, high
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def infer(self, observation: dict) -> dict:
+        state = np.clip(np.asarray(observation[keys.STATE]), self.low, self.high)
+        return self.policy.infer({**observation, keys.STATE: state})
+
+
+def state_clipper(policy: Any, model: Any) -> _StateClipper:
+    """`policy` reading its state clipped to `model`'s quantile range [q01, q99]."""
+    normalizer = getattr(model, "state_normalizer", None)
+    if normalizer is None or normalizer.mode != "quantile":
+        raise ValueError("--state-clip needs a policy whose state has quantile normalization")
+    offset, scale = (t.detach().cpu().numpy() for t in (normalizer.offset, normalizer.scale))
+    return _StateClipper(policy, offset - scale, offset + scale)
 
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
@@ -201,6 +227,8 @@ def _make(args: Args, method: Any) -> Any:
 def trace(args: Args) -> None:
     method, model = load_exported(args.policy)
     policy = method.wrap(model)
+    if args.state_clip:
+        policy = state_clipper(policy, model)
     if args.chunks and not args.summary:
         policy = _ChunkPrinter(policy)
     prompt = TASKS[args.task].prompt

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 import torch
 
 from benchmark_scripts import load
@@ -139,3 +140,27 @@ def _pads_pressing_the_box_floor(pad_only_holding: bool) -> list[float]:
 def test_the_pad_only_holding_probe_hides_contact_with_anything_but_the_object():
     assert max(_pads_pressing_the_box_floor(pad_only_holding=False)) > 0
     assert max(_pads_pressing_the_box_floor(pad_only_holding=True)) == 0
+
+
+class _StateRecorder(_StillOpenPolicy):
+    def infer(self, observation: Any) -> dict:
+        self.state = np.asarray(observation[keys.STATE])
+        return super().infer(observation)
+
+
+def test_the_state_clip_probe_reads_the_state_saturated_at_the_demonstrations_quantiles():
+    from types import SimpleNamespace
+
+    from tacvla.model.normalize import Normalizer
+
+    stats = {keys.STATE: {"q01": [0.05, -0.1], "q99": [0.25, 0.3], "mean": [0, 0], "std": [1, 1]}}
+    model = SimpleNamespace(state_normalizer=Normalizer(keys.STATE, stats, "quantile"))
+    recorder = _StateRecorder()
+    clipped = grasp_trace.state_clipper(recorder, model)
+    clipped.infer({keys.STATE: np.array([0.49, 0.1]), keys.TACTILE: np.zeros((15, 8))})
+    np.testing.assert_allclose(recorder.state, [0.25, 0.1], atol=1e-6)  # z at q99, y untouched
+    clipped.infer({keys.STATE: np.array([0.0, -0.5]), keys.TACTILE: np.zeros((15, 8))})
+    np.testing.assert_allclose(recorder.state, [0.05, -0.1], atol=1e-6)
+    model.state_normalizer = Normalizer(keys.STATE, stats, "zscore")
+    with pytest.raises(ValueError, match="quantile"):
+        grasp_trace.state_clipper(recorder, model)
