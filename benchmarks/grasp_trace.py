@@ -23,8 +23,8 @@ point holding it once off (`top mm`, world frame; the expert carries at about 20
 object's closest horizontal approach to the bowl's centre once off (`bowl mm`; the bowl's
 inner half-width is 75), and whether it reached the bowl). On press clip the lock opens
 only with the pads on the tabs under a command above 0.55 (the expert closes at 0.45, then
-squeezes at 0.55 and 0.65). `--state-z-floor`,
-`--blank-tactile` and `--pad-only-holding` alter what the policy reads, as probes of what
+squeezes at 0.55 and 0.65). `--state-z-floor`, `--state-clip`, `--blank-tactile` and
+`--pad-only-holding` alter what the policy reads, as probes of what
 drives it; `--expert-until PHASE` hands the episode to the policy once the scripted expert
 reaches a phase (for example a grasp the policy did not have to find).
 """

@@ -1,7 +1,7 @@
 """Exact tests for "is policy A's success rate different from policy B's?".
 
 At 20 episodes per cell, differences of 5-7 successes are common between two training runs
-of one recipe, so a table of rates says little without a test. Both tests are exact
+of one recipe, so a table of rates says little without a test. The tests are exact
 (integer arithmetic over binomial coefficients: no normal approximation, no SciPy):
 
 - `fisher_exact`: two independent samples (k1 of n1 against k2 of n2), two-sided, as
