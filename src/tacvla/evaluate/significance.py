@@ -21,7 +21,7 @@ of one recipe, so a table of rates says little without a test. The tests are exa
 from __future__ import annotations
 
 from collections.abc import Sequence
-from math import comb
+from math import comb, prod
 
 
 def _check(successes: int, trials: int) -> None:
@@ -64,21 +64,19 @@ def one_rate_exact(cells: Sequence[tuple[int, int]], max_tables: int = 2_000_000
     `max_tables` fillings rather than run for minutes."""
     if len(cells) < 2:
         raise ValueError(f"expected at least two cells, got {len(cells)}")
-    for successes, trials in cells:
-        _check(successes, trials)
-    trials = [n for _, n in cells]
-    total = sum(k for k, _ in cells)
-    observed = 1
     for k, n in cells:
-        observed *= comb(n, k)
+        _check(k, n)
+    sizes = [n for _, n in cells]
+    total = sum(k for k, _ in cells)
+    observed = prod(comb(n, k) for k, n in cells)
     # capacity[i]: the most successes cells i.. can hold, to prune fillings that cannot
     # reach the total.
-    capacity = [sum(trials[i:]) for i in range(len(trials))] + [0]
+    capacity = [sum(sizes[i:]) for i in range(len(sizes))] + [0]
     extreme, tables = 0, 0
 
     def fill(i: int, left: int, weight: int) -> None:
         nonlocal extreme, tables
-        if i == len(trials):
+        if i == len(sizes):
             tables += 1
             if tables > max_tables:
                 raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
@@ -86,8 +84,8 @@ def one_rate_exact(cells: Sequence[tuple[int, int]], max_tables: int = 2_000_000
                 extreme += weight
             return
         low = max(0, left - capacity[i + 1])
-        for k in range(low, min(trials[i], left) + 1):
-            fill(i + 1, left - k, weight * comb(trials[i], k))
+        for k in range(low, min(sizes[i], left) + 1):
+            fill(i + 1, left - k, weight * comb(sizes[i], k))
 
     fill(0, total, 1)
-    return min(1.0, extreme / comb(sum(trials), total))
+    return min(1.0, extreme / comb(sum(sizes), total))
