@@ -291,6 +291,11 @@ RECIPES["tactile_shift_ema"] = replace(
     ema_decay=0.99,
     note="tactile_shift exporting openpi's EMA of the weights (decay 0.99)",
 )
+RECIPES["no_tactile_ema"] = replace(
+    RECIPES["no_tactile"],
+    ema_decay=0.99,
+    note="the full profile's no_tactile exporting openpi's EMA of the weights (decay 0.99)",
+)
 
 
 @dataclass(frozen=True)
