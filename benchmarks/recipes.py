@@ -291,6 +291,15 @@ RECIPES["tactile_shift_ema"] = replace(
     ema_decay=0.99,
     note="tactile_shift exporting openpi's EMA of the weights (decay 0.99)",
 )
+# The third variant of the family under that recipe: the `full_dart_lossless` no_gating
+# (pad shifts, no contact gate) exporting the same EMA.
+RECIPES["no_gating_shift_ema"] = replace(
+    RECIPES["no_gating"],
+    overrides=(*RECIPES["no_gating"].overrides, "tactile_shift_rows=3"),
+    ema_decay=0.99,
+    note="the full profile's no_gating with tactile_shift's pad shifts, exporting openpi's "
+    "EMA of the weights (decay 0.99)",
+)
 RECIPES["no_tactile_ema"] = replace(
     RECIPES["no_tactile"],
     ema_decay=0.99,
