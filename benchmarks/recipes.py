@@ -400,6 +400,14 @@ def data_cell(train_record: dict[str, Any] | None) -> str:
     return f"`{data['path']}`, {data['episodes']} episodes, {seeds}"
 
 
+def train_seed_cell(run: Path) -> str:
+    """A run's training seed as its last checkpoint's config records it ("-": no checkpoint)."""
+    config = run / "checkpoints" / "last" / "config.json"
+    if not config.is_file():
+        return "-"
+    return str(json.loads(config.read_text())["train"]["seed"])
+
+
 @dataclass(frozen=True)
 class Variant:
     """How a snapshot is rolled out: the trained sampler and chunking (all defaults), another
@@ -640,12 +648,13 @@ def report(args: Args) -> None:
         "|---|---|---|---|---|",
         *rows,
         "",
-        "Data: the demonstrations each run trained on.",
+        "Data: the demonstrations each run trained on, and its training seed.",
         "",
-        "| recipe | task | demonstrations |",
-        "|---|---|---|",
+        "| recipe | task | demonstrations | training seed |",
+        "|---|---|---|---|",
         *[
-            f"| {name} | {task} | {data_cell(curves[(name, task)]['train_seconds'])} |"
+            f"| {name} | {task} | {data_cell(curves[(name, task)]['train_seconds'])} "
+            f"| {train_seed_cell(run_dir(args, name, task))} |"
             for name, task in itertools.product(args.recipes, args.tasks)
         ],
         "",

@@ -82,3 +82,15 @@ def test_a_run_records_the_demonstrations_it_trained_on_and_the_report_names_the
     assert recipes.data_cell({"data": own}).endswith("1 episodes, seeds not recorded")
     for older in (None, {"seconds": 1.0, "commit": "c0ffee"}):  # runs from before the record
         assert recipes.data_cell(older).startswith("not recorded")
+
+
+def test_the_report_reads_each_runs_training_seed_from_its_last_checkpoint(tmp_path):
+    import json
+
+    recipes = benchmark_scripts.load("recipes")
+    run = tmp_path / "tactile_shift" / "press_clip"
+    assert recipes.train_seed_cell(run) == "-"  # never trained here
+    (run / "checkpoints" / "last").mkdir(parents=True)
+    config = {"method": "tacvla", "train": {"seed": 2, "steps": 6000}}
+    (run / "checkpoints" / "last" / "config.json").write_text(json.dumps(config))
+    assert recipes.train_seed_cell(run) == "2"
