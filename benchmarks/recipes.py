@@ -260,6 +260,13 @@ RECIPES["camera_blank_no_gating"] = replace(
     overrides=(*RECIPES["no_gating"].overrides, "camera_blank_prob=0.25"),
     note="camera_blank without the contact gate (the full profile's no_gating, camera dropout)",
 )
+# The same dropout exporting openpi's EMA of the weights (`tactile_shift_ema` below lifted
+# T2): camera_blank's seed-0 and seed-1 runs, averaged.
+RECIPES["camera_blank_ema"] = replace(
+    RECIPES["camera_blank"],
+    ema_decay=0.99,
+    note="camera_blank exporting openpi's EMA of the weights (decay 0.99)",
+)
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
 RECIPES["estimated_pose"] = replace(
