@@ -298,14 +298,17 @@ RECIPES["tactile_shift_ema"] = replace(
     ema_decay=0.99,
     note="tactile_shift exporting openpi's EMA of the weights (decay 0.99)",
 )
-# The third variant of the family under that recipe: the `full_dart_lossless` no_gating
-# (pad shifts, no contact gate) exporting the same EMA.
-RECIPES["no_gating_shift_ema"] = replace(
+# The third variant of the family: the `full_dart_lossless` profile's no_gating (pad shifts,
+# no contact gate), and the same run exporting the EMA.
+RECIPES["no_gating_shift"] = replace(
     RECIPES["no_gating"],
     overrides=(*RECIPES["no_gating"].overrides, "tactile_shift_rows=3"),
+    note="the full profile's no_gating with tactile_shift's pad shifts",
+)
+RECIPES["no_gating_shift_ema"] = replace(
+    RECIPES["no_gating_shift"],
     ema_decay=0.99,
-    note="the full profile's no_gating with tactile_shift's pad shifts, exporting openpi's "
-    "EMA of the weights (decay 0.99)",
+    note="no_gating_shift exporting openpi's EMA of the weights (decay 0.99)",
 )
 RECIPES["no_tactile_ema"] = replace(
     RECIPES["no_tactile"],

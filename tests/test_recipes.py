@@ -94,3 +94,17 @@ def test_the_report_reads_each_runs_training_seed_from_its_last_checkpoint(tmp_p
     config = {"method": "tacvla", "train": {"seed": 2, "steps": 6000}}
     (run / "checkpoints" / "last" / "config.json").write_text(json.dumps(config))
     assert recipes.train_seed_cell(run) == "2"
+
+
+def test_the_pad_shift_recipes_train_the_full_dart_lossless_profiles_family():
+    from tacvla.benchmark.profiles import PROFILES
+
+    recipes = benchmark_scripts.load("recipes")
+    profile = PROFILES["full_dart_lossless"]
+    for name, method in (("tactile_shift", "tacvla"), ("no_gating_shift", "no_gating")):
+        recipe = recipes.RECIPES[name]
+        assert recipe.method == method
+        assert recipe.overrides == profile.model_overrides[method]
+        assert (recipe.steps, recipe.lr) == (profile.train_steps, profile.learning_rates[method])
+        ema = recipes.RECIPES[f"{name}_ema"]  # the same run, its weights averaged
+        assert recipes.replace(ema, ema_decay=None, note=recipe.note) == recipe
