@@ -260,13 +260,6 @@ RECIPES["camera_blank_no_gating"] = replace(
     overrides=(*RECIPES["no_gating"].overrides, "camera_blank_prob=0.25"),
     note="camera_blank without the contact gate (the full profile's no_gating, camera dropout)",
 )
-# The same dropout exporting openpi's EMA of the weights (`tactile_shift_ema` below lifted
-# T2): camera_blank's seed-0 and seed-1 runs, averaged.
-RECIPES["camera_blank_ema"] = replace(
-    RECIPES["camera_blank"],
-    ema_decay=0.99,
-    note="camera_blank exporting openpi's EMA of the weights (decay 0.99)",
-)
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
 RECIPES["estimated_pose"] = replace(
@@ -289,32 +282,29 @@ RECIPES["tactile_shift"] = _full_tacvla_with(
     "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
     "rows up or down",
 )
-# Against the seed-to-seed spread of that recipe (T2, 6,000 steps: 4, 1, 1 of 20 over three
-# training seeds): pi0.5's own EMA of the weights (openpi's TrainConfig default, 0.99),
-# exported in place of the raw weights. It leaves the optimization untouched, so each
-# snapshot is the same training run as `tactile_shift`'s of that seed, averaged.
-RECIPES["tactile_shift_ema"] = replace(
-    RECIPES["tactile_shift"],
-    ema_decay=0.99,
-    note="tactile_shift exporting openpi's EMA of the weights (decay 0.99)",
-)
 # The third variant of the family: the `full_dart_lossless` profile's no_gating (pad shifts,
-# no contact gate), and the same run exporting the EMA.
+# no contact gate).
 RECIPES["no_gating_shift"] = replace(
     RECIPES["no_gating"],
     overrides=(*RECIPES["no_gating"].overrides, "tactile_shift_rows=3"),
     note="the full profile's no_gating with tactile_shift's pad shifts",
 )
-RECIPES["no_gating_shift_ema"] = replace(
-    RECIPES["no_gating_shift"],
-    ema_decay=0.99,
-    note="no_gating_shift exporting openpi's EMA of the weights (decay 0.99)",
-)
-RECIPES["no_tactile_ema"] = replace(
-    RECIPES["no_tactile"],
-    ema_decay=0.99,
-    note="the full profile's no_tactile exporting openpi's EMA of the weights (decay 0.99)",
-)
+
+
+def _with_ema(name: str) -> Recipe:
+    """Recipe `name` exporting openpi's EMA of the weights (its TrainConfig default, decay
+    0.99) in place of the raw weights. The EMA leaves the optimization untouched, so each
+    snapshot is `name`'s training run of that seed, averaged."""
+    note = f"{name} exporting openpi's EMA of the weights (decay 0.99)"
+    return replace(RECIPES[name], ema_decay=0.99, note=note)
+
+
+# Against the seed-to-seed spread of the pad-shift recipe (T2, 6,000 steps: 4, 1, 1 of 20
+# over three training seeds), then for each variant of the family and the camera dropout.
+RECIPES |= {
+    f"{name}_ema": _with_ema(name)
+    for name in ("tactile_shift", "no_gating_shift", "no_tactile", "camera_blank")
+}
 
 
 @dataclass(frozen=True)
