@@ -43,6 +43,7 @@ from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.methods import get_method
 from tacvla.provenance import git_commit
+from tacvla.train.loop import POLICY_DIR, RAW_POLICY_DIR
 
 # The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
 # experts decide contact with; the model's defaults (20 / 3) are for real pads.
@@ -339,6 +340,10 @@ class Args:
     conditions: tuple[str, ...] = ()
     """eval / report: also roll every snapshot out under each of these episode conditions
     (`tacvla.sim.perturbations.CONDITIONS`, e.g. `block_camera`), on the same seeds."""
+    raw_weights: bool = False
+    """eval / report: for recipes that export an EMA, also roll out the run's raw final
+    weights (`policy_raw/`; exported from its last checkpoint for a run that predates it),
+    nominal and under each condition: the EMA's counterpart in the same training run."""
     pose_dir: str = "cache/estimated_pose"
     """estimate_pose: where the datasets with the estimated pose go (`--data-dir` is read)."""
 
@@ -354,7 +359,7 @@ def train(args: Args) -> None:
         recipe = RECIPES[name]
         for task in args.tasks:
             out = run_dir(args, name, task)
-            if (out / "policy").is_dir():
+            if (out / POLICY_DIR).is_dir():
                 continue
             print(f"== train {name} on {task}", flush=True)
             config = TrainConfig(
@@ -415,22 +420,27 @@ class Variant:
     actions per chunk (`EvalPlan.execute_steps`), chunks started from committed actions
     (`EvalPlan.commit_steps`), for an `estimated_pose` recipe the simulator's true pose in
     place of the estimate it trained on, or another episode condition (`block_camera`). The
-    same weights either way."""
+    same weights either way, except `raw_weights`: for a recipe that exports an EMA, the same
+    run's raw final weights (under the trained sampler, in each condition)."""
 
     noise_scale: float | None = None
     execute_steps: int | None = None
     commit_steps: int = 0
     true_pose: bool = False
     condition: str = "nominal"
+    raw_weights: bool = False
 
     def suffix(self) -> str:
         noise = "" if self.noise_scale is None else f"_noise{self.noise_scale:g}"
         execute = "" if self.execute_steps is None else f"_exec{self.execute_steps}"
         commit = f"_commit{self.commit_steps}" if self.commit_steps else ""
         condition = "" if self.condition == "nominal" else f"_{self.condition}"
-        return noise + execute + commit + ("_truepose" if self.true_pose else "") + condition
+        raw = "_raw" if self.raw_weights else ""
+        return noise + execute + commit + ("_truepose" if self.true_pose else "") + raw + condition
 
     def label(self, recipe: str) -> str:
+        if self.raw_weights:
+            recipe = f"{recipe} (raw weights)"
         if self.condition != "nominal":
             return f"{recipe} ({self.condition.replace('_', ' ')})"
         if self.true_pose:
@@ -457,6 +467,11 @@ def _variants(args: Args, recipe: str) -> list[Variant]:
         *(Variant(commit_steps=k) for k in args.commit_steps),
         *([Variant(true_pose=True)] if args.true_pose and RECIPES[recipe].estimated_pose else []),
         *(Variant(condition=c) for c in args.conditions),
+        *(
+            Variant(raw_weights=True, condition=c)
+            for c in ("nominal", *args.conditions)
+            if args.raw_weights and RECIPES[recipe].ema_decay
+        ),
     ]
 
 
@@ -467,7 +482,7 @@ def _snapshots(out: Path) -> list[tuple[int, Path]]:
         match = re.fullmatch(r"policy_step(\d+)", path.name)
         if match and (path / "method.json").is_file():
             found.append((int(match.group(1)), path))
-    final = out / "policy"
+    final = out / POLICY_DIR
     if (final / "method.json").is_file():
         steps = json.loads((out / "checkpoints/last/trainer.json").read_text())["step"]
         found.append((int(steps), final))
@@ -483,13 +498,17 @@ def evaluate_snapshots(args: Args) -> None:
     while True:
         # Read before the pass: a training that finishes during it gets one more pass, for
         # the final policy it exported meanwhile.
-        training = [out for out in runs if not (out / "policy").is_dir()]
+        training = [out for out in runs if not (out / POLICY_DIR).is_dir()]
         for name in args.recipes:
             for task in args.tasks:
                 out = run_dir(args, name, task)
                 for (step, policy), variant in itertools.product(
                     _snapshots(out), _variants(args, name)
                 ):
+                    if variant.raw_weights:  # the final step's raw weights alone
+                        if policy.name != POLICY_DIR:
+                            continue
+                        policy = _raw_policy(out)
                     target = eval_dir(out, step, variant)
                     if len(read_records(target / EPISODES_FILE)) >= len(seeds):
                         continue
@@ -510,6 +529,13 @@ def evaluate_snapshots(args: Args) -> None:
         if not (args.follow and training):
             return
         time.sleep(30)
+
+
+def _raw_policy(out: Path) -> Path:
+    from tacvla.train.loop import export_raw_weights
+
+    raw = out / RAW_POLICY_DIR
+    return raw if (raw / "method.json").is_file() else export_raw_weights(out)
 
 
 def _frame_encoder(recipe: Recipe) -> Any:

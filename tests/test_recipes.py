@@ -108,3 +108,15 @@ def test_the_pad_shift_recipes_train_the_full_dart_lossless_profiles_family():
         assert (recipe.steps, recipe.lr) == (profile.train_steps, profile.learning_rates[method])
         ema = recipes.RECIPES[f"{name}_ema"]  # the same run, its weights averaged
         assert recipes.replace(ema, ema_decay=None, note=recipe.note) == recipe
+
+
+def test_the_raw_weights_variant_rolls_out_an_ema_runs_final_raw_weights_in_each_condition():
+    recipes = benchmark_scripts.load("recipes")
+    args = recipes.Args(stage="eval", recipes=("tactile_shift_ema",), raw_weights=True,
+                        conditions=("block_camera",))  # fmt: skip
+    assert not any(v.raw_weights for v in recipes._variants(args, "tactile_shift"))  # no EMA
+    raw = [v for v in recipes._variants(args, "tactile_shift_ema") if v.raw_weights]
+    assert [v.condition for v in raw] == ["nominal", "block_camera"]
+    folders = [recipes.eval_dir(Path("run"), 6000, v).name for v in raw]
+    assert folders == ["eval_step006000_raw", "eval_step006000_raw_block_camera"]
+    assert [v.label("r") for v in raw] == ["r (raw weights)", "r (raw weights) (block camera)"]

@@ -1,6 +1,7 @@
 import itertools
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -9,6 +10,7 @@ from train_fakes import FAKE_STATS, FakeDataset, collate, fake_method
 from tacvla.checkpoint import load_checkpoint
 from tacvla.train import TrainConfig, train
 from tacvla.train.config import learning_rate
+from tacvla.train.loop import RAW_POLICY_DIR, export_raw_weights
 from tacvla.train.metrics import read_metrics
 from tacvla.train.state import WeightEMA, optimizer_from_tensors, optimizer_to_tensors
 
@@ -87,6 +89,29 @@ def test_export_holds_the_ema_weights_and_the_checkpoint_the_raw_ones(tmp_path):
     assert not torch.equal(raw["net.0.weight"], exported["net.0.weight"])
     assert torch.equal(raw["state_mean"], exported["state_mean"])
     assert json.loads((tmp_path / "r" / "policy" / "method.json").read_text()) == {"method": "fake"}
+    # beside the average, the same run's raw final weights
+    beside, _ = load_checkpoint(tmp_path / "r" / RAW_POLICY_DIR)
+    assert beside.keys() == raw.keys() and all(torch.equal(beside[k], raw[k]) for k in raw)
+    assert json.loads((tmp_path / "r" / RAW_POLICY_DIR / "method.json").read_text()) == {
+        "method": "fake"
+    }
+
+
+def test_a_run_that_finished_before_the_raw_export_gets_it_from_its_last_checkpoint(
+    tmp_path, monkeypatch
+):
+    from tacvla import methods
+
+    method = fake_method(ema_decay=0.5)
+    monkeypatch.setitem(methods._REGISTRY, method.name, method)  # load_exported reads its tag
+    train(_config(tmp_path, "r"), FakeDataset(), collate, FAKE_STATS, method)
+    written = (tmp_path / "r" / RAW_POLICY_DIR / "model.safetensors").read_bytes()
+    shutil.rmtree(tmp_path / "r" / RAW_POLICY_DIR)
+    assert export_raw_weights(tmp_path / "r") == tmp_path / "r" / RAW_POLICY_DIR
+    assert (tmp_path / "r" / RAW_POLICY_DIR / "model.safetensors").read_bytes() == written
+    # without an EMA the export is the raw weights already: no second folder
+    train(_config(tmp_path, "plain"), FakeDataset(), collate, FAKE_STATS, fake_method())
+    assert not (tmp_path / "plain" / RAW_POLICY_DIR).exists()
 
 
 def test_the_warm_up_ema_follows_diffusion_policys_schedule_up_to_its_cap():

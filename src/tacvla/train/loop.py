@@ -44,6 +44,9 @@ from tacvla.train.state import (
 
 CHECKPOINT_DIR = "checkpoints/last"
 POLICY_DIR = "policy"  # the exported model `tacvla eval` and `tacvla serve` read
+# With an EMA of the weights, `POLICY_DIR` holds the average and this folder the same run's
+# raw final weights: the two are rolled out side by side, paired by training run.
+RAW_POLICY_DIR = "policy_raw"
 METRICS_FILE = "metrics.jsonl"
 STATS_FILE = "stats.json"
 
@@ -185,6 +188,8 @@ def _run(
     if state.step >= config.steps:
         policy_dir = output / POLICY_DIR
         if context.is_main:
+            if ema is not None:
+                _export(copy.deepcopy(model), None, config, method, output / RAW_POLICY_DIR)
             _export(model, ema, config, method, policy_dir)
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)
@@ -292,6 +297,22 @@ def _export(
 
         merge_lora(model)  # the export loads into a plain model, adapters folded in
     method.export(model, out)
+
+
+def export_raw_weights(output: str | Path) -> Path:
+    """Export a finished full fine-tune's raw final weights (its last checkpoint's) as
+    `RAW_POLICY_DIR`, beside the EMA in `POLICY_DIR`: what the train loop writes itself at
+    the end of a run with an EMA, for runs that finished before it did."""
+    from tacvla.checkpoint import load_checkpoint
+    from tacvla.methods import load_exported
+
+    output = Path(output)
+    method, model = load_exported(output / POLICY_DIR)
+    raw, config = load_checkpoint(output / CHECKPOINT_DIR)
+    if config["train"]["lora"]:
+        raise ValueError(f"{output}: a LoRA run's checkpoint holds unmerged adapters")
+    model.load_state_dict(raw)  # strict: the checkpoint's model is the exported one
+    return method.export(model, output / RAW_POLICY_DIR)
 
 
 def _build(config: TrainConfig, method: Method, stats: Mapping[str, Any]) -> Any:
