@@ -311,6 +311,8 @@ def export_raw_weights(output: str | Path) -> Path:
     raw, config = load_checkpoint(output / CHECKPOINT_DIR)
     if config["train"]["lora"]:
         raise ValueError(f"{output}: a LoRA run's checkpoint holds unmerged adapters")
+    if not isinstance(model, torch.nn.Module):
+        raise TypeError(f"{output}: method {method.name!r} exports no torch module")
     model.load_state_dict(raw)  # strict: the checkpoint's model is the exported one
     return method.export(model, output / RAW_POLICY_DIR)
 
