@@ -622,10 +622,11 @@ def report(args: Args) -> None:
         points = []
         for step, _ in _snapshots(run):
             records = read_records(eval_dir(run, step, variant) / EPISODES_FILE)
-            fit = fit_path(run, step)
             # The fit is the snapshot's: it gets a row under the trained sampler, and another
-            # variant only where that variant was rolled out.
-            if not records and (variant != Variant() or not fit.is_file()):
+            # variant only where that variant was rolled out. The raw weights have none.
+            fit = fit_path(run, step)
+            scored = fit.is_file() and not variant.raw_weights
+            if not records and (variant != Variant() or not scored):
                 continue
             k, n = sum(r.success for r in records), len(records)
             success = "-"
@@ -633,11 +634,12 @@ def report(args: Args) -> None:
                 low, high = wilson_interval(k, n)
                 success = f"{k}/{n} {100 * k / n:.0f}% [{100 * low:.0f}, {100 * high:.0f}]"
                 points.append({"step": step, "successes": k, "episodes": n})
-            if fit.is_file():
+            if scored:
                 fits.setdefault((label, task), []).append(
                     {"step": step, **json.loads(fit.read_text())}
                 )
-            rows.append(f"| {label} | {task} | {step} | {success} | {_fit_cell(run, step)} |")
+            fit_cell = _fit_cell(run, step) if scored else "-"
+            rows.append(f"| {label} | {task} | {step} | {success} | {fit_cell} |")
         seconds = run / "train_seconds.json"
         curves[(label, task)] = {
             "points": points,

@@ -120,3 +120,28 @@ def test_the_raw_weights_variant_rolls_out_an_ema_runs_final_raw_weights_in_each
     folders = [recipes.eval_dir(Path("run"), 6000, v).name for v in raw]
     assert folders == ["eval_step006000_raw", "eval_step006000_raw_block_camera"]
     assert [v.label("r") for v in raw] == ["r (raw weights)", "r (raw weights) (block camera)"]
+
+
+def test_the_report_gives_the_raw_weights_their_own_row_without_the_averages_fit(tmp_path):
+    import json
+
+    recipes = benchmark_scripts.load("recipes")
+    run = tmp_path / "cache" / "tactile_shift_ema" / "press_clip"
+    (run / "policy").mkdir(parents=True)
+    (run / "policy" / "method.json").write_text('{"method": "tacvla"}')
+    (run / "checkpoints" / "last").mkdir(parents=True)
+    (run / "checkpoints" / "last" / "trainer.json").write_text('{"step": 6000}')
+    (run / "fit_step006000.json").write_text('{"frames": 2, "train": 0.25, "held_out": 0.5}')
+    for folder, wins in (("eval_step006000", 3), ("eval_step006000_raw", 1)):
+        (run / folder).mkdir()
+        episode = {"method": "m", "task": "press_clip", "condition": "nominal", "steps": 10,
+                   "first_contact_step": None, "gate_open_steps": 0, "wall_s": 0.1}  # fmt: skip
+        records = [episode | {"seed": 2_000_000 + i, "success": i < wins} for i in range(4)]
+        (run / folder / "episodes.jsonl").write_text("\n".join(map(json.dumps, records)))
+    args = recipes.Args(stage="report", recipes=("tactile_shift_ema",), tasks=("press_clip",),
+                        cache_dir=str(tmp_path / "cache"), out=str(tmp_path / "out"),
+                        raw_weights=True)  # fmt: skip
+    recipes.report(args)
+    rows = (tmp_path / "out" / "results.md").read_text().splitlines()
+    assert "| tactile_shift_ema | press_clip | 6000 | 3/4 75% [30, 95] | 0.25 / 0.50 |" in rows
+    assert "| tactile_shift_ema (raw weights) | press_clip | 6000 | 1/4 25% [5, 70] | - |" in rows
