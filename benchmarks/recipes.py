@@ -43,7 +43,7 @@ from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.methods import get_method
 from tacvla.provenance import git_commit
-from tacvla.train.loop import POLICY_DIR, RAW_POLICY_DIR
+from tacvla.train.loop import POLICY_DIR, RAW_POLICY_DIR, export_raw_weights
 
 # The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
 # experts decide contact with; the model's defaults (20 / 3) are for real pads.
@@ -532,8 +532,6 @@ def evaluate_snapshots(args: Args) -> None:
 
 
 def _raw_policy(out: Path) -> Path:
-    from tacvla.train.loop import export_raw_weights
-
     raw = out / RAW_POLICY_DIR
     return raw if (raw / "method.json").is_file() else export_raw_weights(out)
 

@@ -188,8 +188,9 @@ def _run(
     if state.step >= config.steps:
         policy_dir = output / POLICY_DIR
         if context.is_main:
-            if ema is not None:
-                _export(copy.deepcopy(model), None, config, method, output / RAW_POLICY_DIR)
+            if ema is not None:  # the raw weights first (a LoRA export merges in place)
+                raw = copy.deepcopy(model) if config.lora else model
+                _export(raw, None, config, method, output / RAW_POLICY_DIR)
             _export(model, ema, config, method, policy_dir)
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)
