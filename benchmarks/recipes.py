@@ -304,7 +304,13 @@ def _with_ema(name: str) -> Recipe:
 # over three training seeds), then for each variant of the family and the camera dropout.
 RECIPES |= {
     f"{name}_ema": _with_ema(name)
-    for name in ("tactile_shift", "no_gating_shift", "no_tactile", "camera_blank")
+    for name in (
+        "tactile_shift",
+        "no_gating_shift",
+        "no_tactile",
+        "camera_blank",
+        "camera_blank_no_tactile",
+    )
 }
 
 
