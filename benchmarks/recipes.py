@@ -43,7 +43,7 @@ from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.methods import get_method
 from tacvla.provenance import git_commit
-from tacvla.train.loop import POLICY_DIR, RAW_POLICY_DIR, export_raw_weights
+from tacvla.train.loop import CHECKPOINT_DIR, POLICY_DIR, RAW_POLICY_DIR, export_raw_weights
 
 # The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
 # experts decide contact with; the model's defaults (20 / 3) are for real pads.
@@ -413,7 +413,7 @@ def data_cell(train_record: dict[str, Any] | None) -> str:
 
 def train_seed_cell(run: Path) -> str:
     """A run's training seed as its last checkpoint's config records it ("-": no checkpoint)."""
-    config = run / "checkpoints" / "last" / "config.json"
+    config = run / CHECKPOINT_DIR / "config.json"
     if not config.is_file():
         return "-"
     return str(json.loads(config.read_text())["train"]["seed"])

@@ -21,8 +21,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from tacvla.checkpoint import recover_interrupted_save
-from tacvla.methods import Method, get_method
+from tacvla.checkpoint import load_checkpoint, recover_interrupted_save
+from tacvla.methods import Method, get_method, load_exported
 from tacvla.threads import ThreadLimits, limit_process_threads
 from tacvla.train.config import TrainConfig, learning_rate
 from tacvla.train.distributed import (
@@ -304,9 +304,6 @@ def export_raw_weights(output: str | Path) -> Path:
     """Export a finished full fine-tune's raw final weights (its last checkpoint's) as
     `RAW_POLICY_DIR`, beside the EMA in `POLICY_DIR`: what the train loop writes itself at
     the end of a run with an EMA, for runs that finished before it did."""
-    from tacvla.checkpoint import load_checkpoint
-    from tacvla.methods import load_exported
-
     output = Path(output)
     method, model = load_exported(output / POLICY_DIR)
     raw, config = load_checkpoint(output / CHECKPOINT_DIR)
