@@ -525,6 +525,16 @@ def test_full_dart_lossless_is_full_on_both_recordings_with_pad_shifts_for_tacvl
     )
 
 
+def test_full_lossless_camera_blank_adds_camera_dropout_for_the_tacvla_family_only():
+    dropout = PROFILES["full_lossless_camera_blank"]
+    lossless = PROFILES["full_lossless"]
+    for method, overrides in lossless.model_overrides.items():
+        extra = ("camera_blank_prob=0.25",) if method in TACVLA_FAMILY else ()
+        assert dropout.model_overrides[method] == (*overrides, *extra)
+    rest = dict(name=lossless.name, note=lossless.note, model_overrides=lossless.model_overrides)
+    assert dataclasses.replace(dropout, **rest) == lossless
+
+
 def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 import benchmark_scripts
 
 
@@ -96,12 +98,20 @@ def test_the_report_reads_each_runs_training_seed_from_its_last_checkpoint(tmp_p
     assert recipes.train_seed_cell(run) == "2"
 
 
-def test_the_pad_shift_recipes_train_the_full_dart_lossless_profiles_family():
+@pytest.mark.parametrize(
+    "profile_name, pairs",
+    [
+        ("full_dart_lossless", (("tactile_shift", "tacvla"), ("no_gating_shift", "no_gating"))),
+        ("full_lossless_camera_blank", (("camera_blank", "tacvla"),
+                                        ("camera_blank_no_tactile", "no_tactile"))),
+    ],
+)  # fmt: skip
+def test_the_recipes_a_profile_was_chosen_on_train_its_family_as_it_does(profile_name, pairs):
     from tacvla.benchmark.profiles import PROFILES
 
     recipes = benchmark_scripts.load("recipes")
-    profile = PROFILES["full_dart_lossless"]
-    for name, method in (("tactile_shift", "tacvla"), ("no_gating_shift", "no_gating")):
+    profile = PROFILES[profile_name]
+    for name, method in pairs:
         recipe = recipes.RECIPES[name]
         assert recipe.method == method
         assert recipe.overrides == profile.model_overrides[method]

@@ -216,3 +216,26 @@ PROFILES["full_dart_lossless"] = dataclasses.replace(
         },
     },
 )
+# `full_lossless` with training-only camera dropout for the TacVLA family (beyond the paper;
+# `camera_blank_prob` in the README's deviations): each camera's frame black in a quarter of
+# the training samples. Chosen on validation seeds for T4 with the front camera blocked,
+# where `full_lossless`'s TacVLA solved 2 of 20 and the `camera_blank` recipe, the same
+# training but for the dropout, 14, 3 and 12 at training seeds 0-2 (its raw weights at
+# 6,000 steps; nominal 12, 2, 13 against 14; `results/learning/camera_blank_ema_t4*/`).
+# The baselines keep their published recipes.
+PROFILES["full_lossless_camera_blank"] = dataclasses.replace(
+    PROFILES["full_lossless"],
+    name="full_lossless_camera_blank",
+    note=(
+        "`full_lossless` with the TacVLA family's camera frames each replaced by a black "
+        "one in a quarter of the training samples (the same seeds, expert, budget and "
+        "evaluation)."
+    ),
+    model_overrides={
+        **PROFILES["full_lossless"].model_overrides,
+        **{
+            m: (*PROFILES["full_lossless"].model_overrides[m], "camera_blank_prob=0.25")
+            for m in TACVLA_FAMILY
+        },
+    },
+)
