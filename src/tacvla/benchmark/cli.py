@@ -24,7 +24,8 @@ class BenchmarkArgs:
     profile: str = "quick"
     """micro (tests), quick (the README's first command), full, or full on DART-style
     (full_dart), losslessly recorded (full_lossless) or both, with pad shifts
-    (full_dart_lossless), demonstrations."""
+    (full_dart_lossless), demonstrations; full_lossless_camera_blank adds camera dropout
+    for the TacVLA family."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None
