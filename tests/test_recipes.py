@@ -50,13 +50,17 @@ def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_pat
     assert plain == recipes.Variant() and blocked.condition == "block_camera"
     assert recipes.eval_dir(Path("run"), 1500, blocked).name == "eval_step001500_block_camera"
     assert blocked.label("camera_blank") == "camera_blank (block camera)"
-    # the camera-dropout recipes differ from their method's full-profile recipe by it alone
-    for method in ("tacvla", "no_tactile", "no_gating"):
-        recipe = "camera_blank" if method == "tacvla" else f"camera_blank_{method}"
-        dropout, full = recipes.RECIPES[recipe], recipes.RECIPES[method]
-        assert dropout.method == method
-        assert dropout.overrides == (*full.overrides, "camera_blank_prob=0.25")
-        assert recipes.replace(dropout, overrides=full.overrides, note=full.note) == full
+    # the camera-dropout recipes differ from the recipe they extend by it alone
+    for recipe, base in (
+        ("camera_blank", "tacvla"),
+        ("camera_blank_no_tactile", "no_tactile"),
+        ("camera_blank_no_gating", "no_gating"),
+        ("tactile_shift_camera_blank", "tactile_shift"),
+    ):
+        dropout, without = recipes.RECIPES[recipe], recipes.RECIPES[base]
+        assert dropout.method == without.method
+        assert dropout.overrides == (*without.overrides, "camera_blank_prob=0.25")
+        assert recipes.replace(dropout, overrides=without.overrides, note=without.note) == without
 
 
 def test_a_run_records_the_demonstrations_it_trained_on_and_the_report_names_them(tmp_path):
