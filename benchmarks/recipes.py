@@ -323,6 +323,17 @@ RECIPES |= {
 }
 
 
+# Against T3's curves still rising at the end of the 6,000-step schedule (`tactile_shift_ema` on
+# DART lossless shaft rotation, three training seeds: 0, 0, 1 and 0, 0, 2 of 20 at 3,000-4,500
+# steps, 4, 0, 4 at 6,000; results/learning/dart_lossless_t3_ema*/): the same run on twice
+# the schedule, the cosine decaying over 12,000 steps.
+RECIPES["tactile_shift_ema_12k"] = replace(
+    RECIPES["tactile_shift_ema"],
+    steps=2 * RECIPES["tactile_shift_ema"].steps,
+    note="tactile_shift_ema trained 12,000 steps (about 128 epochs) instead of 6,000",
+)
+
+
 @dataclass(frozen=True)
 class Args:
     stage: tyro.conf.Positional[str]

@@ -159,3 +159,10 @@ def test_the_report_gives_the_raw_weights_their_own_row_without_the_averages_fit
     rows = (tmp_path / "out" / "results.md").read_text().splitlines()
     assert "| tactile_shift_ema | press_clip | 6000 | 3/4 75% [30, 95] | 0.25 / 0.50 |" in rows
     assert "| tactile_shift_ema (raw weights) | press_clip | 6000 | 1/4 25% [5, 70] | - |" in rows
+
+
+def test_the_long_schedule_recipe_is_its_base_run_on_twice_the_steps():
+    recipes = benchmark_scripts.load("recipes")
+    long, base = recipes.RECIPES["tactile_shift_ema_12k"], recipes.RECIPES["tactile_shift_ema"]
+    assert long.steps == 2 * base.steps == 12000
+    assert recipes.replace(long, steps=base.steps, note=base.note) == base
