@@ -249,6 +249,13 @@ RECIPES["camera_blank"] = _full_tacvla_with(
     "the full profile's tacvla with each training sample's frame of each camera replaced "
     "by a black one with probability 0.25",
 )
+# Against the approach the dropout broke at one of three training seeds on T4 (seed 1: 3 of 20
+# blocked, 2 nominal; without dropout 15 nominal; results/diagnosis/trace_camera_blank_seeds_t4.md):
+# the same dropout at 0.1, both cameras black together in 1% of samples instead of 6%.
+RECIPES["camera_blank_0.1"] = _full_tacvla_with(
+    "camera_blank_prob=0.1",
+    "camera_blank at probability 0.1 per camera instead of 0.25",
+)
 RECIPES["camera_blank_no_tactile"] = replace(
     RECIPES["camera_blank"],
     method="no_tactile",

@@ -51,15 +51,16 @@ def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_pat
     assert recipes.eval_dir(Path("run"), 1500, blocked).name == "eval_step001500_block_camera"
     assert blocked.label("camera_blank") == "camera_blank (block camera)"
     # the camera-dropout recipes differ from the recipe they extend by it alone
-    for recipe, base in (
-        ("camera_blank", "tacvla"),
-        ("camera_blank_no_tactile", "no_tactile"),
-        ("camera_blank_no_gating", "no_gating"),
-        ("tactile_shift_camera_blank", "tactile_shift"),
+    for recipe, base, prob in (
+        ("camera_blank", "tacvla", 0.25),
+        ("camera_blank_0.1", "tacvla", 0.1),
+        ("camera_blank_no_tactile", "no_tactile", 0.25),
+        ("camera_blank_no_gating", "no_gating", 0.25),
+        ("tactile_shift_camera_blank", "tactile_shift", 0.25),
     ):
         dropout, without = recipes.RECIPES[recipe], recipes.RECIPES[base]
         assert dropout.method == without.method
-        assert dropout.overrides == (*without.overrides, "camera_blank_prob=0.25")
+        assert dropout.overrides == (*without.overrides, f"camera_blank_prob={prob}")
         assert recipes.replace(dropout, overrides=without.overrides, note=without.note) == without
 
 
