@@ -78,6 +78,11 @@ RECIPES: dict[str, Recipe] = {
     "privileged_mlp": Recipe(
         "privileged_mlp", note="object pose + state + tactile, MLP: the data's upper bound"
     ),
+    # T3's rung 1 (privileged_mlp: 0, 6, 0 of 20 at 1,000-3,000 steps) on four times the
+    # steps: is its ceiling the training or the data and the action interface?
+    "privileged_mlp_12k": Recipe(
+        "privileged_mlp", note="privileged_mlp trained 12,000 steps instead of 3,000", steps=12000
+    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),
