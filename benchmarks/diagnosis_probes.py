@@ -32,6 +32,11 @@ evaluation seeds) with policies trained by `benchmarks/recipes.py` (per task, 50
   x, y or z, on `expert_offset_seeds` validation seeds: how far from the object's centre a
   grasp may land and the task still be solved by what follows it (success, lock opened).
   Reads no policy: it bounds the precision the mechanism demands.
+- `controller_lag`: how far the controller's target pose, which every action moves (an
+  action's position is a delta of the target, not of the end effector), is from the end
+  effector the state reports, per phase of the scripted expert, over `replay_episodes`
+  demonstration seeds with the expert's own motion: the part of each recorded action a
+  policy that sees one frame cannot observe. Reads no policy.
 - `localization`: how precisely the frozen EfficientNet-Lite0 tower's stride-16 cells of
   both cameras locate the object relative to the gripper before the first grasp, read out
   linearly (ridge regression; its penalty chosen on the last fifth of the training
@@ -282,6 +287,31 @@ def expert_offsets(args: Args, task: str) -> dict[str, Any]:
                 "grasp_dz_mm": _median_mm([t.grasp_dz for t in held]),
             }
     return rows
+
+
+def controller_lag(args: Args, task: str) -> dict[str, Any]:
+    env = make_env(task, image_size=32)
+    expert = make_demonstrator(env)
+    lag_mm: dict[str, list[float]] = {}
+    for seed in range(args.replay_episodes):  # demonstration seeds
+        observation, _ = env.reset(seed=seed)
+        expert.reset(seed)
+        done = False
+        while not done:
+            robot = env.unwrapped
+            lag = np.linalg.norm(robot.target_pos - robot.ee_pos()) * 1000
+            lag_mm.setdefault(expert.phase, []).append(float(lag))
+            observation, _, terminated, truncated, _ = env.step(expert.act(observation))
+            done = terminated or truncated
+    env.close()
+    return {
+        phase: {
+            "steps": len(values),
+            "median_mm": round(float(np.median(values)), 1),
+            "p90_mm": round(float(np.percentile(values, 90)), 1),
+        }
+        for phase, values in lag_mm.items()
+    }
 
 
 def _median_mm(values: list[float]) -> float | None:
@@ -758,6 +788,7 @@ def main() -> None:
         "dp_samplers": lambda task: dp_samplers(args, task),
         "grasp_offsets": lambda task: grasp_offsets(args, task),
         "expert_offsets": lambda task: expert_offsets(args, task),
+        "controller_lag": lambda task: controller_lag(args, task),
         "localization": lambda task: localization(args, task),
         "localization_rollout": lambda task: localization_rollout(args, task),
         "codec_rollout": lambda task: codec_rollout(args, task),

@@ -127,3 +127,13 @@ def test_the_noise_probe_replaces_the_noise_the_chunk_policy_passes():
     scaled = probes._scaled_sample(sample, None, shape, 2.0, "obs", None, num_steps=10)
     assert torch.equal(zero, torch.zeros(shape))
     assert 1.8 < float(scaled.std()) < 2.2
+
+
+def test_the_controller_lag_is_large_while_the_expert_moves_and_small_while_it_grasps():
+    probes = benchmark_scripts.load("diagnosis_probes")
+    lag = probes.controller_lag(probes.Args(replay_episodes=1), "slide_pull")
+    assert {"approach", "descend", "grasp"} <= set(lag)
+    assert sum(row["steps"] for row in lag.values()) > 40  # one whole demonstration
+    # the target leads the moving arm by millimetres and settles on it once the arm waits
+    assert lag["approach"]["median_mm"] > 3.0
+    assert lag["grasp"]["median_mm"] < lag["descend"]["median_mm"]
