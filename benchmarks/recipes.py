@@ -295,15 +295,6 @@ RECIPES["tactile_shift"] = _full_tacvla_with(
     "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
     "rows up or down",
 )
-# Camera dropout for the tasks whose recipe already shifts the pad (`full_dart_lossless`, T1-T3):
-# both training-only augmentations at once. Its no-tactile counterpart is
-# `camera_blank_no_tactile`, the shifts being a no-op without tactile tokens.
-RECIPES["tactile_shift_camera_blank"] = replace(
-    RECIPES["tactile_shift"],
-    overrides=(*RECIPES["tactile_shift"].overrides, "camera_blank_prob=0.25"),
-    note="tactile_shift with camera_blank's dropout (each camera's frame black in a quarter "
-    "of the training samples)",
-)
 # The third variant of the family: the `full_dart_lossless` profile's no_gating (pad shifts,
 # no contact gate).
 RECIPES["no_gating_shift"] = replace(

@@ -56,7 +56,6 @@ def test_a_condition_variant_rolls_the_snapshot_out_under_that_condition(tmp_pat
         ("camera_blank_0.1", "tacvla", 0.1),
         ("camera_blank_no_tactile", "no_tactile", 0.25),
         ("camera_blank_no_gating", "no_gating", 0.25),
-        ("tactile_shift_camera_blank", "tactile_shift", 0.25),
     ):
         dropout, without = recipes.RECIPES[recipe], recipes.RECIPES[base]
         assert dropout.method == without.method
