@@ -291,14 +291,13 @@ def expert_offsets(args: Args, task: str) -> dict[str, Any]:
 
 def controller_lag(args: Args, task: str) -> dict[str, Any]:
     env = make_env(task, image_size=32)
-    expert = make_demonstrator(env)
+    robot, expert = env.unwrapped, make_demonstrator(env)
     lag_mm: dict[str, list[float]] = {}
     for seed in range(args.replay_episodes):  # demonstration seeds
         observation, _ = env.reset(seed=seed)
         expert.reset(seed)
         done = False
         while not done:
-            robot = env.unwrapped
             lag = np.linalg.norm(robot.target_pos - robot.ee_pos()) * 1000
             lag_mm.setdefault(expert.phase, []).append(float(lag))
             observation, _, terminated, truncated, _ = env.step(expert.act(observation))
