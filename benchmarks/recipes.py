@@ -83,13 +83,6 @@ RECIPES: dict[str, Recipe] = {
     "privileged_mlp_12k": Recipe(
         "privileged_mlp", note="privileged_mlp trained 12,000 steps instead of 3,000", steps=12000
     ),
-    # The counter-experiment on the controller's target: the same MLP blind to the commanded
-    # pose the state ends with (the state before it had it), on the same demonstrations.
-    "privileged_mlp_no_command": Recipe(
-        "privileged_mlp",
-        ("state_dims=17",),
-        "privileged_mlp reading the state without its last six values, the commanded pose",
-    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),

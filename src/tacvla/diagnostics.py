@@ -38,9 +38,6 @@ class PrivilegedMLPConfig:
     # matching and its sampler cost from what TacVLA's transformer costs.
     objective: Literal["mse", "flow"] = "mse"
     time_dim: int = 32  # sin-cos flow-time features ("flow" only)
-    # Read only the first `state_dims` state values (None: all of them). 17 drops the
-    # simulator's commanded pose (`sim.STATE_NAMES`), which asks how much it explains.
-    state_dims: int | None = None
 
 
 class PrivilegedMLP(nn.Module):
@@ -58,10 +55,7 @@ class PrivilegedMLP(nn.Module):
         self.tactile_normalizer = Normalizer(keys.TACTILE, stats, "quantile", reduce=True)
         self.action_normalizer = Normalizer(keys.ACTION, stats, "quantile")
         self.action_dim = self.action_normalizer.dim
-        state_dim = self.state_normalizer.dim
-        if config.state_dims is not None and not 0 < config.state_dims <= state_dim:
-            raise ValueError(f"state_dims: expected 1 to {state_dim}, got {config.state_dims}")
-        inputs = (config.state_dims or state_dim) + self.pose_normalizer.dim
+        inputs = self.state_normalizer.dim + self.pose_normalizer.dim
         inputs += int(np.prod(keys.TACTILE_SHAPE))
         self.chunk_size = config.action_horizon * self.action_dim
         if config.objective == "flow":
@@ -79,11 +73,9 @@ class PrivilegedMLP(nn.Module):
         return self.action_normalizer.offset.device
 
     def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """(B, S + E + 120) normalized state (its first `state_dims` values), pose and
-        tactile map."""
+        """(B, S + E + 120) normalized state, pose and tactile map."""
         device = self.device
         state = self.state_normalizer.normalize(as_tensor(batch, keys.STATE, device).float())
-        state = state[..., : self.config.state_dims]
         pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
         tactile = self.tactile_normalizer.normalize(as_tensor(batch, keys.TACTILE, device))
         return torch.cat(

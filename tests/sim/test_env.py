@@ -33,18 +33,6 @@ def test_observation_spec(env_cache, task):
     assert not info["success"]
 
 
-def test_the_state_ends_with_the_commanded_pose_relative_to_the_measured_one(env_cache):
-    env, _ = env_cache("tight_shaft")
-    obs, _ = env.reset(seed=0)
-    np.testing.assert_allclose(obs[keys.STATE][-6:], 0.0, atol=1e-6)  # target = pose
-    obs, *_ = env.step(np.array([0.03, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0]))
-    commanded = obs[keys.STATE][-6:]
-    np.testing.assert_allclose(commanded[:3], env.target_pos - env.ee_pos(), atol=1e-6)
-    # The arm lags its target: the target stays ahead, along +x and turned about +z.
-    assert 1e-3 < commanded[0] < 0.03 and abs(commanded[1]) < commanded[0]
-    assert 1e-3 < commanded[5] < 0.2 and np.all(np.abs(commanded[3:5]) < commanded[5])
-
-
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_same_seed_same_episode(task):
     def rollout():

@@ -9,11 +9,10 @@ clipped, NaN or inf raise ValueError):
           force that grows with the command (a weak grip is a low command).
 The deltas move a target pose that the controller tracks at physics rate; the target is
 kept within 4 cm of the real pose so pushing against an obstacle saturates instead of
-winding up. The state ends with that target relative to the measured pose (what a robot's
-Cartesian controller knows of its own command), since the next action depends on it.
+winding up.
 
 Observation (keys from `tacvla.keys`): both camera images (H, W, 3) uint8, the tactile map
-(15, 8) float32 counts, the state (23,) float32 named by STATE_NAMES, the prompt, and the
+(15, 8) float32 counts, the state (17,) float32 named by STATE_NAMES, the prompt, and the
 point cloud (512, 3) float32 when `point_cloud=True`. Privileged state is observed only
 with `privileged=True` (`keys.ENVIRONMENT_STATE`: the object's pose, for recording and
 for diagnostic policies; no benchmarked method reads it); `info` carries `success`,
@@ -32,7 +31,7 @@ from tacvla import keys
 from tacvla.contact_rule import ContactRule
 from tacvla.sim import point_cloud as cloud
 from tacvla.sim import scene
-from tacvla.sim.controller import DOWN_ROTATION, READY_Q, CartesianController, rotation_error
+from tacvla.sim.controller import DOWN_ROTATION, READY_Q, CartesianController
 from tacvla.sim.perturbations import blank, get_condition
 from tacvla.sim.spaces import (
     ACTION_DIM,
@@ -281,15 +280,12 @@ class TacVLAEnv(gym.Env):
         if front_blocked:
             front = blank(front)
         wrist = self.task.wrist_view(self._image(scene.WRIST_CAMERA_NAME))
-        ee_pos, ee_rot = self.ee_pos(), self.ee_rot()
         state = np.concatenate(
             [
-                ee_pos,
-                rotation_6d(ee_rot),
+                self.ee_pos(),
+                rotation_6d(self.ee_rot()),
                 [self.controller.gripper_width(self.data)],
                 self.data.qpos[self.controller.arm_qpos],
-                self.target_pos - ee_pos,
-                rotation_error(self.target_rot, ee_rot),
             ]
         ).astype(np.float32)
         obs = {

@@ -3,12 +3,8 @@
 Action (7,): [0:3] end-effector delta position (world frame, m per step, each component
 clipped to +-MAX_DELTA_POS), [3:6] delta rotation (world-frame axis-angle, rad per step,
 clipped to +-MAX_DELTA_ROT), [6] gripper command in [0, 1] with 1 = fully closed.
-State (23,): end-effector position (3), orientation as the first two columns of its rotation
-matrix (6, continuous unlike Euler angles), gripper opening in m (1), arm joints in rad (7),
-and the controller's commanded pose relative to the measured one (6): the target position
-minus the end effector's (m) and the axis-angle from the measured orientation to the target
-(rad, world frame). The action moves that target, not the measured pose (`TacVLAEnv`), so
-without these six values the same observation can call for different actions.
+State (17,): end-effector position (3), orientation as the first two columns of its rotation
+matrix (6, continuous unlike Euler angles), gripper opening in m (1), arm joints in rad (7).
 """
 
 from __future__ import annotations
@@ -28,9 +24,6 @@ STATE_NAMES = (
     *(f"ee_rot6d_{i}" for i in range(6)),  # first two columns of the rotation matrix
     "gripper_width",
     *(f"joint{i}" for i in range(1, 8)),
-    # the commanded (target) pose minus the measured one: the controller's lag
-    *(f"target_d{axis}" for axis in "xyz"),
-    *(f"target_dr{axis}" for axis in "xyz"),
 )
 STATE_DIM = len(STATE_NAMES)
 # Privileged, for recording and diagnosis only: the object's position and 6-D rotation.
