@@ -158,34 +158,15 @@ def execute_steps(args: Args, task: str) -> dict[str, Any]:
 
 
 def noise_scale(args: Args, task: str, recipe: str) -> dict[str, Any]:
-    from tacvla.diagnostics import PrivilegedMLP
-
     method, model = load_exported(_policy_dir(args, recipe, task))
     policy = method.wrap(model)
     results: dict[str, Any] = {"policy": recipe}
-    for scale in args.noise_scales:
-        # The chunk policies sample without giving noise: patch in ours, scaled.
-        if isinstance(model, PrivilegedMLP):
-            model.sample_actions = functools.partial(  # type: ignore[method-assign]
-                PrivilegedMLP.sample_actions, model, noise_scale=scale
-            )
-        else:
-            shape = (1, model.config.action_horizon, model.config.max_action_dim)
-            model.sample = functools.partial(  # type: ignore[method-assign]
-                _scaled_sample, type(model).sample, model, shape, scale
-            )
+    for scale in args.noise_scales:  # both kinds of flow policy read the scale off their config
+        model.config = dataclasses.replace(model.config, sampling_noise_scale=scale)
         results[f"scale={scale}"] = _success(
             policy, method, task, method.execute_steps(model.config), args.episodes
         )
     return results
-
-
-def _scaled_sample(
-    sample: Any, model: Any, shape: tuple, scale: float, obs: Any, noise: Any = None, **kw: Any
-):
-    """`model.sample` with the flow started from `scale` * N(0, I): the chunk policy passes
-    `noise` only when its caller gave one (None in a rollout), which this replaces."""
-    return sample(model, obs, scale * torch.randn(shape), **kw)
 
 
 def grip_modes(args: Args, task: str) -> dict[str, Any]:

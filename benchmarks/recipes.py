@@ -87,6 +87,7 @@ RECIPES: dict[str, Recipe] = {
         "privileged_mlp",
         ("objective=flow",),
         "privileged_mlp trained by TacVLA's flow matching and sampled as TacVLA samples",
+        eval_noise_scales=(0.0,),
     ),
     "privileged_tacvla": Recipe(
         "tacvla_privileged",

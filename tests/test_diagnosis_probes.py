@@ -114,21 +114,6 @@ def test_codec_frames_carry_the_recorders_artefacts_and_nothing_else(tmp_path):
         assert 1 < gap < 100  # coded: changed, yet the same picture
 
 
-def test_the_noise_probe_replaces_the_noise_the_chunk_policy_passes():
-    probes = benchmark_scripts.load("diagnosis_probes")
-
-    def sample(model, obs, noise, num_steps=None):  # what the probe wraps: returns the start
-        return noise
-
-    shape = (1, 50, 8)
-    torch.manual_seed(0)
-    # The chunk policy calls `model.sample(obs, noise, num_steps=...)`, noise None in rollouts.
-    zero = probes._scaled_sample(sample, None, shape, 0.0, "obs", None, num_steps=10)
-    scaled = probes._scaled_sample(sample, None, shape, 2.0, "obs", None, num_steps=10)
-    assert torch.equal(zero, torch.zeros(shape))
-    assert 1.8 < float(scaled.std()) < 2.2
-
-
 def test_the_controller_lag_is_large_while_the_expert_moves_and_small_while_it_grasps():
     probes = benchmark_scripts.load("diagnosis_probes")
     lag = probes.controller_lag(probes.Args(replay_episodes=1), "slide_pull")

@@ -4,6 +4,7 @@ the policy an environment that observes the pose."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -104,8 +105,28 @@ def test_flow_objective_trains_and_samples_like_tacvla(recorded):
         loss.backward()
         optimizer.step()
     assert loss_at_fixed_noise() < 0.7 * before
-    still = model.sample_actions(batch, noise_scale=0.0)
-    assert still.shape == (16, 10, 7) and torch.equal(
-        still, model.sample_actions(batch, noise_scale=0.0)
-    )
     assert not torch.equal(model.sample_actions(batch), model.sample_actions(batch))
+    model.config = dataclasses.replace(model.config, sampling_noise_scale=0.0)
+    still = model.sample_actions(batch)
+    assert still.shape == (16, 10, 7) and torch.equal(still, model.sample_actions(batch))
+
+
+def test_evaluation_sets_the_flow_noise_a_saved_privileged_policy_starts_from(recorded, tmp_path):
+    from tacvla.diagnostics import build_privileged_mlp
+    from tacvla.methods import get_method
+
+    data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
+    frame = {k: v.numpy() for k, v in data[0].items() if k in (keys.STATE, keys.TACTILE,
+             keys.ENVIRONMENT_STATE)}  # fmt: skip
+    model = build_privileged_mlp("default", data.stats, objective="flow", hidden_dim=32)
+    get_method("privileged_mlp").export(model, tmp_path / "policy")
+
+    def two_chunks(scale):
+        policy = PolicySource(checkpoint=str(tmp_path / "policy"), sampling_noise_scale=scale)
+        chunk_policy = policy.open()[0]
+        return [chunk_policy.infer(frame)["actions"] for _ in range(2)]
+
+    first, second = two_chunks(0.0)
+    np.testing.assert_array_equal(first, second)  # from zero noise: deterministic
+    first, second = two_chunks(None)  # as trained, from N(0, I)
+    assert np.abs(first - second).max() > 1e-4

@@ -38,6 +38,9 @@ class PrivilegedMLPConfig:
     # matching and its sampler cost from what TacVLA's transformer costs.
     objective: Literal["mse", "flow"] = "mse"
     time_dim: int = 32  # sin-cos flow-time features ("flow" only)
+    # "flow": sampling starts from this x N(0, I); 1 is as trained, 0 is what the benchmark's
+    # TacVLA family samples from (`ModelConfig.sampling_noise_scale`). Evaluation can set it.
+    sampling_noise_scale: float = 1.0
 
 
 class PrivilegedMLP(nn.Module):
@@ -108,15 +111,13 @@ class PrivilegedMLP(nn.Module):
         return (error * valid).sum() / valid.sum().clamp_min(1)
 
     @torch.no_grad()
-    def sample_actions(
-        self, batch: Mapping[str, Any], steps: int = 10, noise_scale: float = 1.0
-    ) -> torch.Tensor:
-        """(B, H, A) chunks; "flow" starts from `noise_scale * N(0, I)` (1: as trained)."""
+    def sample_actions(self, batch: Mapping[str, Any], steps: int = 10) -> torch.Tensor:
+        """(B, H, A) chunks; "flow" starts from `config.sampling_noise_scale * N(0, I)`."""
         features = self._features(batch)
         if self.config.objective == "mse":
             return self.action_normalizer.unnormalize(self._head(features))
         shape = (len(features), self.config.action_horizon, self.action_dim)
-        x = noise_scale * torch.randn(shape)
+        x = self.config.sampling_noise_scale * torch.randn(shape)
         for i in range(steps):  # Euler from t = 1 (noise) to t = 0, as TacVLA samples
             time = torch.full((len(features),), 1.0 - i / steps)
             x = x - self._head(features, x, time) / steps

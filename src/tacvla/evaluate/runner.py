@@ -13,6 +13,7 @@ job of an evaluation that reaches it. One worker runs in this process, with the 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -74,7 +75,9 @@ class PolicySource:
                 raise ValueError(
                     f"sampling noise scale must be >= 0, got {self.sampling_noise_scale}"
                 )
-            model.config = model.config.replace(sampling_noise_scale=self.sampling_noise_scale)
+            model.config = dataclasses.replace(
+                model.config, sampling_noise_scale=self.sampling_noise_scale
+            )
         needs = EnvNeeds(method.point_cloud, method.environment_state)
         return method.wrap(model), method.name, method.execute_steps(model.config), needs
 
