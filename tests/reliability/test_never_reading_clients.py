@@ -53,7 +53,10 @@ def _rss_mib(pid: int) -> float:
 
 
 def _attack(url: str, payload: bytes, stop: threading.Event) -> None:
-    ws = connect(url, max_size=None)
+    # No keepalive: an attacker's connection outlives its test (its receiving thread stays
+    # blocked after the raw close below), and keepalive pings draw from the global `random`
+    # while later tests run, which hypothesis reports as a HypothesisDeprecationWarning.
+    ws = connect(url, max_size=None, ping_interval=None)
     ws.socket.settimeout(0.5)  # a send held by backpressure gives up instead of blocking
     try:
         for _ in range(MESSAGES):
