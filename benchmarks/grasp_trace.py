@@ -7,7 +7,8 @@ Prints one row every `--every` control steps for the expert, then for the policy
 gripper's horizontal distance to the object (mm), its height above it (mm), the gripper
 command, whether both pads hold the object, whether the task's lock is open and whether the
 object is off its mount (privileged simulator state), the hand's height in the world frame
-(mm) and the tactile pad's summed reading (what the policy feels). A seed below
+(mm), the tactile pad's summed reading (what the policy feels), and the hand's and the
+object's yaw about world z (degrees; T3's twist unlocks at 85). A seed below
 1,000,000 is a demonstration seed (the policy may have trained on it); from 1,000,000 on it
 is an evaluation seed. This is how the README's "closes 3-4 cm beside the object" was read.
 
@@ -40,7 +41,7 @@ import torch
 import tyro
 
 from tacvla import keys
-from tacvla.evaluate.grasp import GraspTrace, trace_grasp
+from tacvla.evaluate.grasp import GraspTrace, hand_yaw, object_yaw, trace_grasp
 from tacvla.methods import load_exported
 from tacvla.model.tactile import shift_rows
 from tacvla.serve.broker import ActionChunkBroker
@@ -140,7 +141,8 @@ def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> s
         f"{who:<7} {step:>4} {np.linalg.norm(hand[:2] - obj[:2]) * 1000:>8.1f} "
         f"{(hand[2] - obj[2]) * 1000:>8.1f} {action[6]:>6.2f} {env.object_in_hand()!s:>5} "
         f"{env.task.unlocked(env.data)!s:>8} {env.task.released(env.data)!s:>5} "
-        f"{hand[2] * 1000:>6.0f} {obs[keys.TACTILE].sum():>7.0f}"
+        f"{hand[2] * 1000:>6.0f} {obs[keys.TACTILE].sum():>7.0f} "
+        f"{np.rad2deg(hand_yaw(env)):>8.1f} {np.rad2deg(object_yaw(env)):>7.1f}"
     )
 
 
@@ -237,7 +239,8 @@ def trace(args: Args) -> None:
         summarize(args, method, policy, steps, prompt)
         return
     print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5} "
-          f"{'unlocked':>8} {'off':>5} {'z mm':>6} {'tactile':>7}")  # fmt: skip
+          f"{'unlocked':>8} {'off':>5} {'z mm':>6} {'tactile':>7} {'hand deg':>8} "
+          f"{'obj deg':>7}")  # fmt: skip
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)

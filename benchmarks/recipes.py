@@ -83,6 +83,15 @@ RECIPES: dict[str, Recipe] = {
     "privileged_mlp_12k": Recipe(
         "privileged_mlp", note="privileged_mlp trained 12,000 steps instead of 3,000", steps=12000
     ),
+    # T3's rung 1 pulls with the object short of the unlock angle once the hand has turned
+    # past the expert's (results/diagnosis/privileged_t3_plain/): does it time the pull on
+    # its hand's yaw, which follows the object's twist in every demonstration, rather than
+    # on the twist itself? The same MLP without the hand's orientation or the arm's joints.
+    "privileged_mlp_hand_position": Recipe(
+        "privileged_mlp",
+        ('state_names=["ee_x","ee_y","ee_z","gripper_width"]',),
+        "privileged_mlp reading the hand's position and opening, not its orientation or joints",
+    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),

@@ -130,3 +130,29 @@ def test_evaluation_sets_the_flow_noise_a_saved_privileged_policy_starts_from(re
     np.testing.assert_array_equal(first, second)  # from zero noise: deterministic
     first, second = two_chunks(None)  # as trained, from N(0, I)
     assert np.abs(first - second).max() > 1e-4
+
+
+def test_a_privileged_mlp_reads_only_the_state_values_it_names(recorded, tmp_path):
+    from tacvla.diagnostics import PrivilegedChunkPolicy, build_privileged_mlp
+    from tacvla.methods import get_method
+    from tacvla.sim import STATE_NAMES
+
+    data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
+    frame = {k: v.numpy() for k, v in data[0].items() if k in (keys.STATE, keys.TACTILE,
+             keys.ENVIRONMENT_STATE)}  # fmt: skip
+    names = ["ee_x", "ee_y", "ee_z", "gripper_width"]  # a list, as a JSON override gives it
+    model = build_privileged_mlp("default", data.stats, state_names=names, hidden_dim=32)
+    get_method("privileged_mlp").export(model, tmp_path / "policy")
+    policy = PrivilegedChunkPolicy(get_method("privileged_mlp").load(tmp_path / "policy"))
+    chunk = policy.infer(frame)["actions"]
+
+    def moved(name):
+        state = frame[keys.STATE].copy()
+        state[STATE_NAMES.index(name)] += 0.3
+        return policy.infer({**frame, keys.STATE: state})["actions"]
+
+    np.testing.assert_array_equal(moved("ee_rot6d_0"), chunk)  # the hand's rotation: unread
+    np.testing.assert_array_equal(moved("joint4"), chunk)
+    assert np.abs(moved("ee_z") - chunk).max() > 1e-4
+    with pytest.raises(ValueError, match="state_names"):
+        build_privileged_mlp("default", data.stats, state_names=["ee_yaw"])

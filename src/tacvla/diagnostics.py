@@ -25,6 +25,7 @@ from tacvla.interface import InferResult
 from tacvla.model.normalize import Normalizer
 from tacvla.model.policy import TacVLAPolicyModel, sincos_time_embedding
 from tacvla.model.preprocess import as_tensor
+from tacvla.sim.spaces import STATE_NAMES
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,18 @@ class PrivilegedMLPConfig:
     # "flow": sampling starts from this x N(0, I); 1 is as trained, 0 is what the benchmark's
     # TacVLA family samples from (`ModelConfig.sampling_noise_scale`). Evaluation can set it.
     sampling_noise_scale: float = 1.0
+    # The robot-state values the MLP reads, by `tacvla.sim.STATE_NAMES` (None: all 17): a
+    # probe of which inputs a policy keys its decisions on (the whole state is still fed).
+    state_names: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.state_names is None:
+            return
+        names = tuple(self.state_names)  # JSON gives a list
+        unknown = sorted(set(names) - set(STATE_NAMES))
+        if not names or unknown:
+            raise ValueError(f"state_names: a non-empty subset of {STATE_NAMES}, not {names}")
+        object.__setattr__(self, "state_names", names)
 
 
 class PrivilegedMLP(nn.Module):
@@ -58,7 +71,9 @@ class PrivilegedMLP(nn.Module):
         self.tactile_normalizer = Normalizer(keys.TACTILE, stats, "quantile", reduce=True)
         self.action_normalizer = Normalizer(keys.ACTION, stats, "quantile")
         self.action_dim = self.action_normalizer.dim
-        inputs = self.state_normalizer.dim + self.pose_normalizer.dim
+        names = config.state_names or STATE_NAMES
+        self.state_columns = [STATE_NAMES.index(name) for name in names]
+        inputs = len(self.state_columns) + self.pose_normalizer.dim
         inputs += int(np.prod(keys.TACTILE_SHAPE))
         self.chunk_size = config.action_horizon * self.action_dim
         if config.objective == "flow":
@@ -76,9 +91,10 @@ class PrivilegedMLP(nn.Module):
         return self.action_normalizer.offset.device
 
     def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """(B, S + E + 120) normalized state, pose and tactile map."""
+        """(B, S + E + 120) normalized state (the configured values), pose and tactile map."""
         device = self.device
         state = self.state_normalizer.normalize(as_tensor(batch, keys.STATE, device).float())
+        state = state[:, self.state_columns]
         pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
         tactile = self.tactile_normalizer.normalize(as_tensor(batch, keys.TACTILE, device))
         return torch.cat(

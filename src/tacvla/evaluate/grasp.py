@@ -49,7 +49,7 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
     episode ends, recording its `GraspTrace`."""
     trace, done = GraspTrace(), False
     obs, info = env.reset(seed=seed)
-    object_yaw, hand_yaw = _object_yaw(env), np.nan
+    object_start, hand_start = object_yaw(env), np.nan
     while not done:
         action = np.asarray(act(obs))
         letting_go = action[6] < OPEN_COMMAND and env.object_in_hand()
@@ -64,12 +64,12 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             if trace.held == 0:
                 gap = env.ee_pos() - env.task.object_pos(env.data)
                 trace.grasp_xy, trace.grasp_dz = float(np.linalg.norm(gap[:2])), float(gap[2])
-                hand_yaw = _yaw(env.ee_rot())
+                hand_start = hand_yaw(env)
             trace.held += 1
-            trace.hand_turn = max(trace.hand_turn, _turn(_yaw(env.ee_rot()), hand_yaw))
+            trace.hand_turn = max(trace.hand_turn, _turn(hand_yaw(env), hand_start))
             trace.max_grip = max(trace.max_grip, float(action[6]))
             trace.unlocked += env.task.unlocked(env.data)
-        trace.object_turn = max(trace.object_turn, _turn(_object_yaw(env), object_yaw))
+        trace.object_turn = max(trace.object_turn, _turn(object_yaw(env), object_start))
         trace.off_mount |= env.task.released(env.data)
         if trace.off_mount:
             gap = np.linalg.norm(env.task.object_pos(env.data)[:2] - BOWL_CENTER[:2])
@@ -89,7 +89,13 @@ def _yaw(rotation: np.ndarray) -> float:
     return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
 
 
-def _object_yaw(env: Any) -> float:
+def hand_yaw(env: Any) -> float:
+    """The hand's yaw about world z, rad."""
+    return _yaw(env.ee_rot())
+
+
+def object_yaw(env: Any) -> float:
+    """The object's yaw about world z, rad (T3: the twist plus the mount's)."""
     return _yaw(env.data.xmat[env.task.ids["object"]].reshape(3, 3))
 
 
