@@ -92,6 +92,13 @@ RECIPES: dict[str, Recipe] = {
         ('state_names=["ee_x","ee_y","ee_z","gripper_width"]',),
         "privileged_mlp reading the hand's position and opening, not its orientation or joints",
     ),
+    # Or is one frame too little to time the pull? The expert waits on the twist while the
+    # object creeps under a hand already at its turn; DP3, which sees two frames, solves T3.
+    "privileged_mlp_history": Recipe(
+        "privileged_mlp",
+        ("n_obs_steps=2",),
+        "privileged_mlp reading the last two frames (velocities), as the baselines read them",
+    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),

@@ -156,3 +156,28 @@ def test_a_privileged_mlp_reads_only_the_state_values_it_names(recorded, tmp_pat
     assert np.abs(moved("ee_z") - chunk).max() > 1e-4
     with pytest.raises(ValueError, match="state_names"):
         build_privileged_mlp("default", data.stats, state_names=["ee_yaw"])
+
+
+def test_a_two_frame_privileged_mlp_trains_on_histories_and_reads_the_frame_before(
+    recorded, tmp_path
+):
+    out = tmp_path / "train"
+    config = TrainConfig(method="privileged_mlp", datasets=(str(recorded),), output_dir=str(out),
+                         steps=2, batch_size=4, warmup_steps=1,
+                         model_override=("hidden_dim=32", "depth=1", "n_obs_steps=2"))  # fmt: skip
+    train_on_datasets(config)
+    method, model = load_exported(out / "policy")
+    assert method.data_spec(model.config).n_obs_steps == 2
+    data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
+    first, later = (
+        {k: data[i][k].numpy() for k in (keys.STATE, keys.TACTILE, keys.ENVIRONMENT_STATE)}
+        for i in (0, 30)
+    )
+    policy = method.wrap(model)
+    alone = policy.infer(later)["actions"]  # an episode's first frame: it is its own past
+    policy.reset()
+    policy.observe(first)
+    after_first = policy.infer(later)["actions"]
+    assert np.abs(after_first - alone).max() > 1e-5
+    policy.reset()
+    np.testing.assert_array_equal(policy.infer(later)["actions"], alone)  # reset forgets

@@ -10,6 +10,7 @@ fault, not perception.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -45,6 +46,9 @@ class PrivilegedMLPConfig:
     # The robot-state values the MLP reads, by `tacvla.sim.STATE_NAMES` (None: all 17): a
     # probe of which inputs a policy keys its decisions on (the whole state is still fed).
     state_names: tuple[str, ...] | None = None
+    # Frames of history in (the dataset and the chunk policy keep them): 2 gives the MLP the
+    # velocities one frame lacks, as Diffusion Policy's and DP3's two frames give them.
+    n_obs_steps: int = 1
 
     def __post_init__(self) -> None:
         if self.state_names is None:
@@ -74,7 +78,7 @@ class PrivilegedMLP(nn.Module):
         names = config.state_names or STATE_NAMES
         self.state_columns = [STATE_NAMES.index(name) for name in names]
         inputs = len(self.state_columns) + self.pose_normalizer.dim
-        inputs += int(np.prod(keys.TACTILE_SHAPE))
+        inputs = config.n_obs_steps * (inputs + int(np.prod(keys.TACTILE_SHAPE)))
         self.chunk_size = config.action_horizon * self.action_dim
         if config.objective == "flow":
             inputs += self.chunk_size + config.time_dim
@@ -91,15 +95,15 @@ class PrivilegedMLP(nn.Module):
         return self.action_normalizer.offset.device
 
     def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """(B, S + E + 120) normalized state (the configured values), pose and tactile map."""
+        """(B, T x (S + E + 120)): each of the T frames' normalized state (the configured
+        values), pose and tactile map; a batch of one frame has no T axis."""
         device = self.device
         state = self.state_normalizer.normalize(as_tensor(batch, keys.STATE, device).float())
-        state = state[:, self.state_columns]
-        pose = as_tensor(batch, keys.ENVIRONMENT_STATE, device).float()
+        pose = self.pose_normalizer.normalize(as_tensor(batch, keys.ENVIRONMENT_STATE, device))
         tactile = self.tactile_normalizer.normalize(as_tensor(batch, keys.TACTILE, device))
-        return torch.cat(
-            [state, self.pose_normalizer.normalize(pose), tactile.flatten(1).float()], dim=-1
-        )
+        frames = [state[..., self.state_columns], pose.float(), tactile.flatten(-2).float()]
+        features = torch.cat(frames, dim=-1)
+        return features if self.config.n_obs_steps == 1 else features.flatten(1)
 
     def _head(self, features: torch.Tensor, noisy=None, time=None) -> torch.Tensor:
         """(B, H, A): the chunk ("mse") or the flow's velocity at (noisy, time) ("flow")."""
@@ -141,10 +145,13 @@ class PrivilegedMLP(nn.Module):
 
 
 class PrivilegedChunkPolicy:
-    """`PrivilegedMLP` behind `interface.ChunkPolicy` (one raw frame in, one chunk out)."""
+    """`PrivilegedMLP` behind `interface.ChunkPolicy` (one raw frame in, one chunk out). With
+    `n_obs_steps` > 1 it keeps the last frames, `observe`d or inferred on, the first frame
+    of an episode standing in for the missing past (as the dataset repeats it)."""
 
     def __init__(self, model: PrivilegedMLP) -> None:
         self.model = model.eval()
+        self._history: deque[dict[str, np.ndarray]] = deque(maxlen=model.config.n_obs_steps)
 
     @property
     def metadata(self) -> dict[str, Any]:
@@ -156,19 +163,32 @@ class PrivilegedChunkPolicy:
         return {
             "action_horizon": self.model.config.action_horizon,
             "action_dim": self.model.action_dim,
+            "n_obs_steps": self.model.config.n_obs_steps,
             "observation_spec": spec,
             "method": "privileged_mlp",
         }
 
     def reset(self) -> None:
-        """Stateless."""
+        self._history.clear()
 
-    def infer(self, observation: Mapping[str, Any]) -> InferResult:
-        batch = {
-            key: np.asarray(observation[key])[None]
+    def observe(self, observation: Mapping[str, Any]) -> None:
+        """Add one frame to the history without inferring."""
+        frame = {
+            key: np.asarray(observation[key])
             for key in (keys.STATE, keys.ENVIRONMENT_STATE, keys.TACTILE)
             if key in observation
         }
+        if not self._history:  # episode start: the first frame stands in for the past
+            self._history.extend([frame] * (self.model.config.n_obs_steps - 1))
+        self._history.append(frame)
+
+    def infer(self, observation: Mapping[str, Any]) -> InferResult:
+        self.observe(observation)
+        frames = list(self._history)
+        if self.model.config.n_obs_steps == 1:
+            batch = {key: value[None] for key, value in frames[0].items()}
+        else:
+            batch = {key: np.stack([f[key] for f in frames])[None] for key in frames[-1]}
         chunk = self.model.sample_actions(batch)[0]  # (H, A)
         return {
             "actions": chunk.cpu().numpy().astype(np.float32),

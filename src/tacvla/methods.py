@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -428,6 +428,11 @@ def _load_privileged_mlp(directory: Path) -> PolicyModel:
     return load_privileged_mlp(directory)
 
 
+def _privileged_mlp_chunking(config: Any) -> Chunking:
+    # TacVLA's chunks and broker; the history is the config's (1 frame, as TacVLA's, unless set)
+    return replace(_tacvla_chunking(config), n_obs_steps=config.n_obs_steps)
+
+
 def _wrap_privileged_mlp(model: Any) -> ChunkPolicy:
     from tacvla.diagnostics import PrivilegedChunkPolicy
 
@@ -446,7 +451,7 @@ register(
         load=_load_privileged_mlp,
         wrap=_wrap_privileged_mlp,
         resolve_config=_privileged_mlp_config,
-        chunking=_tacvla_chunking,  # as TacVLA: the same chunks and broker
+        chunking=_privileged_mlp_chunking,
         environment_state=True,
         gates_on_contact=False,  # reads the tactile map, has no gate
     )
