@@ -99,6 +99,13 @@ RECIPES: dict[str, Recipe] = {
         ("n_obs_steps=2",),
         "privileged_mlp reading the last two frames (velocities), as the baselines read them",
     ),
+    # Or is it the regression? DP3 solves T3 from its cloud (14 of 20 in `full`), where the
+    # MLP, given the true pose, reaches 26 of 60: the same diffusion head on the pose.
+    "privileged_dp3": Recipe(
+        "dp3_privileged",
+        note="DP3 (dp3_small, its recipe) with the object pose in place of the point cloud",
+        steps=6000,
+    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),

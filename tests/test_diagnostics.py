@@ -18,7 +18,7 @@ from tacvla.data.collect import CollectConfig, collect
 from tacvla.data.dataset import ChunkDataset
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate
 from tacvla.evaluate.runner import EnvNeeds
-from tacvla.methods import load_exported
+from tacvla.methods import get_method, load_exported
 from tacvla.train import TrainConfig, train_on_datasets
 from tacvla.train.loop import snapshot_dir
 
@@ -113,7 +113,6 @@ def test_flow_objective_trains_and_samples_like_tacvla(recorded):
 
 def test_evaluation_sets_the_flow_noise_a_saved_privileged_policy_starts_from(recorded, tmp_path):
     from tacvla.diagnostics import build_privileged_mlp
-    from tacvla.methods import get_method
 
     data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
     frame = {k: v.numpy() for k, v in data[0].items() if k in (keys.STATE, keys.TACTILE,
@@ -134,7 +133,6 @@ def test_evaluation_sets_the_flow_noise_a_saved_privileged_policy_starts_from(re
 
 def test_a_privileged_mlp_reads_only_the_state_values_it_names(recorded, tmp_path):
     from tacvla.diagnostics import PrivilegedChunkPolicy, build_privileged_mlp
-    from tacvla.methods import get_method
     from tacvla.sim import STATE_NAMES
 
     data = ChunkDataset(recorded, action_horizon=10, include_environment_state=True)
@@ -181,3 +179,24 @@ def test_a_two_frame_privileged_mlp_trains_on_histories_and_reads_the_frame_befo
     assert np.abs(after_first - alone).max() > 1e-5
     policy.reset()
     np.testing.assert_array_equal(policy.infer(later)["actions"], alone)  # reset forgets
+
+
+def test_dp3_on_the_object_pose_trains_and_reads_the_pose_not_a_cloud(recorded, tmp_path):
+    out = tmp_path / "train"
+    small = ('unet.down_dims=[16,32]', "unet.step_embed_dim=16", "tactile.channels=4",
+             "tactile.feature_dim=8", "noise.inference_steps=2")  # fmt: skip
+    config = TrainConfig(method="dp3_privileged", datasets=(str(recorded),), output_dir=str(out),
+                         steps=2, batch_size=4, warmup_steps=1, model_override=small)  # fmt: skip
+    train_on_datasets(config)
+    source = PolicySource(checkpoint=str(out / "policy"))
+    policy, method_id, _, needs = source.open()
+    assert method_id == "dp3_privileged" and needs == EnvNeeds(environment_state=True)
+    data = ChunkDataset(recorded, action_horizon=16, include_environment_state=True)
+    frame = {k: data[0][k].numpy() for k in (keys.STATE, keys.TACTILE, keys.ENVIRONMENT_STATE)}
+    chunk = policy.infer(frame)["actions"]  # no point cloud asked for
+    assert chunk.shape == (16, 7)
+    policy.reset()  # the same generator seed: only the pose differs
+    moved = {**frame, keys.ENVIRONMENT_STATE: frame[keys.ENVIRONMENT_STATE] + 0.05}
+    assert np.abs(policy.infer(moved)["actions"] - chunk).max() > 1e-5
+    with pytest.raises(ValueError, match="fixes"):
+        get_method("dp3_privileged").model_config(overrides={"scene": "point_cloud"})

@@ -456,6 +456,25 @@ register(
         gates_on_contact=False,  # reads the tactile map, has no gate
     )
 )
+# DP3's head and history on the object pose: rung 1 with a diffusion head (multimodal, 16
+# actions, 8 run, two frames) beside the MLP's regression.
+register(
+    Method(
+        name="dp3_privileged",
+        label="DP3 head + object pose (diagnostic)",
+        description="object pose + state + tactile -> DP3's U-Net diffusion head",
+        default_config="dp3_small",
+        optimizer=_DP_OPTIMIZER,
+        build=_build_dp3,
+        save=_save_baseline,
+        load=_load_baseline,
+        wrap=_wrap_baseline,
+        resolve_config=_dp3_config,
+        chunking=_baseline_chunking,
+        environment_state=True,
+        fixed_overrides={"scene": "object_pose"},
+    )
+)
 # The no-tactile twin measures what touch adds once the pose is given.
 for _name, _label, _mode in (
     ("tacvla_privileged", "TacVLA + object pose (diagnostic)", "gated"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from einops import rearrange
@@ -48,6 +48,10 @@ class DP3Config:
     tactile: TactileConfig = field(default_factory=TactileConfig)
     unet: UnetConfig = field(default_factory=UnetConfig)
     noise: NoiseConfig = DP3_NOISE
+    # What describes the scene: the point cloud (DP3), or, as a diagnostic only (the
+    # `dp3_privileged` method, rung 1 of `results/diagnosis/`), the simulator's object pose
+    # (`keys.ENVIRONMENT_STATE`) through an MLP to the point feature's width.
+    scene: Literal["point_cloud", "object_pose"] = "point_cloud"
 
 
 CONFIGS: dict[str, DP3Config] = {
@@ -61,24 +65,36 @@ CONFIGS: dict[str, DP3Config] = {
 
 
 class PointTactileEncoder(nn.Module):
-    """Point cloud + state + tactile, (B, T, ...) raw -> (B, T * per-step features)."""
+    """Point cloud (or object pose) + state + tactile, (B, T, ...) raw -> (B, T * per-step
+    features)."""
 
     def __init__(self, config: DP3Config, stats: Mapping[str, Mapping[str, Any]]) -> None:
         super().__init__()
-        self.num_points = config.num_points
         self.state_dim = feature_size(stats, keys.STATE)
         self.state_normalizer = MinMaxNormalizer.from_stats(stats, keys.STATE, (self.state_dim,))
         self.tactile_normalizer = MinMaxNormalizer.scalar_from_stats(
             stats, keys.TACTILE, config.tactile.default_range
         )
+        self.scene_key = keys.POINT_CLOUD
+        self.scene_shape: tuple[int, ...] = (config.num_points, 3)
+        if config.scene == "object_pose":
+            self.scene_key = keys.ENVIRONMENT_STATE
+            self.scene_shape = (feature_size(stats, keys.ENVIRONMENT_STATE),)
+            self.pose_normalizer = MinMaxNormalizer.from_stats(
+                stats, self.scene_key, self.scene_shape
+            )
+            self.pose_encoder = mlp(
+                self.scene_shape[0], (*config.state_hidden, config.point_feature_dim)
+            )
         # DP3 normalizes x, y, z by their limits over the data (dataset stats per point are
         # enveloped per axis); without cloud stats it keeps metres (the world-frame
         # workspace is about a metre across).
-        if keys.POINT_CLOUD in stats:
+        elif keys.POINT_CLOUD in stats:
             self.point_normalizer = MinMaxNormalizer.envelope_from_stats(stats, keys.POINT_CLOUD, 3)
         else:
             self.point_normalizer = MinMaxNormalizer(torch.full((3,), -1.0), torch.ones(3))
-        self.point_encoder = PointCloudEncoder(config.point_hidden, config.point_feature_dim)
+        if config.scene == "point_cloud":
+            self.point_encoder = PointCloudEncoder(config.point_hidden, config.point_feature_dim)
         self.state_encoder = mlp(self.state_dim, config.state_hidden)
         self.tactile_encoder = TactileEncoder(config.tactile.channels, config.tactile.feature_dim)
         per_step = config.point_feature_dim + config.state_hidden[-1] + config.tactile.feature_dim
@@ -89,19 +105,24 @@ class PointTactileEncoder(nn.Module):
 
     def frame_spec(self) -> FrameSpec:
         return {
-            keys.POINT_CLOUD: ((self.num_points, 3), torch.float32),
+            self.scene_key: (self.scene_shape, torch.float32),
             keys.STATE: ((self.state_dim,), torch.float32),
             keys.TACTILE: (keys.TACTILE_SHAPE, torch.float32),
         }
 
     def forward(self, observations: Mapping[str, Tensor]) -> Tensor:
         batch = observations[keys.STATE].shape[0]
-        points = self.point_normalizer(observations[keys.POINT_CLOUD])
         state = self.state_normalizer(observations[keys.STATE])
         tactile = self.tactile_normalizer(observations[keys.TACTILE])
+        if self.scene_key == keys.POINT_CLOUD:
+            points = self.point_normalizer(observations[keys.POINT_CLOUD])
+            scene = self.point_encoder(rearrange(points, "b t n xyz -> (b t) n xyz"))
+        else:
+            pose = self.pose_normalizer(observations[keys.ENVIRONMENT_STATE])
+            scene = self.pose_encoder(rearrange(pose, "b t e -> (b t) e"))
         per_step = torch.cat(
             [
-                self.point_encoder(rearrange(points, "b t n xyz -> (b t) n xyz")),
+                scene,
                 self.state_encoder(rearrange(state, "b t s -> (b t) s")),
                 self.tactile_encoder(rearrange(tactile, "b t r c -> (b t) r c")),
             ],

@@ -29,7 +29,7 @@ from tacvla.baselines.normalize import MinMaxNormalizer
 # A frame shape with None where any size is accepted (image height / width).
 FrameShape = tuple[int | None, ...]
 # The only statistics the baselines read, and the only ones their checkpoints keep.
-STATS_KEYS = (keys.ACTION, keys.STATE, keys.TACTILE, keys.POINT_CLOUD)
+STATS_KEYS = (keys.ACTION, keys.STATE, keys.TACTILE, keys.POINT_CLOUD, keys.ENVIRONMENT_STATE)
 BOUNDS = ("min", "max")
 FrameSpec = dict[str, tuple[FrameShape, torch.dtype]]
 # A frame key -> (the key of what stands in for it when cached, that frame's shape and dtype).
