@@ -379,7 +379,7 @@ register(
         frame_encoder=_diffusion_policy_frame_encoder,
     )
 )
-register(
+_DP3 = register(
     Method(
         name="dp3",
         label="3D Diffusion Policy + tactile",
@@ -459,18 +459,12 @@ register(
 # DP3's head and history on the object pose: rung 1 with a diffusion head (multimodal, 16
 # actions, 8 run, two frames) beside the MLP's regression.
 register(
-    Method(
+    replace(
+        _DP3,
         name="dp3_privileged",
         label="DP3 head + object pose (diagnostic)",
         description="object pose + state + tactile -> DP3's U-Net diffusion head",
-        default_config="dp3_small",
-        optimizer=_DP_OPTIMIZER,
-        build=_build_dp3,
-        save=_save_baseline,
-        load=_load_baseline,
-        wrap=_wrap_baseline,
-        resolve_config=_dp3_config,
-        chunking=_baseline_chunking,
+        point_cloud=False,
         environment_state=True,
         fixed_overrides={"scene": "object_pose"},
     )
