@@ -111,6 +111,10 @@ class _ChunkPrinter:
         print(f"  chunk dz mm {np.array2string(actions[:, 2] * 1000, precision=1)}")
         return chunk
 
+    def observe(self, observation: dict) -> None:
+        if hasattr(self.policy, "observe"):  # a policy with a history (the baselines)
+            self.policy.observe(observation)
+
 
 class _StateClipper:
     """A policy that reads `observation[keys.STATE]` clipped to [low, high]."""
@@ -121,9 +125,16 @@ class _StateClipper:
     def reset(self) -> None:
         self.policy.reset()
 
-    def infer(self, observation: dict) -> dict:
+    def _clipped(self, observation: dict) -> dict:
         state = np.clip(np.asarray(observation[keys.STATE]), self.low, self.high)
-        return self.policy.infer({**observation, keys.STATE: state})
+        return {**observation, keys.STATE: state}
+
+    def infer(self, observation: dict) -> dict:
+        return self.policy.infer(self._clipped(observation))
+
+    def observe(self, observation: dict) -> None:
+        if hasattr(self.policy, "observe"):  # a policy with a history (the baselines)
+            self.policy.observe(self._clipped(observation))
 
 
 def state_clipper(policy: Any, model: Any) -> _StateClipper:

@@ -22,6 +22,21 @@ def test_executes_k_actions_per_chunk_then_reinfers():
     assert steps[0]["action"].shape == (2,) and steps[0]["action"].dtype == np.float32
 
 
+def test_the_frames_between_inferences_go_to_a_policy_that_keeps_a_history():
+    policy = _policy()
+    seen = []
+    infer = policy.infer
+    policy.infer = lambda observation: (
+        seen.append(("infer", observation[keys.STATE][0])) or infer(observation)
+    )
+    policy.observe = lambda observation: seen.append(("observe", observation[keys.STATE][0]))
+    broker = ActionChunkBroker(policy, execute_steps=3)
+    for t in range(5):
+        broker.step(policy.fake_observation(marker=float(t)))
+    kinds = ["infer", "observe", "observe", "infer", "observe"]
+    assert seen == [(kind, float(t)) for t, kind in enumerate(kinds)]  # every frame, in order
+
+
 def test_contact_flag_follows_the_chunk_it_came_from():
     policy = _policy()
     broker = ActionChunkBroker(policy, execute_steps=2)

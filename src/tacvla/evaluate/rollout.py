@@ -54,9 +54,8 @@ def run_episode(
     (seed, success, steps, first_contact_step, gate_open_steps, wall_s, failure).
 
     Executes `execute_steps` actions of every chunk, then re-plans (from the next
-    `commit_steps` planned actions, `ActionChunkBroker`). Frames between re-plans go
-    to `policy.observe` when the policy keeps an observation history (the diffusion
-    baselines), so the history holds consecutive frames as in training. The first contact
+    `commit_steps` planned actions, `ActionChunkBroker`, which also passes the frames
+    between re-plans to a policy that keeps an observation history). The first contact
     is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
     the env's pad rule (`env.contact_rule`) on the tactile frame. `on_step(obs, step)` sees
     every observation with the action chosen for it (rollout videos). A chunk with NaN or inf
@@ -81,8 +80,6 @@ def run_episode(
         except NonFiniteActionError as exc:  # never sent to the env; the episode fails
             failure = str(exc)
             break
-        if step["chunk_step"] > 0 and hasattr(policy, "observe"):
-            policy.observe(observation)
         gate_open += step["contact"]
         if on_step is not None:
             on_step(observation, step)

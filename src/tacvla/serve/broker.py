@@ -3,10 +3,13 @@
 Same semantics as `openpi_client.action_chunk_broker.ActionChunkBroker`: infer a chunk of H
 actions, hand them out one per step, re-infer once `execute_steps` of them have been used.
 Ours hands out the contact flag and tactile activity the gate saw with every step, so a
-controller or a log can tell contact phases apart. With `commit_steps=K` it also sends
-the next K actions the old chunk planned and did not run with the observation it re-plans
-from (`keys.ACTION_PREFIX`), and a TacVLA policy starts its new chunk with them
-(prefix-conditioned sampling, `tacvla.model.sampler.Inpainting`; beyond the paper).
+controller or a log can tell contact phases apart, and passes the frames it does not infer
+on to `policy.observe` where the policy keeps an observation history (the diffusion
+baselines), so that history holds consecutive frames as in training. With
+`commit_steps=K` it also sends the next K actions the old chunk planned and did not run
+with the observation it re-plans from (`keys.ACTION_PREFIX`), and a TacVLA policy starts
+its new chunk with them (prefix-conditioned sampling, `tacvla.model.sampler.Inpainting`;
+beyond the paper).
 """
 
 from __future__ import annotations
@@ -56,8 +59,10 @@ class ActionChunkBroker:
         self._committed: np.ndarray | None = None  # (K, A) for the next inference
 
     def step(self, observation: Mapping[str, Any]) -> BrokerStep:
-        """The action for this control step; `observation` is used only when a new chunk
-        is inferred."""
+        """The action for this control step; `observation` is inferred on when a new chunk
+        is due, and otherwise only goes to `policy.observe`, if the policy has one."""
+        if self._chunk is not None and hasattr(self.policy, "observe"):
+            self.policy.observe(observation)
         if self._chunk is None:
             if self._committed is not None:
                 observation = {**observation, keys.ACTION_PREFIX: self._committed}
