@@ -14,7 +14,7 @@ import torch
 
 from benchmark_scripts import load
 from tacvla import keys
-from tacvla.evaluate.grasp import trace_grasp
+from tacvla.evaluate.grasp import hand_yaw, object_yaw, trace_grasp
 from tacvla.model.tactile import shift_rows
 from tacvla.sim import TASKS, make_env
 
@@ -48,6 +48,31 @@ def _trace(expert_until: str | None) -> tuple[Any, _StillOpenPolicy]:
         env.close()
 
 
+class _HistoryPolicy(_StillOpenPolicy):
+    """The same, keeping an observation history as the diffusion baselines do."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.observed = 0
+
+    def observe(self, observation: Any) -> None:
+        self.observed += 1
+
+
+def test_a_policy_with_a_history_sees_every_frame_as_in_evaluation():
+    args = grasp_trace.Args(policy="unused", task="press_clip")
+    env, policy = make_env("press_clip", image_size=32), _HistoryPolicy()
+    state_clipped = grasp_trace._StateClipper(policy, np.full(17, -np.inf), np.full(17, np.inf))
+    act = grasp_trace._policy(args, state_clipped, 4, TASKS["press_clip"].prompt, env, 0)
+    try:
+        grasp = trace_grasp(env, act, seed=0)
+    finally:
+        env.close()
+    # a chunk every 4 steps; the 3 frames between two chunks go to observe, in order
+    assert policy.infers == -(-grasp.steps // 4)
+    assert policy.infers + policy.observed == grasp.steps
+
+
 def test_without_a_handover_the_policy_acts_from_the_first_step():
     grasp, policy = _trace(None)
     assert grasp.held == 0 and not grasp.success
@@ -75,8 +100,10 @@ def test_the_per_step_row_reports_the_hands_height_and_the_mount():
         freed = grasp_trace._step_row("policy", env, obs, np.zeros(7), 0).split()
     finally:
         env.close()
-    # who, step, dxy, dz, grip, held, unlocked, off, z, tactile
+    # who, step, dxy, dz, grip, held, unlocked, off, z, tactile, hand deg, obj deg
     assert columns[7] == "False" and freed[7] == "True"  # on its mount, then off it
+    assert abs(float(columns[10]) - np.rad2deg(hand_yaw(env.unwrapped))) < 0.1
+    assert abs(float(columns[11]) - np.rad2deg(object_yaw(env.unwrapped))) < 0.1
     assert abs(float(columns[8]) - hand_z_mm) < 1  # the world-frame height, not dz
     assert abs(float(columns[8]) - float(columns[3])) > 1
 
