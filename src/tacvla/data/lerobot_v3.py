@@ -70,9 +70,9 @@ def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     """Write through a temporary sibling and rename, so readers never see a partial file.
     The temporary is the writer's own (a random name): two processes filling the same
     cache at once (two trainings decoding one dataset's videos) each rename a whole file,
-    the last one winning. A failed write removes its temporary (on a
-    full disk that gives the space back) and an `OSError` without a file name gets `path`
-    (a full disk names the file it could not write)."""
+    the last one winning. A failed write removes its temporary (on a full disk that gives
+    the space back) and an `OSError` without a file name gets `path` (a full disk names the
+    file it could not write)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:12]}{_TMP_SUFFIX}")
     try:
