@@ -106,6 +106,12 @@ RECIPES: dict[str, Recipe] = {
         note="DP3 (dp3_small, its recipe) with the object pose in place of the point cloud",
         steps=6000,
     ),
+    # DP3's chunks (16 actions, 8 run) on the regressor: are they what the head gains by?
+    "privileged_mlp_h16": Recipe(
+        "privileged_mlp",
+        ("action_horizon=16",),
+        "privileged_mlp predicting 16 actions and running 8, DP3's chunking",
+    ),
     "privileged_flow_mlp": Recipe(
         "privileged_mlp",
         ("objective=flow",),
