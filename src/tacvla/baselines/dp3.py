@@ -75,25 +75,26 @@ class PointTactileEncoder(nn.Module):
         self.tactile_normalizer = MinMaxNormalizer.scalar_from_stats(
             stats, keys.TACTILE, config.tactile.default_range
         )
-        self.scene_key = keys.POINT_CLOUD
-        self.scene_shape: tuple[int, ...] = (config.num_points, 3)
         if config.scene == "object_pose":
             self.scene_key = keys.ENVIRONMENT_STATE
-            self.scene_shape = (feature_size(stats, keys.ENVIRONMENT_STATE),)
+            self.scene_shape: tuple[int, ...] = (feature_size(stats, self.scene_key),)
             self.pose_normalizer = MinMaxNormalizer.from_stats(
                 stats, self.scene_key, self.scene_shape
             )
             self.pose_encoder = mlp(
                 self.scene_shape[0], (*config.state_hidden, config.point_feature_dim)
             )
-        # DP3 normalizes x, y, z by their limits over the data (dataset stats per point are
-        # enveloped per axis); without cloud stats it keeps metres (the world-frame
-        # workspace is about a metre across).
-        elif keys.POINT_CLOUD in stats:
-            self.point_normalizer = MinMaxNormalizer.envelope_from_stats(stats, keys.POINT_CLOUD, 3)
         else:
-            self.point_normalizer = MinMaxNormalizer(torch.full((3,), -1.0), torch.ones(3))
-        if config.scene == "point_cloud":
+            self.scene_key, self.scene_shape = keys.POINT_CLOUD, (config.num_points, 3)
+            # DP3 normalizes x, y, z by their limits over the data (dataset stats per point
+            # are enveloped per axis); without cloud stats it keeps metres (the world-frame
+            # workspace is about a metre across).
+            if keys.POINT_CLOUD in stats:
+                self.point_normalizer = MinMaxNormalizer.envelope_from_stats(
+                    stats, keys.POINT_CLOUD, 3
+                )
+            else:
+                self.point_normalizer = MinMaxNormalizer(torch.full((3,), -1.0), torch.ones(3))
             self.point_encoder = PointCloudEncoder(config.point_hidden, config.point_feature_dim)
         self.state_encoder = mlp(self.state_dim, config.state_hidden)
         self.tactile_encoder = TactileEncoder(config.tactile.channels, config.tactile.feature_dim)
