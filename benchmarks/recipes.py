@@ -106,6 +106,21 @@ RECIPES: dict[str, Recipe] = {
         note="DP3 (dp3_small, its recipe) with the object pose in place of the point cloud",
         steps=6000,
     ),
+    # The head solves T3 from the pose (47 of 60) where the MLP regressor does not (26 of 60
+    # at 3,000 steps): split its objective from its network. The same U-Net and recipe
+    # trained as a regressor, and by TacVLA's flow matching (sampled from N(0, I)).
+    "privileged_dp3_regression": Recipe(
+        "dp3_privileged",
+        ("noise.objective=regression",),
+        "privileged_dp3 with its U-Net regressing the chunk by MSE (no noise, no steps)",
+        steps=6000,
+    ),
+    "privileged_dp3_flow": Recipe(
+        "dp3_privileged",
+        ("noise.objective=flow",),
+        "privileged_dp3 with its U-Net trained by TacVLA's flow matching, 10 Euler steps",
+        steps=6000,
+    ),
     # DP3's chunks (16 actions, 8 run) on the regressor: are they what the head gains by?
     "privileged_mlp_h16": Recipe(
         "privileged_mlp",

@@ -105,3 +105,19 @@ def test_diffusion_policy_overfits_one_batch_with_epsilon_prediction():
     _, _, losses = _overfit(model, steps=800, lr=1e-3)
     start, end = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     assert end < start / 5, (start, end)
+
+
+@pytest.mark.parametrize(("objective", "steps"), [("regression", 300), ("flow", 800)])
+def test_the_unet_trained_by_another_objective_samples_the_chunk_it_fit(objective, steps):
+    """The diagnostic objectives (`NoiseConfig.objective`): after overfitting one batch, the
+    sampler returns that batch's chunks (a sign or time-scale error in the flow's Euler
+    steps, or sampling a regressor from noise, would not)."""
+    torch.manual_seed(0)
+    model = build_tiny("dp3", noise=NoiseConfig(objective=objective, inference_steps=10))
+    batch = fake_batch(batch_size=2)
+    _overfit(model, steps=steps, lr=3e-3)  # measured: the flow's error 0.12 at 300 steps
+    observations = {k: v for k, v in batch.items() if k != keys.ACTION}
+    sampled = model.eval().sample_actions(observations)
+    scale = torch.tensor(ACTION_MAX) - torch.tensor(ACTION_MIN)
+    error = ((sampled - batch[keys.ACTION]) / scale.clamp_min(1e-6)).abs()[..., :3]
+    assert error.mean() < 0.05, error.mean()

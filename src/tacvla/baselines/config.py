@@ -31,6 +31,12 @@ class NoiseConfig:
 
     Diffusion Policy: DDPM, 100 train and 100 inference steps, epsilon prediction.
     DP3: DDIM, 100 train and 10 inference steps, sample prediction.
+
+    `objective` other than "diffusion" is a diagnostic only (T3's first rung in
+    `results/diagnosis/`): the same U-Net trained by TacVLA's flow matching ("flow":
+    pi0.5's time distribution, the step embedding reading t x `train_steps`, and
+    `inference_steps` Euler steps from N(0, I)), or as a regressor of the chunk ("regression":
+    a zero chunk and step 0 in, the chunk out by MSE). The scheduler then goes unused.
     """
 
     scheduler: Literal["ddpm", "ddim"] = "ddpm"
@@ -39,6 +45,7 @@ class NoiseConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: Literal["epsilon", "sample"] = "epsilon"
     clip_sample: bool = True  # the public configs clip the predicted x0 to [-1, 1]
+    objective: Literal["diffusion", "flow", "regression"] = "diffusion"
 
 
 @dataclass(frozen=True)

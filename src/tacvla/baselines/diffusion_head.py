@@ -12,6 +12,8 @@ from torch import Tensor, nn
 
 from tacvla.baselines.config import NoiseConfig, UnetConfig
 from tacvla.baselines.unet1d import ConditionalUnet1D
+from tacvla.model.policy import TacVLAPolicyModel
+from tacvla.model.sampler import flow_times
 
 
 def make_scheduler(config: NoiseConfig) -> Any:
@@ -65,25 +67,52 @@ class DiffusionHead(nn.Module):
         last_valid = torch.where(valid, step_index, 0).amax(dim=1)  # (B,)
         last_action = actions[torch.arange(batch, device=actions.device), last_valid]  # (B, A)
         actions = torch.where(valid[..., None], actions, last_action[:, None])
-        noise = torch.randn_like(actions)
-        steps = torch.randint(
-            0, self.noise_config.train_steps, (batch,), device=actions.device, dtype=torch.long
-        )
-        noisy = self.scheduler.add_noise(actions, noise, steps)  # (B, H, A)
-        prediction = self.unet(noisy, steps, cond)
-        target = noise if self.noise_config.prediction_type == "epsilon" else actions
+        prediction, target = self._prediction_and_target(actions, cond)
         weight = valid.to(actions.dtype)[..., None]  # (B, H, 1)
         squared = (prediction - target).square() * weight
         return squared.sum() / (weight.sum() * self.action_dim).clamp_min(1.0)
 
+    def _prediction_and_target(self, actions: Tensor, cond: Tensor) -> tuple[Tensor, Tensor]:
+        """The U-Net's output on a training chunk and what `objective` makes it regress."""
+        batch, objective = actions.shape[0], self.noise_config.objective
+        if objective == "regression":
+            return self.unet(torch.zeros_like(actions), self._zero_steps(cond), cond), actions
+        noise = torch.randn_like(actions)
+        if objective == "flow":  # TacVLA's flow matching (`TacVLAPolicyModel.compute_loss`)
+            time = TacVLAPolicyModel.sample_flow_time(batch).to(actions.device)
+            t = time[:, None, None]
+            noisy = t * noise + (1 - t) * actions
+            return self.unet(noisy, time * self.noise_config.train_steps, cond), noise - actions
+        steps = torch.randint(
+            0, self.noise_config.train_steps, (batch,), device=actions.device, dtype=torch.long
+        )
+        noisy = self.scheduler.add_noise(actions, noise, steps)  # (B, H, A)
+        target = noise if self.noise_config.prediction_type == "epsilon" else actions
+        return self.unet(noisy, steps, cond), target
+
+    @staticmethod
+    def _zero_steps(cond: Tensor) -> Tensor:
+        return torch.zeros(cond.shape[0], dtype=torch.long, device=cond.device)
+
     @torch.no_grad()
     def sample(self, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """(B, G) condition -> (B, H, A) normalized chunk, by reverse diffusion from noise.
+        """(B, G) condition -> (B, H, A) normalized chunk, by reverse diffusion from noise
+        (or as `noise_config.objective` says).
 
         With the same `generator` state the result is the same (DDPM draws its step noise
         from it; DDIM with eta = 0 draws none)."""
         shape = (cond.shape[0], self.horizon, self.action_dim)
+        objective = self.noise_config.objective
+        if objective == "regression":
+            zeros = torch.zeros(shape, device=cond.device, dtype=cond.dtype)
+            return self.unet(zeros, self._zero_steps(cond), cond)
         sample = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+        if objective == "flow":  # Euler from t = 1 (noise) to t = 0, as TacVLA samples
+            steps = self.noise_config.inference_steps
+            for t in flow_times(steps):
+                time = torch.full((shape[0],), t * self.noise_config.train_steps)
+                sample = sample - self.unet(sample, time.to(cond.device), cond) / steps
+            return sample
         self.scheduler.set_timesteps(self.noise_config.inference_steps, device=cond.device)
         for step in self.scheduler.timesteps:
             steps = step.expand(shape[0]).to(cond.device)
