@@ -120,6 +120,7 @@ RECIPES: dict[str, Recipe] = {
         ("noise.objective=flow",),
         "privileged_dp3 with its U-Net trained by TacVLA's flow matching, 10 Euler steps",
         steps=6000,
+        eval_noise_scales=(0.0,),
     ),
     # DP3's chunks (16 actions, 8 run) on the regressor: are they what the head gains by?
     "privileged_mlp_h16": Recipe(

@@ -42,3 +42,25 @@ def test_a_policy_exported_with_the_dropped_training_defaults_still_loads(tmp_pa
     (directory / CONFIG_FILE).write_text(json.dumps(payload))
     (directory / MANIFEST_FILE).unlink()  # as if written before manifests
     assert load_baseline(directory).config == build_tiny("diffusion_policy").config
+
+
+def test_a_flow_trained_heads_noise_scale_is_set_at_evaluation(tmp_path):
+    from tacvla.baselines.config import NoiseConfig
+    from tacvla.evaluate import PolicySource
+    from tacvla.methods import get_method
+
+    batch = fake_batch(batch_size=2)
+    flow = build_tiny("dp3", noise=NoiseConfig(objective="flow", inference_steps=4))
+    folder = get_method("dp3").export(flow, tmp_path / "flow")
+
+    def two_draws(scale):
+        model = PolicySource(checkpoint=str(folder), sampling_noise_scale=scale).open()[0].model
+        return [model.eval().sample_actions(batch) for _ in range(2)]
+
+    first, second = two_draws(0.0)
+    torch.testing.assert_close(first, second, rtol=0, atol=0)  # zero noise: deterministic
+    first, second = two_draws(None)
+    assert not torch.allclose(first, second)
+    diffusion = get_method("dp3").export(build_tiny("dp3"), tmp_path / "diffusion")
+    with pytest.raises(ValueError, match="does not sample from flow noise"):
+        PolicySource(checkpoint=str(diffusion), sampling_noise_scale=0.0).open()

@@ -46,6 +46,9 @@ class NoiseConfig:
     prediction_type: Literal["epsilon", "sample"] = "epsilon"
     clip_sample: bool = True  # the public configs clip the predicted x0 to [-1, 1]
     objective: Literal["diffusion", "flow", "regression"] = "diffusion"
+    # "flow": sampling starts from this x N(0, I); 0 is what the benchmark's TacVLA family
+    # samples from (`ModelConfig.sampling_noise_scale`). Evaluation can set it.
+    sampling_noise_scale: float = 1.0
 
 
 @dataclass(frozen=True)

@@ -108,6 +108,7 @@ class DiffusionHead(nn.Module):
             return self.unet(zeros, self._zero_steps(cond), cond)
         sample = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
         if objective == "flow":  # Euler from t = 1 (noise) to t = 0, as TacVLA samples
+            sample = self.noise_config.sampling_noise_scale * sample
             steps = self.noise_config.inference_steps
             for t in flow_times(steps):
                 time = torch.full((shape[0],), t * self.noise_config.train_steps)

@@ -14,6 +14,7 @@ Flow: validate -> observation encoder (normalizes inside) -> global condition (B
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any, ClassVar, Protocol
 
@@ -111,6 +112,16 @@ class DiffusionBaseline(nn.Module):
     @property
     def action_dim(self) -> int:
         return self.head.action_dim
+
+    def set_sampling_noise_scale(self, scale: float) -> None:
+        """Sample a flow-trained head from `scale` x N(0, I) (`NoiseConfig.objective`)."""
+        if self.config.noise.objective != "flow":
+            raise ValueError(
+                f"a head trained by {self.config.noise.objective!r} does not sample from flow noise"
+            )
+        noise = dataclasses.replace(self.config.noise, sampling_noise_scale=scale)
+        self.config = dataclasses.replace(self.config, noise=noise)
+        self.head.noise_config = noise
 
     def frame_spec(self) -> FrameSpec:
         """Every observation key the model reads, with one frame's shape and dtype."""

@@ -69,15 +69,18 @@ class PolicySource:
 
         method, model = load_exported(str(self.checkpoint))
         if self.sampling_noise_scale is not None:
-            if not hasattr(model.config, "sampling_noise_scale"):
-                raise ValueError(f"method {method.name!r} does not sample from flow noise")
             if self.sampling_noise_scale < 0:
                 raise ValueError(
                     f"sampling noise scale must be >= 0, got {self.sampling_noise_scale}"
                 )
-            model.config = dataclasses.replace(
-                model.config, sampling_noise_scale=self.sampling_noise_scale
-            )
+            if hasattr(model, "set_sampling_noise_scale"):  # the baselines' U-Net head
+                model.set_sampling_noise_scale(self.sampling_noise_scale)
+            elif hasattr(model.config, "sampling_noise_scale"):
+                model.config = dataclasses.replace(
+                    model.config, sampling_noise_scale=self.sampling_noise_scale
+                )
+            else:
+                raise ValueError(f"method {method.name!r} does not sample from flow noise")
         needs = EnvNeeds(method.point_cloud, method.environment_state)
         return method.wrap(model), method.name, method.execute_steps(model.config), needs
 
