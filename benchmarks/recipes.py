@@ -383,6 +383,17 @@ RECIPES["tactile_shift_ema_12k"] = replace(
 )
 
 
+# Against T3's slow curves (`tactile_shift_ema` on the plain lossless data: 0, 0, 2, 5 of 20
+# at 1,500-6,000 steps): given the pose, DP3's U-Net learned T3 by MSE regression at once
+# (15 of 20 at 1,500 steps) and by flow matching late (0, 4, 13, 15 from zero noise;
+# results/diagnosis/privileged_t3_plain/). The same TacVLA run with its expert regressing.
+RECIPES["tactile_shift_ema_regression"] = replace(
+    RECIPES["tactile_shift_ema"],
+    overrides=(*RECIPES["tactile_shift_ema"].overrides, "objective=regression"),
+    note="tactile_shift_ema with the action expert regressing the chunk (one point of the flow)",
+)
+
+
 @dataclass(frozen=True)
 class Args:
     stage: tyro.conf.Positional[str]

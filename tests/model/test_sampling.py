@@ -168,3 +168,29 @@ def test_sampling_noise_scale_zero_is_deterministic_and_scales_the_start(make_mo
     torch.testing.assert_close(first, model.sample(observation, noise=torch.zeros(shape)).actions)
     noisy = make_model(sampling_noise_scale=1.0)
     assert not torch.equal(*(noisy.sample(observation).actions for _ in range(2)))
+
+
+def test_a_regression_expert_samples_the_chunk_it_fit(make_model, make_batch):
+    """`objective="regression"`: trained at (zero chunk, t = 1) and sampled in one step from
+    zero noise, the expert returns the demonstrated chunk (a sign error, a second Euler step
+    or a noisy start would not); a flow model trained the same steps does not."""
+
+    def fit_and_sample(objective):
+        torch.manual_seed(0)
+        model = make_model(objective=objective, sampling_noise_scale=0.0).train()
+        batch = make_batch(model, 2, touching=True)
+        batch[keys.PROMPT] = ["Pick."] * 2
+        optimizer = torch.optim.AdamW(model.parameters(), lr=1e-2)
+        for _ in range(100):  # measured: the regression's error 0.04, the flow's 0.26
+            loss = model.compute_loss(batch)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        model.eval()
+        sampled = model.sample(model.make_observation(batch)).actions
+        target = model.action_normalizer.normalize(batch[keys.ACTION].float())
+        return (model.action_normalizer.normalize(sampled) - target).abs().mean().item()
+
+    error = fit_and_sample("regression")
+    assert error < 0.1, error
+    assert fit_and_sample("flow") > 2 * error

@@ -29,6 +29,7 @@ GemmaFamily = Literal["gemma", "gemma3"]
 TokenizerKind = Literal["ascii", "paligemma", "gemma3"]
 NormalizationMode = Literal["quantile", "zscore"]
 StateInput = Literal["prompt", "token", "expert"]
+Objective = Literal["flow", "regression"]
 PoseSource = Literal["output", "values"]
 VisionEncoder = Literal["siglip", "efficientnet_lite0"]
 
@@ -168,6 +169,13 @@ class ModelConfig:
     # simulated T1 a model trained on multimodal demonstrations succeeded far more often
     # from zero noise (results/diagnosis/). Choose it on validation seeds, per task.
     sampling_noise_scale: float = field(default=1.0, metadata=NON_NEGATIVE)
+    # How the action expert is trained. "flow" is pi0.5's flow matching. "regression"
+    # (beyond the paper, a diagnostic) trains the same network at one point of the flow, a
+    # zero chunk at t = 1, whose velocity is then minus the chunk: the MSE regression of it,
+    # sampled in one Euler step from zero noise (`num_sampling_steps` and
+    # `sampling_noise_scale` unused). On T3 given the object's pose, DP3's U-Net learned
+    # the chunk faster this way than by flow matching (results/diagnosis/).
+    objective: Objective = "flow"
     # Chunk steps past an episode's end (`keys.ACTION_IS_PAD`, holding the repeated last
     # action) are left out of the flow-matching loss: they are not demonstrated. True gives
     # LeRobot's pi0.5 loss instead, the mean over every step (padded ones included).

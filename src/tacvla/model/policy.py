@@ -357,8 +357,8 @@ class TacVLAPolicyModel(nn.Module):
         """Flow-matching MSE on a raw batch (normalized actions; padded dims excluded, and
         `keys.ACTION_IS_PAD` steps unless `config.loss_on_padded_steps`), plus
         `config.pose_auxiliary_weight` times the pose regression's MSE when it is on.
-        `noise` (B, H, A_max) and `time` (B,) are drawn when None; fixing them gives a
-        deterministic loss."""
+        `noise` (B, H, A_max) and `time` (B,) are drawn when None (zero noise at t = 1 for
+        `config.objective` "regression"); fixing them gives a deterministic loss."""
         observation = self._noised_state(self.make_observation(batch))
         observation = self._blanked_cameras(self._shifted_tactile(observation))
         actions = as_tensor(batch, keys.ACTION, self.device).float()
@@ -373,10 +373,12 @@ class TacVLAPolicyModel(nn.Module):
             valid_steps = ~as_tensor(batch, keys.ACTION_IS_PAD, self.device).bool()
         actions = pad_last(self.action_normalizer.normalize(actions), self.config.max_action_dim)
 
+        regression = self.config.objective == "regression"  # one point of the flow
         if noise is None:
-            noise = torch.randn_like(actions)
+            noise = torch.zeros_like(actions) if regression else torch.randn_like(actions)
         if time is None:
-            time = self.sample_flow_time(actions.shape[0])
+            batch_size = actions.shape[0]
+            time = torch.ones(batch_size) if regression else self.sample_flow_time(batch_size)
         noise, time = noise.to(self.device), time.to(self.device)
         t = time[:, None, None]
         noisy = t * noise + (1 - t) * actions
@@ -482,7 +484,8 @@ class TacVLAPolicyModel(nn.Module):
         """Euler integration of the flow from t = 1 (noise) to t = 0 (actions).
 
         noise: (B, H, A_max) or None (`config.sampling_noise_scale` * N(0, I), drawn from
-        `generator`, else from torch's global one). The prefix
+        `generator`, else from torch's global one; a "regression" expert takes one step from
+        zero noise). The prefix
         runs once into a KV cache and each step runs only the suffix, with what the steps
         share computed once (`tacvla.model.sampler`). `fast=False` sends every step through
         `predict_velocity` instead, and `use_kv_cache=False` recomputes the prefix at every
@@ -495,11 +498,13 @@ class TacVLAPolicyModel(nn.Module):
         if compiled and not (use_kv_cache and fast):
             raise ValueError("compiled=True compiles the planned path: keep use_kv_cache and fast")
         steps = num_steps or self.config.num_sampling_steps
+        scale = self.config.sampling_noise_scale
+        if self.config.objective == "regression":  # the chunk is minus the velocity at t = 1
+            steps, scale = 1, 0.0
         batch, horizon = observation.batch_size, self.config.action_horizon
         shape = (batch, horizon, self.config.max_action_dim)
         if noise is None:
-            drawn = torch.randn(shape, device=self.device, generator=generator)
-            noise = self.config.sampling_noise_scale * drawn
+            noise = scale * torch.randn(shape, device=self.device, generator=generator)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise: expected shape {shape}, got {tuple(noise.shape)}")
         prefix = self.embed_prefix(observation, drop_closed_tactile)
