@@ -120,7 +120,8 @@ class DiffusionBaseline(nn.Module):
                 f"a head trained by {self.config.noise.objective!r} does not sample from flow noise"
             )
         noise = dataclasses.replace(self.config.noise, sampling_noise_scale=scale)
-        self.config = dataclasses.replace(self.config, noise=noise)
+        config: Any = self.config  # a frozen dataclass; `BaselineConfig` is its protocol
+        self.config = dataclasses.replace(config, noise=noise)
         self.head.noise_config = noise
 
     def frame_spec(self) -> FrameSpec:
