@@ -28,6 +28,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+from tacvla.atomic_files import fsync, write_text_atomic
+
 log = logging.getLogger(__name__)
 
 WEIGHTS_FILE = "model.safetensors"
@@ -65,7 +67,7 @@ def save_checkpoint(
             _write_json(staging / f"{name}.json", value)
         _write_manifest(staging)
         for path in (*staging.iterdir(), staging):
-            _fsync(path)
+            fsync(path)
         if directory.exists():
             retired = _retired(directory)
             shutil.rmtree(retired, ignore_errors=True)
@@ -74,7 +76,7 @@ def save_checkpoint(
             shutil.rmtree(retired, ignore_errors=True)
         else:
             os.replace(staging, directory)
-        _fsync(directory.parent)
+        fsync(directory.parent)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -86,7 +88,7 @@ def add_file(directory: str | Path, name: str, text: str) -> Path:
     (e.g. the method tag `Method.export` adds). Returns the file's path."""
     directory = Path(directory)
     path = directory / name
-    _write_atomically(path, text)
+    write_text_atomic(path, text, durable=True)
     if (directory / MANIFEST_FILE).is_file():
         _write_manifest(directory)
     return path
@@ -235,30 +237,12 @@ def _write_manifest(folder: Path) -> None:
         for p in sorted(folder.iterdir())
         if p.is_file() and p.name != MANIFEST_FILE and not p.name.startswith(".")
     }
-    _write_atomically(
+    write_text_atomic(
         folder / MANIFEST_FILE,
         json.dumps({"format": MANIFEST_FORMAT, "files": files}, indent=2, sort_keys=True),
+        durable=True,
     )
 
 
 def _write_json(path: Path, value: Any) -> None:
     path.write_text(json.dumps(value, indent=2, sort_keys=True))
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    partial = path.with_name(f".{path.name}.partial")
-    with partial.open("w") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(partial, path)
-
-
-def _fsync(path: Path) -> None:
-    # A rename survives a power loss only once the file and the folder entry reach the disk
-    # (a kill -9 alone loses nothing that was written).
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)

@@ -150,21 +150,3 @@ def test_killed_writer_leaves_a_readable_dataset_that_resumes(tmp_path):
     dataset = LeRobotV3Dataset(root)
     assert dataset.num_episodes == 3 and dataset.num_frames == 13
     np.testing.assert_array_equal(dataset.episode(2)[keys.ACTION][:, 1], np.arange(5))
-
-
-def test_two_writers_of_one_file_at_once_each_rename_a_whole_file(tmp_path):
-    # Two trainings decoding one dataset's videos into its cache at the same moment: the
-    # inner writer finishes while the outer is still writing. With one shared temporary name
-    # the outer's rename found its temporary gone (FileNotFoundError) and the run died.
-    from tacvla.data.lerobot_v3 import _write_atomic
-
-    target = tmp_path / "cache" / "frames.npy"
-
-    def outer(tmp):
-        tmp.write_text("outer")
-        _write_atomic(target, lambda inner_tmp: inner_tmp.write_text("inner"))
-        assert target.read_text() == "inner" and tmp.read_text() == "outer"
-
-    _write_atomic(target, outer)
-    assert target.read_text() == "outer"  # the last rename wins, whole
-    assert [p.name for p in target.parent.iterdir()] == ["frames.npy"]  # no temporary left

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from tacvla import provenance
+from tacvla.atomic_files import write_text_atomic
 from tacvla.benchmark.profiles import Profile
 
 STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
@@ -176,10 +177,7 @@ def read_json(path: Path) -> dict:
 
 def write_json(path: Path, data: dict) -> None:
     # Atomic: a kill mid-write leaves the previous file, never a torn one.
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def update_json(path: Path, change: Callable[[dict], None]) -> None:

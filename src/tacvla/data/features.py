@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from tacvla.data.lerobot_v3 import DECODE_CACHE_DIR, LeRobotV3Dataset, _save_npy, _write_atomic
+from tacvla.atomic_files import write_atomic
+from tacvla.data.lerobot_v3 import DECODE_CACHE_DIR, LeRobotV3Dataset, _save_npy
 
 BATCH_FRAMES = 64
 
@@ -50,5 +51,5 @@ def cached_features(dataset: LeRobotV3Dataset, key: str, encoder: FrameEncoder) 
             )
         ]
         features = np.concatenate(parts)
-        _write_atomic(path, lambda tmp: _save_npy(tmp, features))
+        write_atomic(path, lambda tmp: _save_npy(tmp, features))
     return np.load(path, mmap_mode="r")

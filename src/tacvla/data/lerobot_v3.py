@@ -23,9 +23,7 @@ ignored by the reader and deleted when a writer resumes.
 from __future__ import annotations
 
 import json
-import os
-import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -35,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from tacvla.atomic_files import TEMPORARY_SUFFIX, write_atomic
 from tacvla.data.arrow_features import DEFAULT_FEATURES, frames_table, from_arrow
 from tacvla.data.stats import (
     Stats,
@@ -55,7 +54,6 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 DECODE_CACHE_DIR = ".tacvla_cache"  # decoded frames; outside LeRobot's data/ and videos/
-_TMP_SUFFIX = ".partial"
 
 
 def _read_json(path: Path) -> Any:
@@ -64,28 +62,6 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-
-
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Write through a temporary sibling and rename, so readers never see a partial file.
-    The temporary is the writer's own (a random name): two processes filling the same
-    cache at once (two trainings decoding one dataset's videos) each rename a whole file,
-    the last one winning. A failed write removes its temporary (on a full disk that gives
-    the space back) and an `OSError` without a file name gets `path` (a full disk names the
-    file it could not write)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex[:12]}{_TMP_SUFFIX}")
-    try:
-        write(tmp)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        if exc.filename is None:
-            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
 
 
 def _save_npy(path: Path, array: np.ndarray) -> None:
@@ -97,7 +73,7 @@ def _write_json(path: Path, data: Any) -> None:
     def write(tmp: Path) -> None:
         tmp.write_text(json.dumps(data, indent=4) + "\n")
 
-    _write_atomic(path, write)
+    write_atomic(path, write)
 
 
 def _write_tasks(path: Path, tasks: list[str]) -> None:
@@ -115,7 +91,7 @@ def _write_tasks(path: Path, tasks: list[str]) -> None:
     }  # fmt: skip
     table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": tasks})
     table = table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
-    _write_atomic(path, lambda tmp: pq.write_table(table, tmp))
+    write_atomic(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def _chunk_file(counter: int) -> dict[str, int]:
@@ -262,7 +238,7 @@ class LeRobotV3Dataset:
                 frames[start:stop] = self.episode_video(key, i)
             if not cache:
                 return frames
-            _write_atomic(cache_file, lambda tmp: _save_npy(tmp, frames))
+            write_atomic(cache_file, lambda tmp: _save_npy(tmp, frames))
             for stale in cache_file.parent.glob(f"{key}-*ep-*frames.npy"):  # before a resume
                 if stale != cache_file:
                     stale.unlink()
@@ -420,7 +396,7 @@ class LeRobotV3Writer:
 
     def _remove_orphans(self, existing: LeRobotV3Dataset) -> None:
         """Delete files a crash left behind: temporaries, and files no episode row names."""
-        for stale in self.root.rglob(f"*{_TMP_SUFFIX}"):
+        for stale in self.root.rglob(f"*{TEMPORARY_SUFFIX}"):
             stale.unlink()
         referenced = set()
         for ep in existing.episodes:
@@ -494,14 +470,14 @@ class LeRobotV3Writer:
         row.update(dataset_from_index=start, dataset_to_index=start + length)
         for key in self._video_keys:
             path = self.root / VIDEO_PATH.format(video_key=key, **location)
-            _write_atomic(path, partial(self._encode, columns[key]))
+            write_atomic(path, partial(self._encode, columns[key]))
             row.update({f"videos/{key}/{k}": v for k, v in location.items()})
             row[f"videos/{key}/from_timestamp"] = 0.0
             row[f"videos/{key}/to_timestamp"] = video_duration(path)
             if "info" not in features[key]:
                 features[key]["info"] = video_info(path, self.video_encoding)
         table = frames_table(columns, features)
-        _write_atomic(
+        write_atomic(
             self.root / DATA_PATH.format(**location), lambda tmp: pq.write_table(table, tmp)
         )
         row.update({f"meta/episodes/{k}": v for k, v in location.items()})
@@ -510,7 +486,7 @@ class LeRobotV3Writer:
             row.update({f"stats/{key}/{name}": v.tolist() for name, v in feature_stat.items()})
         episode_table = pa.Table.from_pylist([row])
         # The episode row is the commit point: before it lands the episode does not exist.
-        _write_atomic(
+        write_atomic(
             self.root / EPISODES_PATH.format(**location),
             lambda tmp: pq.write_table(episode_table, tmp),
         )
