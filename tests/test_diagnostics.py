@@ -129,6 +129,10 @@ def test_evaluation_sets_the_flow_noise_a_saved_privileged_policy_starts_from(re
     np.testing.assert_array_equal(first, second)  # from zero noise: deterministic
     first, second = two_chunks(None)  # as trained, from N(0, I)
     assert np.abs(first - second).max() > 1e-4
+    mse = build_privileged_mlp("default", data.stats, objective="mse", hidden_dim=32)
+    get_method("privileged_mlp").export(mse, tmp_path / "mse")
+    with pytest.raises(ValueError, match="'mse' does not sample from flow noise"):
+        PolicySource(checkpoint=str(tmp_path / "mse"), sampling_noise_scale=0.0).open()
 
 
 def test_a_privileged_mlp_reads_only_the_state_values_it_names(recorded, tmp_path):

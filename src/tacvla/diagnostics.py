@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -93,6 +93,14 @@ class PrivilegedMLP(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.action_normalizer.offset.device
+
+    def set_sampling_noise_scale(self, scale: float) -> None:
+        """Sample a flow-trained MLP from `scale` x N(0, I) from now on."""
+        if self.config.objective != "flow":
+            raise ValueError(
+                f"an MLP trained by {self.config.objective!r} does not sample from flow noise"
+            )
+        self.config = replace(self.config, sampling_noise_scale=scale)
 
     def _features(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """(B, T x (S + E + 120)): each of the T frames' normalized state (the configured

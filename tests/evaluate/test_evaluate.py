@@ -200,6 +200,13 @@ def test_the_sampling_noise_scale_can_be_chosen_at_evaluation(tmp_path, exported
         PolicySource(checkpoint=exported, sampling_noise_scale=0.0).open()
     with pytest.raises(ValueError, match="must be >= 0"):
         PolicySource(checkpoint=str(folder), sampling_noise_scale=-1.0).open()
+    # An expert trained by regression samples one step from zero noise: a scale is refused.
+    regression = replace(config, objective="regression")
+    folder = get_method("tacvla").export(
+        build_policy_model(regression, fake_stats()), tmp_path / "regression"
+    )
+    with pytest.raises(ValueError, match="'regression' does not sample from flow noise"):
+        PolicySource(checkpoint=str(folder), sampling_noise_scale=0.0).open()
 
 
 def test_a_pool_worker_that_cannot_open_the_policy_fails_its_jobs(tmp_path):

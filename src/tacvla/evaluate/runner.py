@@ -13,7 +13,6 @@ job of an evaluation that reaches it. One worker runs in this process, with the 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -73,14 +72,12 @@ class PolicySource:
                 raise ValueError(
                     f"sampling noise scale must be >= 0, got {self.sampling_noise_scale}"
                 )
-            if hasattr(model, "set_sampling_noise_scale"):  # the baselines' U-Net head
-                model.set_sampling_noise_scale(self.sampling_noise_scale)
-            elif hasattr(model.config, "sampling_noise_scale"):
-                model.config = dataclasses.replace(
-                    model.config, sampling_noise_scale=self.sampling_noise_scale
-                )
-            else:
+            # Each model that samples from flow noise says how (TacVLA's expert, the U-Net
+            # head, the privileged MLP), and refuses where its objective draws none.
+            set_scale = getattr(model, "set_sampling_noise_scale", None)
+            if set_scale is None:
                 raise ValueError(f"method {method.name!r} does not sample from flow noise")
+            set_scale(self.sampling_noise_scale)
         needs = EnvNeeds(method.point_cloud, method.environment_state)
         return method.wrap(model), method.name, method.execute_steps(model.config), needs
 

@@ -339,6 +339,15 @@ class TacVLAPolicyModel(nn.Module):
         assert prefix_out is not None
         return prefix_out[:, index]  # (B, D)
 
+    def set_sampling_noise_scale(self, scale: float) -> None:
+        """Sample from `scale` x N(0, I) from now on (`ModelConfig.sampling_noise_scale`);
+        evaluation sets it to choose the sampler without retraining."""
+        if self.config.objective != "flow":
+            raise ValueError(
+                f"an expert trained by {self.config.objective!r} does not sample from flow noise"
+            )
+        self.config = dataclasses.replace(self.config, sampling_noise_scale=scale)
+
     # --- training --------------------------------------------------------------------------
 
     @staticmethod
