@@ -30,6 +30,25 @@ def recorded(tmp_path_factory):
     return root
 
 
+def test_methods_that_read_no_image_decode_no_video(recorded, monkeypatch):
+    # The privileged MLP (and DP3) read no camera: their training data and open-loop fit
+    # must not decode the recorded videos (they used to, every frame of both cameras).
+    from tacvla.data.lerobot_v3 import LeRobotV3Dataset
+    from tacvla.evaluate.open_loop import method_open_loop_fit
+    from tacvla.train import load_training_data
+
+    def no_video(*_, **__):
+        raise AssertionError("a camera's video was decoded")
+
+    method = get_method("privileged_mlp")
+    assert get_method("dp3").data_spec(get_method("dp3").model_config()).cameras == ()
+    monkeypatch.setattr(LeRobotV3Dataset, "video", no_video)
+    data, _, stats = load_training_data(method, [str(recorded)])
+    assert not any(key.startswith("observation.images") for key in data[0])
+    model = method.build_model(stats, overrides={"hidden_dim": 16})
+    assert method_open_loop_fit(method, model, recorded, frames=4).frames == 4
+
+
 def test_recorded_pose_is_a_sample_key_on_request(recorded):
     plain = ChunkDataset(recorded, action_horizon=4)
     assert keys.ENVIRONMENT_STATE not in plain[0]

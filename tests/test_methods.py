@@ -16,7 +16,8 @@ def test_registry_holds_the_papers_five_methods_with_their_data_needs():
     for name in PAPER_METHODS[3:]:
         method = get_method(name)
         config = method.model_config()
-        assert method.data_spec(config) == DataSpec(2, 16, point_cloud=name == "dp3")
+        cameras = () if name == "dp3" else keys.CAMERAS  # DP3 reads the point cloud
+        assert method.data_spec(config) == DataSpec(2, 16, name == "dp3", cameras=cameras)
         assert method.execute_steps(config) == 8 and not method.supports_lora
     for name in PAPER_METHODS[:3]:
         method = get_method(name)
@@ -30,8 +31,13 @@ def test_registry_holds_the_papers_five_methods_with_their_data_needs():
     [
         ("tacvla", {"action_horizon": 6}, DataSpec(1, 6), 3),
         ("diffusion_policy", {"horizon": 8, "execute_steps": 4}, DataSpec(2, 8), 4),
-        ("dp3", {"n_obs_steps": 3}, DataSpec(3, 16, point_cloud=True), 8),
-        ("privileged_mlp", {"action_horizon": 4}, DataSpec(1, 4, environment_state=True), 2),
+        ("dp3", {"n_obs_steps": 3}, DataSpec(3, 16, point_cloud=True, cameras=()), 8),
+        (
+            "privileged_mlp",
+            {"action_horizon": 4},
+            DataSpec(1, 4, environment_state=True, cameras=()),
+            2,
+        ),
         ("tacvla_privileged", {}, DataSpec(1, 10, environment_state=True), 5),
         ("no_tactile_privileged", {}, DataSpec(1, 10, environment_state=True), 5),
     ],

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from tacvla import keys
 from tacvla.checkpoint import CheckpointError, add_file, read_json
 from tacvla.interface import ChunkPolicy, PolicyModel
 
@@ -45,6 +46,9 @@ class DataSpec:
     point_cloud: bool = False  # DP3 reads `keys.POINT_CLOUD`
     # Diagnostic methods read the simulator's privileged `keys.ENVIRONMENT_STATE`.
     environment_state: bool = False
+    # The cameras whose frames a sample holds: none for a method that reads no image (DP3,
+    # the privileged MLP), so its loader decodes no video.
+    cameras: tuple[str, ...] = keys.CAMERAS
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,7 @@ class Method:
     chunking: Callable[[Any], Chunking]
     point_cloud: bool = False  # the data spec's flags: inputs beyond the model config's
     environment_state: bool = False  # read at inference too (diagnostic methods)
+    reads_images: bool = True  # False: training and the open-loop fit decode no camera
     # model config -> whether training alone reads `keys.ENVIRONMENT_STATE` (TacVLA's
     # auxiliary pose loss); evaluation never gives it. None: never.
     trains_on_pose: Callable[[Any], bool] | None = None
@@ -106,7 +111,10 @@ class Method:
         pose = self.environment_state or bool(
             self.trains_on_pose and self.trains_on_pose(model_config)
         )
-        return DataSpec(chunking.n_obs_steps, chunking.action_horizon, self.point_cloud, pose)
+        cameras = keys.CAMERAS if self.reads_images else ()
+        return DataSpec(
+            chunking.n_obs_steps, chunking.action_horizon, self.point_cloud, pose, cameras
+        )
 
     def execute_steps(self, model_config: Any) -> int:
         """k of the H predicted actions a rollout runs open-loop before re-planning."""
@@ -393,6 +401,7 @@ _DP3 = register(
         resolve_config=_dp3_config,
         chunking=_baseline_chunking,
         point_cloud=True,
+        reads_images=False,
     )
 )
 
@@ -453,6 +462,7 @@ register(
         resolve_config=_privileged_mlp_config,
         chunking=_privileged_mlp_chunking,
         environment_state=True,
+        reads_images=False,
         gates_on_contact=False,  # reads the tactile map, has no gate
     )
 )

@@ -58,15 +58,16 @@ def open_loop_fit(
     execute_steps: int,
     point_cloud: bool = False,
     environment_state: bool = False,
+    cameras: Sequence[str] = keys.CAMERAS,
     frames: int = 64,
     seed: int = 0,
     progress: bool = True,
 ) -> OpenLoopFit:
     """Score `policy` on `frames` random frames of `datasets` (see the module docstring).
 
-    `n_obs_steps`, `action_horizon`, `point_cloud` and `environment_state` are the policy's
-    data spec
-    (`Method.data_spec`); `execute_steps` how many actions of each chunk a rollout runs."""
+    `n_obs_steps`, `action_horizon`, `point_cloud`, `environment_state` and `cameras` are
+    the policy's data spec (`Method.data_spec`); `execute_steps` how many actions of each
+    chunk a rollout runs."""
     from tacvla.data.dataset import ChunkDataset
 
     if frames < 1:
@@ -80,6 +81,7 @@ def open_loop_fit(
         n_obs_steps=n_obs_steps,
         include_point_cloud=point_cloud,
         include_environment_state=environment_state,
+        cameras=cameras,
     )
     observe = getattr(policy, "observe", None)
     if n_obs_steps > 1 and observe is None:
@@ -125,6 +127,7 @@ def method_open_loop_fit(
         execute_steps=execute_steps or method.execute_steps(model.config),
         point_cloud=spec.point_cloud,
         environment_state=spec.environment_state,
+        cameras=spec.cameras,
         frames=frames,
     )
 

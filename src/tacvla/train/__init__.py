@@ -60,6 +60,7 @@ def load_training_data(
         n_obs_steps=spec.n_obs_steps,
         include_point_cloud=spec.point_cloud,
         include_environment_state=spec.environment_state,
+        cameras=spec.cameras,
         frame_encoder=method.data_frame_encoder(config),
     )
     return dataset, collate, dataset.stats
