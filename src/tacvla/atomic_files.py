@@ -19,7 +19,7 @@ from pathlib import Path
 TEMPORARY_SUFFIX = ".partial"
 
 
-def write_atomic(path: Path, write: Callable[[Path], None], *, durable: bool = False) -> None:
+def write_atomic(path: Path, write: Callable[[Path], object], *, durable: bool = False) -> None:
     """Call `write(temporary)` and rename the temporary to `path` (its folder made if
     missing). `durable`: fsync the file before the rename, so the new content survives a
     power loss and not only a kill. A failed write or rename removes its temporary (on a
