@@ -44,7 +44,7 @@ def test_methods_that_read_no_image_decode_no_video(recorded, monkeypatch):
     assert get_method("dp3").data_spec(get_method("dp3").model_config()).cameras == ()
     monkeypatch.setattr(LeRobotV3Dataset, "video", no_video)
     data, _, stats = load_training_data(method, [str(recorded)])
-    assert not any(key.startswith("observation.images") for key in data[0])
+    assert not {keys.image_key(camera) for camera in keys.CAMERAS} & set(data[0])
     model = method.build_model(stats, overrides={"hidden_dim": 16})
     assert method_open_loop_fit(method, model, recorded, frames=4).frames == 4
 
