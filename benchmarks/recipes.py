@@ -392,6 +392,15 @@ RECIPES["tactile_shift_ema_regression"] = replace(
     overrides=(*RECIPES["tactile_shift_ema"].overrides, "objective=regression"),
     note="tactile_shift_ema with the action expert regressing the chunk (one point of the flow)",
 )
+# Against the cost of the 6,000-step schedule, where the regression's best snapshot was its
+# 3,000-step one on the plain lossless data (T1 15 of 20 against 12 at 6,000, T2 11 against 7,
+# T4 18 and 18; results/learning/regression_t*_plain/, regression_t4/): the same run with its
+# cosine decaying over 3,000 steps, half the training.
+RECIPES["tactile_shift_ema_regression_3k"] = replace(
+    RECIPES["tactile_shift_ema_regression"],
+    steps=3000,
+    note="tactile_shift_ema_regression on a 3,000-step schedule instead of 6,000",
+)
 
 
 @dataclass(frozen=True)
