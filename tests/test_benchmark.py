@@ -535,6 +535,47 @@ def test_full_lossless_camera_blank_adds_camera_dropout_for_the_tacvla_family_on
     assert dataclasses.replace(dropout, **rest) == lossless
 
 
+def test_full_lossless_regression_changes_the_tacvla_familys_objective_ema_and_the_budget():
+    regression = PROFILES["full_lossless_regression"]
+    lossless = PROFILES["full_lossless"]
+    for method, overrides in lossless.model_overrides.items():
+        extra = ("tactile_shift_rows=3", "objective=regression") if method in TACVLA_FAMILY else ()
+        assert regression.model_overrides[method] == (*overrides, *extra)
+        expected = 0.99 if method in TACVLA_FAMILY else None  # None: the baselines' own EMA
+        assert regression.ema_decay_of(method) == expected
+    assert "3000 steps" in regression.protocol_text()
+    rest = dict(name=lossless.name, note=lossless.note, model_overrides=lossless.model_overrides)
+    assert dataclasses.replace(regression, ema_decays={}, train_steps=6000, **rest) == lossless
+
+
+def test_the_train_stage_gives_each_method_its_own_ema_decay(tmp_path, monkeypatch):
+    import tacvla.train as train_module
+    from tacvla.benchmark.stages import _train
+
+    configs = []
+    monkeypatch.setattr(train_module, "train_on_datasets", configs.append)
+    monkeypatch.setattr("tacvla.benchmark.stages.mark_done", lambda path: None)
+    profile = dataclasses.replace(PROFILES["micro"], ema_decays={"tacvla": 0.99})
+    for method in ("tacvla", "no_tactile"):
+        _train(profile, tmp_path / "cache", method, "all", [], tmp_path)
+    assert [c.ema_decay for c in configs] == [0.99, 0.0]  # micro's own 0.0 for the rest
+
+
+def test_a_stamp_from_before_per_method_ema_still_reads(tmp_path):
+    from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
+
+    cache = tmp_path / "full"
+    check_cache(PROFILES["full"], cache)
+    stamp = json.loads((cache / PROFILE_STAMP).read_text())
+    for entry in stamp["methods"].values():
+        del entry["ema_decay"]  # what stamps before it held
+    (cache / PROFILE_STAMP).write_text(json.dumps(stamp))
+    (cache / "train" / "tacvla" / "in_box").mkdir(parents=True)
+    check_cache(PROFILES["full"], cache)
+    with pytest.raises(SystemExit, match="holds tacvla stages"):
+        check_cache(dataclasses.replace(PROFILES["full"], ema_decays={"tacvla": 0.99}), cache)
+
+
 def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
 

@@ -26,7 +26,10 @@ PER_METHOD_FIELDS = {
     "model_configs": "model_config",
     "model_overrides": "model_overrides",
     "learning_rates": "learning_rate",
+    "ema_decays": "ema_decay",
 }
+# A method's settings added after caches were stamped, with the value stamps without them meant.
+ADDED_METHOD_SETTINGS = {"ema_decay": None}
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
@@ -56,7 +59,7 @@ def check_cache(profile: Profile, cache: Path) -> None:
             f"{cache} was written by a different `{profile.name}` configuration (see "
             f"{path}); delete it or pass another --cache-dir"
         )
-    methods = dict(stamp["methods"]) if stamp is not None else {}
+    methods = {m: ADDED_METHOD_SETTINGS | e for m, e in stamp["methods"].items()} if stamp else {}
     for method, entry in ours.items():
         previous = methods.get(method)
         stages = [cache / stage / method for stage in ("train", "eval", "fit")]
@@ -81,7 +84,7 @@ def _without_added_defaults(settings: dict) -> dict:
 def _method_settings(fields: dict, methods: tuple[str, ...]) -> dict[str, object]:
     # method -> its own settings (JSON values), from a profile's fields as a dict
     return {
-        m: _jsonable({key: fields[name].get(m) for name, key in PER_METHOD_FIELDS.items()})
+        m: _jsonable({key: fields.get(name, {}).get(m) for name, key in PER_METHOD_FIELDS.items()})
         for m in methods
     }
 

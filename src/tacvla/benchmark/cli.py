@@ -25,7 +25,7 @@ class BenchmarkArgs:
     """micro (tests), quick (the README's first command), full, or full on DART-style
     (full_dart), losslessly recorded (full_lossless) or both, with pad shifts
     (full_dart_lossless), demonstrations; full_lossless_camera_blank adds camera dropout
-    for the TacVLA family."""
+    for the TacVLA family, full_lossless_regression its regression objective."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

@@ -60,6 +60,8 @@ class Profile:
         default_factory=lambda: {m: 3e-4 for m in TACVLA_FAMILY}
     )
     ema_decay: float | None = None  # None: each method's default (EMA for the baselines)
+    # method -> the decay of its EMA of the weights, over `ema_decay` for that method.
+    ema_decays: dict[str, float] = field(default_factory=dict)
     episodes: int = 20
     max_steps: int | None = None  # None: each task's own time limit
     image_size: int = 96
@@ -78,6 +80,10 @@ class Profile:
     export_every: int | None = None
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
     validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
+
+    def ema_decay_of(self, method: str) -> float | None:
+        """The EMA decay `method` trains with (None: the method's default)."""
+        return self.ema_decays.get(method, self.ema_decay)
 
     def cells(self) -> list[tuple[str, str]]:
         """(task, condition) pairs evaluated for every method."""
@@ -235,6 +241,37 @@ PROFILES["full_lossless_camera_blank"] = dataclasses.replace(
         **PROFILES["full_lossless"].model_overrides,
         **{
             m: (*PROFILES["full_lossless"].model_overrides[m], "camera_blank_prob=0.25")
+            for m in TACVLA_FAMILY
+        },
+    },
+)
+# `full_lossless` with the TacVLA family's action expert regressing the chunk instead of
+# flow matching, pad shifts and openpi's EMA of the weights (decay 0.99), on a 3,000-step
+# schedule for every method (beyond the paper; `objective=regression` in the README's
+# deviations). Chosen on validation seeds on the plain lossless data, where its flow twin
+# (`tactile_shift_ema`, the same run but for the objective) solved 6, 5 and 18 of 20 on T1,
+# T2 and T4 at 3,000 steps and the regression 15, 11 and 18, and T3 5 (stop 35);
+# `results/learning/regression_t*_plain/`, `regression_t4/`.
+PROFILES["full_lossless_regression"] = dataclasses.replace(
+    PROFILES["full_lossless"],
+    name="full_lossless_regression",
+    note=(
+        "`full_lossless` with the TacVLA family's action expert regressing the action chunk "
+        "(one point of the flow) instead of flow matching, its pad images shifted a random "
+        "0-3 rows per training sample and its weights exported as their EMA (decay 0.99), "
+        "every method trained 3,000 steps (about 32 epochs; the same seeds, expert and "
+        "evaluation)."
+    ),
+    train_steps=3000,
+    ema_decays={m: 0.99 for m in TACVLA_FAMILY},
+    model_overrides={
+        **PROFILES["full"].model_overrides,
+        **{
+            m: (
+                *PROFILES["full"].model_overrides[m],
+                "tactile_shift_rows=3",
+                "objective=regression",
+            )
             for m in TACVLA_FAMILY
         },
     },

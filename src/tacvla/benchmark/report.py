@@ -102,11 +102,16 @@ def render(
         f"{evidence.timing}. Cells: k/N, rate, [95% Wilson interval] in percent.",
         "",
     ]
+    ema = (
+        f"EMA decays {profile.ema_decays} (others: the method's own); "
+        if profile.ema_decays
+        else ""
+    )
     lines += [
         "Deviations from the paper, forced by a 2-core CPU and no model hub: the TacVLA family "
         "is trained from scratch (no `pi05_base` weights offline) with the named model config "
         f"{profile.model_configs or '(method defaults: tiny, dp_small, dp3_small)'}, "
-        f"learning rates {profile.learning_rates} (others: the method's own); "
+        f"learning rates {profile.learning_rates} (others: the method's own); {ema}"
         "Diffusion Policy samples with DDPM strided to 10 steps instead of "
         "100. Overrides per method: "
         + "; ".join(f"{m}: {' '.join(o)}" for m, o in profile.model_overrides.items())

@@ -151,7 +151,7 @@ def _train(
             batch_size=profile.batch_size,
             lr=profile.learning_rates.get(method),
             warmup_steps=profile.warmup_steps,
-            ema_decay=profile.ema_decay,
+            ema_decay=profile.ema_decay_of(method),
             save_every=max(1, min(500, profile.train_steps // 4)),
             export_every=profile.export_every,
             log_every=max(1, min(10, profile.train_steps // 10)),
