@@ -250,8 +250,10 @@ PROFILES["full_lossless_camera_blank"] = dataclasses.replace(
 # schedule for every method (beyond the paper; `objective=regression` in the README's
 # deviations). Chosen on validation seeds on the plain lossless data, where its flow twin
 # (`tactile_shift_ema`, the same run but for the objective) solved 6, 5 and 18 of 20 on T1,
-# T2 and T4 at 3,000 steps and the regression 15, 11 and 18, and T3 5 (stop 35);
-# `results/learning/regression_t*_plain/`, `regression_t4/`.
+# T2 and T4 at 3,000 steps of 6,000 and the regression 15, 11, 18 (T3 5); on its own
+# 3,000-step schedule (`tactile_shift_ema_regression_3k`) T1 10 and T2 9, level with the
+# 6,000-step end point (12, 7) at half the training. `results/learning/regression_t*_plain/`,
+# `regression_t3/`, `regression_t4/`.
 PROFILES["full_lossless_regression"] = dataclasses.replace(
     PROFILES["full_lossless"],
     name="full_lossless_regression",
