@@ -82,6 +82,9 @@ class Args:
     if negative, zero-filled: where on the pad the object touches, without moving it."""
     execute_steps: int | None = None
     """Actions the policy runs per chunk before re-planning (None: its config's)."""
+    free_steps: int | None = None
+    """Actions run from a chunk inferred while the pad (the task's contact rule) feels
+    nothing, `execute_steps` from one inferred in contact (`ActionChunkBroker(free_steps=...)`)."""
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -166,7 +169,7 @@ def _expert(env: Any, seed: int) -> Demonstrator:
 def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
-    broker = ActionChunkBroker(policy, steps, args.commit_steps)
+    broker = ActionChunkBroker(policy, steps, args.commit_steps, args.free_steps, env.contact_rule)
     broker.reset()
     expert = _expert(env, seed) if args.expert_until else None
 

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from tacvla import keys
+from tacvla.contact_rule import SIM_PAD, ContactRule
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.serve.testing import EchoPolicy
 
@@ -75,3 +76,40 @@ def test_without_commit_steps_no_prefix_is_sent():
     for t in range(5):
         broker.step(policy.fake_observation(float(t)))
     assert len(sent) == 3 and not any(keys.ACTION_PREFIX in o for o in sent)
+
+
+def test_free_steps_replans_sooner_while_the_pad_feels_nothing():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=3, free_steps=1, contact_rule=SIM_PAD)
+    pressed = [False, False, True, True, True, True, False]
+    steps = [broker.step(policy.fake_observation(10.0 * t, p)) for t, p in enumerate(pressed)]
+    # free space: a chunk per step; the chunk inferred in contact (step 2) runs 3 actions,
+    # and the one inferred at step 5, still in contact, runs on past the release at step 6
+    assert [s["chunk_step"] for s in steps] == [0, 0, 0, 1, 2, 0, 1]
+    assert [s["action"][0] for s in steps] == [0.0, 10.0, 20.0, 21.0, 22.0, 50.0, 51.0]
+    assert policy.calls == 4
+
+
+def test_free_steps_reads_the_pad_not_the_policys_gate():
+    policy = _policy()  # its own rule finds contact in a pressed frame
+    never = ContactRule(threshold=1e9, min_count=0)  # a pad rule that never finds contact
+    broker = ActionChunkBroker(policy, execute_steps=3, free_steps=1, contact_rule=never)
+    for t in range(3):
+        assert broker.step(policy.fake_observation(float(t), pressed=True))["chunk_step"] == 0
+    assert policy.calls == 3
+
+
+def test_free_steps_needs_a_contact_rule_a_pad_and_a_chunk_long_enough():
+    policy = _policy()
+    with pytest.raises(ValueError, match="contact_rule"):
+        ActionChunkBroker(policy, execute_steps=3, free_steps=1)
+    with pytest.raises(ValueError, match="free_steps must be >= 1"):
+        ActionChunkBroker(policy, execute_steps=3, free_steps=0, contact_rule=SIM_PAD)
+    broker = ActionChunkBroker(policy, execute_steps=3, free_steps=1, contact_rule=SIM_PAD)
+    observation = policy.fake_observation()
+    del observation[keys.TACTILE]
+    with pytest.raises(ValueError, match=r"has no observation\.tactile"):
+        broker.step(observation)
+    long = ActionChunkBroker(policy, execute_steps=2, free_steps=6, contact_rule=SIM_PAD)
+    with pytest.raises(ValueError, match=r"max\(execute_steps, free_steps\) \+ commit_steps = 6"):
+        long.step(policy.fake_observation())

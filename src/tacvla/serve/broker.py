@@ -9,7 +9,9 @@ baselines), so that history holds consecutive frames as in training. With
 `commit_steps=K` it also sends the next K actions the old chunk planned and did not run
 with the observation it re-plans from (`keys.ACTION_PREFIX`), and a TacVLA policy starts
 its new chunk with them (prefix-conditioned sampling, `tacvla.model.sampler.Inpainting`;
-beyond the paper).
+beyond the paper). With `free_steps=k0` and a pad's `contact_rule` it re-plans after k0
+actions of a chunk inferred while the pad felt nothing, and after `execute_steps` of one
+inferred in contact: closed-loop reaching, open-loop manipulation (beyond the paper).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 from tacvla import keys
+from tacvla.contact_rule import ContactRule
 from tacvla.interface import ChunkPolicy, InferResult, check_finite_actions
 
 
@@ -41,21 +44,40 @@ class ActionChunkBroker:
         commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
             as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
             against each chunk. Only a policy that reads the key (TacVLA's) honours it.
+        free_steps: actions run from a chunk inferred while `contact_rule` finds no contact
+            on the observation's tactile frame (None: `execute_steps` always). The broker
+            reads the pad itself, so the rule applies to every method alike, a policy
+            without tactile tokens included.
+        contact_rule: the pad's rule; required with `free_steps`.
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
     actions is handed out.
     """
 
-    def __init__(self, policy: ChunkPolicy, execute_steps: int, commit_steps: int = 0) -> None:
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        execute_steps: int,
+        commit_steps: int = 0,
+        free_steps: int | None = None,
+        contact_rule: ContactRule | None = None,
+    ) -> None:
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         if commit_steps < 0:
             raise ValueError(f"commit_steps must be >= 0, got {commit_steps}")
+        if free_steps is not None and free_steps < 1:
+            raise ValueError(f"free_steps must be >= 1, got {free_steps}")
+        if free_steps is not None and contact_rule is None:
+            raise ValueError("free_steps needs the pad's contact_rule to tell free space")
         self.policy = policy
         self.execute_steps = execute_steps
         self.commit_steps = commit_steps
+        self.free_steps = free_steps
+        self.contact_rule = contact_rule
         self._chunk: InferResult | None = None
         self._next = 0
+        self._limit = execute_steps  # actions to run from the current chunk
         self._committed: np.ndarray | None = None  # (K, A) for the next inference
 
     def step(self, observation: Mapping[str, Any]) -> BrokerStep:
@@ -64,20 +86,24 @@ class ActionChunkBroker:
         if self._chunk is not None and hasattr(self.policy, "observe"):
             self.policy.observe(observation)
         if self._chunk is None:
+            limit = self._steps_for(observation)
             if self._committed is not None:
                 observation = {**observation, keys.ACTION_PREFIX: self._committed}
             chunk = self.policy.infer(observation)
             actions = check_finite_actions(np.asarray(chunk["actions"]))  # (H, A)
-            needed = self.execute_steps + self.commit_steps
+            needed = max(self.execute_steps, self.free_steps or 0) + self.commit_steps
             if actions.ndim != 2 or actions.shape[0] < needed:
+                steps = (
+                    "execute_steps" if self.free_steps is None else "max(execute_steps, free_steps)"
+                )
                 raise ValueError(
                     f"policy returned {keys.ACTION} chunk of shape {list(actions.shape)}; "
-                    f"expected (H, A) with H >= execute_steps + commit_steps = {needed}"
+                    f"expected (H, A) with H >= {steps} + commit_steps = {needed}"
                 )
-            self._chunk, self._next = chunk, 0
+            self._chunk, self._next, self._limit = chunk, 0, limit
         chunk, index = self._chunk, self._next
         self._next += 1
-        if self._next >= self.execute_steps:
+        if self._next >= self._limit:
             self._chunk = None
             if self.commit_steps:
                 planned = np.asarray(chunk["actions"], dtype=np.float32)
@@ -88,6 +114,16 @@ class ActionChunkBroker:
             "tactile_activity": float(chunk["tactile_activity"]),
             "chunk_step": index,
         }
+
+    def _steps_for(self, observation: Mapping[str, Any]) -> int:
+        """Actions to run from a chunk inferred on `observation`."""
+        if self.free_steps is None:
+            return self.execute_steps
+        assert self.contact_rule is not None  # checked in __init__
+        if keys.TACTILE not in observation:
+            raise ValueError(f"free_steps reads the pad: the observation has no {keys.TACTILE}")
+        touching = bool(self.contact_rule.contact(np.asarray(observation[keys.TACTILE])))
+        return self.execute_steps if touching else self.free_steps
 
     def reset(self) -> None:
         """Drop the current chunk and reset the policy (call at each episode start)."""
