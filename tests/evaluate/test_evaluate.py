@@ -33,6 +33,24 @@ def test_episode_counts_steps_contact_and_replans():
     assert ScriptedPolicy.infer_calls == 4  # ceil(10 / 3) chunks
 
 
+def test_free_steps_replan_every_step_until_the_pad_touches():
+    ScriptedPolicy.infer_calls = 0
+    fields = run_episode(ScriptedPolicy(), ReachEnv(), 0, 3, "reach", free_steps=1)
+    assert fields["success"] and fields["steps"] == 10
+    # one chunk per step at x = 0 ... 0.5, then in contact 3 actions (x = 0.6) and 1 (x = 0.9)
+    assert ScriptedPolicy.infer_calls == 6 + 2
+
+
+def test_an_evaluation_plan_hands_its_free_steps_to_every_episode(tmp_path, exported):
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,), free_steps=1)
+    ScriptedPolicy.infer_calls = 0
+    evaluate(PolicySource(checkpoint=exported), replace(plan, free_steps=None), tmp_path / "a")
+    assert ScriptedPolicy.infer_calls == 4  # ceil(10 / 3), as without free_steps
+    ScriptedPolicy.infer_calls = 0
+    evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "b")
+    assert ScriptedPolicy.infer_calls == 8
+
+
 def test_a_history_policy_sees_every_frame_in_order():
     policy = HistoryPolicy()
     fields = run_episode(policy, ReachEnv(), seed=0, execute_steps=3, prompt="reach")

@@ -63,6 +63,10 @@ class EvalArgs:
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last chunk planned and
     did not run (prefix-conditioned sampling; beyond the paper). 0: openpi's broker."""
+    free_steps: int | None = None
+    """Re-plan after this many actions of a chunk inferred while the pad feels no contact (the
+    task's pad rule), after --execute-steps of one inferred in contact: closed-loop reaching
+    (beyond the paper; every method alike). None: --execute-steps always."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -128,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         seeds=seeds,
         execute_steps=args.execute_steps,
         commit_steps=args.commit_steps,
+        free_steps=args.free_steps,
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=workers,

@@ -142,6 +142,9 @@ class EvalPlan:
     # TacVLA: start each re-planned chunk with this many actions the last one planned and
     # did not run (`ActionChunkBroker`; beyond the paper); 0: openpi's broker
     commit_steps: int = 0
+    # Actions run from a chunk inferred while the pad feels nothing (`ActionChunkBroker`;
+    # beyond the paper); None: execute_steps always
+    free_steps: int | None = None
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
@@ -296,6 +299,7 @@ def _run_job(item: tuple[_Run, tuple[str, str, int]]) -> EpisodeRecord:
         plan.max_steps,
         on_step=video.add if video else None,
         commit_steps=plan.commit_steps,
+        free_steps=plan.free_steps,
     )
     if video is not None:
         video.write(run.output / "videos" / f"{task}_{condition}_seed{seed}.mp4")
