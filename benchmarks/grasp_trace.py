@@ -85,6 +85,9 @@ class Args:
     free_steps: int | None = None
     """Actions run from a chunk inferred while the pad (the task's contact rule) feels
     nothing, `execute_steps` from one inferred in contact (`ActionChunkBroker(free_steps=...)`)."""
+    ensemble: float | None = None
+    """With --free-steps 1: the temporal ensemble of the free-space chunks, decay m
+    (`ActionChunkBroker(ensemble=...)`)."""
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -169,7 +172,9 @@ def _expert(env: Any, seed: int) -> Demonstrator:
 def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
-    broker = ActionChunkBroker(policy, steps, args.commit_steps, args.free_steps, env.contact_rule)
+    broker = ActionChunkBroker(
+        policy, steps, args.commit_steps, args.free_steps, env.contact_rule, args.ensemble
+    )
     broker.reset()
     expert = _expert(env, seed) if args.expert_until else None
 

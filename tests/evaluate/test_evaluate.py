@@ -49,6 +49,11 @@ def test_an_evaluation_plan_hands_its_free_steps_to_every_episode(tmp_path, expo
     ScriptedPolicy.infer_calls = 0
     evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "b")
     assert ScriptedPolicy.infer_calls == 8
+    ScriptedPolicy.infer_calls = 0
+    records = evaluate(
+        PolicySource(checkpoint=exported), replace(plan, ensemble=0.01), tmp_path / "c"
+    )
+    assert ScriptedPolicy.infer_calls == 8 and records[0].success  # equal chunks: the same moves
 
 
 def test_a_history_policy_sees_every_frame_in_order():

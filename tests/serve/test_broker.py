@@ -113,3 +113,40 @@ def test_free_steps_needs_a_contact_rule_a_pad_and_a_chunk_long_enough():
     long = ActionChunkBroker(policy, execute_steps=2, free_steps=6, contact_rule=SIM_PAD)
     with pytest.raises(ValueError, match=r"max\(execute_steps, free_steps\) \+ commit_steps = 6"):
         long.step(policy.fake_observation())
+
+
+def test_ensemble_averages_the_free_space_chunks_predictions_for_each_step():
+    policy = _policy()  # action[t][0] = marker + t
+    broker = ActionChunkBroker(
+        policy, execute_steps=3, free_steps=1, contact_rule=SIM_PAD, ensemble=0.0
+    )
+    pressed = [False, False, False, True, True, True, False]
+    out = [
+        broker.step(policy.fake_observation(10.0 * t, p))["action"][0]
+        for t, p in enumerate(pressed)
+    ]
+    # steps 1 and 2: the mean of (0 + 1, 10) and of (0 + 2, 10 + 1, 20); in contact the
+    # chunk runs as it is; back in free space the contact chunks are not averaged in
+    assert out == pytest.approx([0.0, 5.5, 11.0, 30.0, 31.0, 32.0, 60.0])
+    assert policy.calls == 5
+
+
+def test_ensemble_weights_favour_the_oldest_chunk_and_keep_at_most_h():
+    policy = _policy()  # H = 5
+    broker = ActionChunkBroker(
+        policy, execute_steps=3, free_steps=1, contact_rule=SIM_PAD, ensemble=50.0
+    )
+    out = [broker.step(policy.fake_observation(10.0 * t))["action"][0] for t in range(7)]
+    # the oldest chunk still covering the step dominates: chunk 0 until its 5 actions run
+    # out, then chunk 1 (its index 4 at step 5), then chunk 2
+    assert out == pytest.approx([0.0, 1.0, 2.0, 3.0, 4.0, 14.0, 24.0])
+
+
+def test_ensemble_needs_free_steps_1_and_no_commit_steps():
+    for kwargs in (
+        {"free_steps": 2},
+        {"free_steps": 1, "commit_steps": 1},
+        {"free_steps": 1, "ensemble": -1.0},
+    ):
+        with pytest.raises(ValueError, match="ensemble needs free_steps=1"):
+            ActionChunkBroker(_policy(), 3, contact_rule=SIM_PAD, **{"ensemble": 0.01, **kwargs})

@@ -67,6 +67,9 @@ class EvalArgs:
     """Re-plan after this many actions of a chunk inferred while the pad feels no contact (the
     task's pad rule), after --execute-steps of one inferred in contact: closed-loop reaching
     (beyond the paper; every method alike). None: --execute-steps always."""
+    ensemble: float | None = None
+    """With --free-steps 1: each free-space action is ACT's temporal ensemble of the chunks
+    inferred since contact ended, weights exp(-m * i), i = 0 the oldest (m = this; ACT's 0.01)."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -133,6 +136,7 @@ def main(argv: list[str] | None = None) -> None:
         execute_steps=args.execute_steps,
         commit_steps=args.commit_steps,
         free_steps=args.free_steps,
+        ensemble=args.ensemble,
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=workers,

@@ -145,6 +145,7 @@ class EvalPlan:
     # Actions run from a chunk inferred while the pad feels nothing (`ActionChunkBroker`;
     # beyond the paper); None: execute_steps always
     free_steps: int | None = None
+    ensemble: float | None = None  # with free_steps=1: ACT's temporal ensemble, decay m
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
@@ -300,6 +301,7 @@ def _run_job(item: tuple[_Run, tuple[str, str, int]]) -> EpisodeRecord:
         on_step=video.add if video else None,
         commit_steps=plan.commit_steps,
         free_steps=plan.free_steps,
+        ensemble=plan.ensemble,
     )
     if video is not None:
         video.write(run.output / "videos" / f"{task}_{condition}_seed{seed}.mp4")

@@ -12,6 +12,9 @@ its new chunk with them (prefix-conditioned sampling, `tacvla.model.sampler.Inpa
 beyond the paper). With `free_steps=k0` and a pad's `contact_rule` it re-plans after k0
 actions of a chunk inferred while the pad felt nothing, and after `execute_steps` of one
 inferred in contact: closed-loop reaching, open-loop manipulation (beyond the paper).
+With `free_steps=1` and `ensemble=m` each free-space action is ACT's temporal ensemble
+(Zhao et al. 2023) of every chunk inferred since contact ended, at most H back: their
+predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk.
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ class ActionChunkBroker:
             reads the pad itself, so the rule applies to every method alike, a policy
             without tactile tokens included.
         contact_rule: the pad's rule; required with `free_steps`.
+        ensemble: with `free_steps=1`, hand out the temporal ensemble of the free-space
+            chunks with this weight decay m (ACT's default: 0.01; 0: their plain mean)
+            instead of the newest chunk's first action.
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
     actions is handed out.
@@ -61,6 +67,7 @@ class ActionChunkBroker:
         commit_steps: int = 0,
         free_steps: int | None = None,
         contact_rule: ContactRule | None = None,
+        ensemble: float | None = None,
     ) -> None:
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
@@ -70,11 +77,18 @@ class ActionChunkBroker:
             raise ValueError(f"free_steps must be >= 1, got {free_steps}")
         if free_steps is not None and contact_rule is None:
             raise ValueError("free_steps needs the pad's contact_rule to tell free space")
+        if ensemble is not None and (free_steps != 1 or commit_steps or ensemble < 0):
+            raise ValueError(
+                f"ensemble needs free_steps=1, no commit_steps and a decay >= 0; got "
+                f"free_steps={free_steps}, commit_steps={commit_steps}, ensemble={ensemble}"
+            )
         self.policy = policy
         self.execute_steps = execute_steps
         self.commit_steps = commit_steps
         self.free_steps = free_steps
         self.contact_rule = contact_rule
+        self.ensemble = ensemble
+        self._free_chunks: list[np.ndarray] = []  # free-space chunks, one per step, oldest first
         self._chunk: InferResult | None = None
         self._next = 0
         self._limit = execute_steps  # actions to run from the current chunk
@@ -101,6 +115,10 @@ class ActionChunkBroker:
                     f"expected (H, A) with H >= {steps} + commit_steps = {needed}"
                 )
             self._chunk, self._next, self._limit = chunk, 0, limit
+            in_free_space = self.free_steps is not None and limit == self.free_steps
+            if self.ensemble is not None and in_free_space:
+                return self._ensembled(chunk, actions)
+            self._free_chunks.clear()
         chunk, index = self._chunk, self._next
         self._next += 1
         if self._next >= self._limit:
@@ -113,6 +131,22 @@ class ActionChunkBroker:
             "contact": bool(chunk["contact"]),
             "tactile_activity": float(chunk["tactile_activity"]),
             "chunk_step": index,
+        }
+
+    def _ensembled(self, chunk: InferResult, actions: np.ndarray) -> BrokerStep:
+        """ACT's temporal ensemble of this free-space chunk with those of the steps before."""
+        assert self.ensemble is not None
+        self._free_chunks = [*self._free_chunks, actions][-actions.shape[0] :]
+        # the chunk inferred k steps ago predicts this step at its index k
+        ages = range(len(self._free_chunks) - 1, -1, -1)
+        predictions = np.stack([c[age] for c, age in zip(self._free_chunks, ages, strict=True)])
+        weights = np.exp(-self.ensemble * np.arange(len(predictions)))  # 0: the oldest
+        self._chunk = None
+        return {
+            "action": (weights @ predictions / weights.sum()).astype(np.float32),
+            "contact": bool(chunk["contact"]),
+            "tactile_activity": float(chunk["tactile_activity"]),
+            "chunk_step": 0,
         }
 
     def _steps_for(self, observation: Mapping[str, Any]) -> int:
@@ -129,3 +163,4 @@ class ActionChunkBroker:
         """Drop the current chunk and reset the policy (call at each episode start)."""
         self.policy.reset()
         self._chunk, self._next, self._committed = None, 0, None
+        self._free_chunks = []
