@@ -86,8 +86,8 @@ class Args:
     """Actions run from a chunk inferred while the pad (the task's contact rule) feels
     nothing, `execute_steps` from one inferred in contact (`ActionChunkBroker(free_steps=...)`)."""
     ensemble: float | None = None
-    """With --free-steps 1: the temporal ensemble of the free-space chunks, decay m
-    (`ActionChunkBroker(ensemble=...)`)."""
+    """With --free-steps 1 (or --execute-steps 1): the temporal ensemble of the free-space
+    (or all) chunks, decay m (`ActionChunkBroker(ensemble=...)`)."""
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""

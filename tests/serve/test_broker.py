@@ -142,6 +142,17 @@ def test_ensemble_weights_favour_the_oldest_chunk_and_keep_at_most_h():
     assert out == pytest.approx([0.0, 1.0, 2.0, 3.0, 4.0, 14.0, 24.0])
 
 
+def test_with_execute_steps_1_the_ensemble_runs_in_contact_too():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, execute_steps=1, ensemble=0.0)  # no pad rule needed
+    pressed = [False, True, True]
+    out = [
+        broker.step(policy.fake_observation(10.0 * t, p))["action"][0]
+        for t, p in enumerate(pressed)
+    ]
+    assert out == pytest.approx([0.0, 5.5, 11.0])
+
+
 def test_ensemble_needs_free_steps_1_and_no_commit_steps():
     for kwargs in (
         {"free_steps": 2},
@@ -150,3 +161,5 @@ def test_ensemble_needs_free_steps_1_and_no_commit_steps():
     ):
         with pytest.raises(ValueError, match="ensemble needs free_steps=1"):
             ActionChunkBroker(_policy(), 3, contact_rule=SIM_PAD, **{"ensemble": 0.01, **kwargs})
+    with pytest.raises(ValueError, match="ensemble needs"):
+        ActionChunkBroker(_policy(), 2, ensemble=0.01)  # runs 2 actions of every chunk

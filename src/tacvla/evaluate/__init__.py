@@ -69,7 +69,8 @@ class EvalArgs:
     (beyond the paper; every method alike). None: --execute-steps always."""
     ensemble: float | None = None
     """With --free-steps 1: each free-space action is ACT's temporal ensemble of the chunks
-    inferred since contact ended, weights exp(-m * i), i = 0 the oldest (m = this; ACT's 0.01)."""
+    inferred since contact ended, weights exp(-m * i), i = 0 the oldest (m = this; ACT's 0.01);
+    with --execute-steps 1 (no --free-steps), every action is."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None

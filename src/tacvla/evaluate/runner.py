@@ -145,7 +145,8 @@ class EvalPlan:
     # Actions run from a chunk inferred while the pad feels nothing (`ActionChunkBroker`;
     # beyond the paper); None: execute_steps always
     free_steps: int | None = None
-    ensemble: float | None = None  # with free_steps=1: ACT's temporal ensemble, decay m
+    # with free_steps=1 (or execute_steps=1): ACT's temporal ensemble, decay m
+    ensemble: float | None = None
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1

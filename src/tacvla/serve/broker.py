@@ -12,8 +12,9 @@ its new chunk with them (prefix-conditioned sampling, `tacvla.model.sampler.Inpa
 beyond the paper). With `free_steps=k0` and a pad's `contact_rule` it re-plans after k0
 actions of a chunk inferred while the pad felt nothing, and after `execute_steps` of one
 inferred in contact: closed-loop reaching, open-loop manipulation (beyond the paper).
-With `free_steps=1` and `ensemble=m` each free-space action is ACT's temporal ensemble
-(Zhao et al. 2023) of every chunk inferred since contact ended, at most H back: their
+With `ensemble=m` each action of a chunk that runs one action (all of them with
+`execute_steps=1`, the free-space ones with `free_steps=1`) is ACT's temporal ensemble
+(Zhao et al. 2023) of the consecutive one-action chunks, at most H back: their
 predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk.
 """
 
@@ -52,9 +53,9 @@ class ActionChunkBroker:
             reads the pad itself, so the rule applies to every method alike, a policy
             without tactile tokens included.
         contact_rule: the pad's rule; required with `free_steps`.
-        ensemble: with `free_steps=1`, hand out the temporal ensemble of the free-space
-            chunks with this weight decay m (ACT's default: 0.01; 0: their plain mean)
-            instead of the newest chunk's first action.
+        ensemble: with `free_steps=1` (or `execute_steps=1`), hand out the temporal
+            ensemble of the free-space (or all) chunks with this weight decay m (ACT's
+            default: 0.01; 0: their plain mean) instead of the newest chunk's first action.
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
     actions is handed out.
@@ -77,10 +78,12 @@ class ActionChunkBroker:
             raise ValueError(f"free_steps must be >= 1, got {free_steps}")
         if free_steps is not None and contact_rule is None:
             raise ValueError("free_steps needs the pad's contact_rule to tell free space")
-        if ensemble is not None and (free_steps != 1 or commit_steps or ensemble < 0):
+        one_action = free_steps == 1 or (free_steps is None and execute_steps == 1)
+        if ensemble is not None and (not one_action or commit_steps or ensemble < 0):
             raise ValueError(
-                f"ensemble needs free_steps=1, no commit_steps and a decay >= 0; got "
-                f"free_steps={free_steps}, commit_steps={commit_steps}, ensemble={ensemble}"
+                "ensemble needs free_steps=1 (or execute_steps=1), no commit_steps and a "
+                f"decay >= 0; got execute_steps={execute_steps}, free_steps={free_steps}, "
+                f"commit_steps={commit_steps}, ensemble={ensemble}"
             )
         self.policy = policy
         self.execute_steps = execute_steps
@@ -88,7 +91,7 @@ class ActionChunkBroker:
         self.free_steps = free_steps
         self.contact_rule = contact_rule
         self.ensemble = ensemble
-        self._free_chunks: list[np.ndarray] = []  # free-space chunks, one per step, oldest first
+        self._one_action_chunks: list[np.ndarray] = []  # one per step, oldest first
         self._chunk: InferResult | None = None
         self._next = 0
         self._limit = execute_steps  # actions to run from the current chunk
@@ -115,10 +118,9 @@ class ActionChunkBroker:
                     f"expected (H, A) with H >= {steps} + commit_steps = {needed}"
                 )
             self._chunk, self._next, self._limit = chunk, 0, limit
-            in_free_space = self.free_steps is not None and limit == self.free_steps
-            if self.ensemble is not None and in_free_space:
+            if self.ensemble is not None and limit == 1:
                 return self._ensembled(chunk, actions)
-            self._free_chunks.clear()
+            self._one_action_chunks.clear()
         chunk, index = self._chunk, self._next
         self._next += 1
         if self._next >= self._limit:
@@ -134,12 +136,14 @@ class ActionChunkBroker:
         }
 
     def _ensembled(self, chunk: InferResult, actions: np.ndarray) -> BrokerStep:
-        """ACT's temporal ensemble of this free-space chunk with those of the steps before."""
+        """ACT's temporal ensemble of this one-action chunk with those of the steps before."""
         assert self.ensemble is not None
-        self._free_chunks = [*self._free_chunks, actions][-actions.shape[0] :]
+        self._one_action_chunks = [*self._one_action_chunks, actions][-actions.shape[0] :]
         # the chunk inferred k steps ago predicts this step at its index k
-        ages = range(len(self._free_chunks) - 1, -1, -1)
-        predictions = np.stack([c[age] for c, age in zip(self._free_chunks, ages, strict=True)])
+        ages = range(len(self._one_action_chunks) - 1, -1, -1)
+        predictions = np.stack(
+            [c[age] for c, age in zip(self._one_action_chunks, ages, strict=True)]
+        )
         weights = np.exp(-self.ensemble * np.arange(len(predictions)))  # 0: the oldest
         self._chunk = None
         return {
@@ -163,4 +167,4 @@ class ActionChunkBroker:
         """Drop the current chunk and reset the policy (call at each episode start)."""
         self.policy.reset()
         self._chunk, self._next, self._committed = None, 0, None
-        self._free_chunks = []
+        self._one_action_chunks = []
