@@ -153,6 +153,15 @@ def test_with_execute_steps_1_the_ensemble_runs_in_contact_too():
     assert out == pytest.approx([0.0, 5.5, 11.0])
 
 
+def test_fresh_dims_come_from_the_newest_chunk_the_rest_from_the_ensemble():
+    policy = _policy()  # action[t] = (marker + t, marker + t)
+    broker = ActionChunkBroker(policy, execute_steps=1, ensemble=0.0, fresh_dims=(1,))
+    out = [broker.step(policy.fake_observation(10.0 * t))["action"] for t in range(2)]
+    assert out[1].tolist() == pytest.approx([5.5, 10.0])  # mean of (1, 10); newest: 10
+    with pytest.raises(ValueError, match="set ensemble"):
+        ActionChunkBroker(policy, execute_steps=1, fresh_dims=(1,))
+
+
 def test_ensemble_needs_free_steps_1_and_no_commit_steps():
     for kwargs in (
         {"free_steps": 2},

@@ -71,6 +71,9 @@ class EvalArgs:
     """With --free-steps 1: each free-space action is ACT's temporal ensemble of the chunks
     inferred since contact ended, weights exp(-m * i), i = 0 the oldest (m = this; ACT's 0.01);
     with --execute-steps 1 (no --free-steps), every action is."""
+    ensemble_fresh_dims: tuple[int, ...] = ()
+    """Action dimensions the ensemble takes from the newest chunk instead (6: the simulated
+    arm's gripper)."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -138,6 +141,7 @@ def main(argv: list[str] | None = None) -> None:
         commit_steps=args.commit_steps,
         free_steps=args.free_steps,
         ensemble=args.ensemble,
+        fresh_dims=args.ensemble_fresh_dims,
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=workers,

@@ -147,6 +147,7 @@ class EvalPlan:
     free_steps: int | None = None
     # with free_steps=1 (or execute_steps=1): ACT's temporal ensemble, decay m
     ensemble: float | None = None
+    fresh_dims: tuple[int, ...] = ()  # action dimensions the ensemble leaves to the newest chunk
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
@@ -303,6 +304,7 @@ def _run_job(item: tuple[_Run, tuple[str, str, int]]) -> EpisodeRecord:
         commit_steps=plan.commit_steps,
         free_steps=plan.free_steps,
         ensemble=plan.ensemble,
+        fresh_dims=plan.fresh_dims,
     )
     if video is not None:
         video.write(run.output / "videos" / f"{task}_{condition}_seed{seed}.mp4")

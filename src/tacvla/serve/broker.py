@@ -56,6 +56,8 @@ class ActionChunkBroker:
         ensemble: with `free_steps=1` (or `execute_steps=1`), hand out the temporal
             ensemble of the free-space (or all) chunks with this weight decay m (ACT's
             default: 0.01; 0: their plain mean) instead of the newest chunk's first action.
+        fresh_dims: action dimensions the ensemble leaves to the newest chunk (e.g. the
+            gripper's: averaged with older chunks it lags the close the newest one asks for).
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
     actions is handed out.
@@ -69,6 +71,7 @@ class ActionChunkBroker:
         free_steps: int | None = None,
         contact_rule: ContactRule | None = None,
         ensemble: float | None = None,
+        fresh_dims: tuple[int, ...] = (),
     ) -> None:
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
@@ -90,7 +93,10 @@ class ActionChunkBroker:
         self.commit_steps = commit_steps
         self.free_steps = free_steps
         self.contact_rule = contact_rule
+        if fresh_dims and ensemble is None:
+            raise ValueError("fresh_dims chooses dimensions the ensemble skips: set ensemble")
         self.ensemble = ensemble
+        self.fresh_dims = list(fresh_dims)
         self._one_action_chunks: list[np.ndarray] = []  # one per step, oldest first
         self._chunk: InferResult | None = None
         self._next = 0
@@ -145,9 +151,11 @@ class ActionChunkBroker:
             [c[age] for c, age in zip(self._one_action_chunks, ages, strict=True)]
         )
         weights = np.exp(-self.ensemble * np.arange(len(predictions)))  # 0: the oldest
+        action = weights @ predictions / weights.sum()
+        action[self.fresh_dims] = actions[0, self.fresh_dims]
         self._chunk = None
         return {
-            "action": (weights @ predictions / weights.sum()).astype(np.float32),
+            "action": action.astype(np.float32),
             "contact": bool(chunk["contact"]),
             "tactile_activity": float(chunk["tactile_activity"]),
             "chunk_step": 0,
