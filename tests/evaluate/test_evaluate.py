@@ -54,6 +54,12 @@ def test_an_evaluation_plan_hands_its_free_steps_to_every_episode(tmp_path, expo
         PolicySource(checkpoint=exported), replace(plan, ensemble=0.01), tmp_path / "c"
     )
     assert ScriptedPolicy.infer_calls == 8 and records[0].success  # equal chunks: the same moves
+    # equal chunks move alike ensembled or not: the broker's refusals show the options arrive
+    source = PolicySource(checkpoint=exported)
+    with pytest.raises(ValueError, match="ensemble needs free_steps=1"):
+        evaluate(source, replace(plan, free_steps=2, ensemble=0.01), tmp_path / "d")
+    with pytest.raises(ValueError, match="set ensemble"):
+        evaluate(source, replace(plan, fresh_dims=(0,)), tmp_path / "e")
 
 
 def test_a_history_policy_sees_every_frame_in_order():

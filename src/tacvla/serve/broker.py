@@ -124,9 +124,10 @@ class ActionChunkBroker:
                     f"expected (H, A) with H >= {steps} + commit_steps = {needed}"
                 )
             self._chunk, self._next, self._limit = chunk, 0, limit
-            if self.ensemble is not None and limit == 1:
-                return self._ensembled(chunk, actions)
-            self._one_action_chunks.clear()
+            ensembled = self.ensemble is not None and limit == 1
+            # the one-action chunks of the steps up to this one, at most H; none otherwise
+            recent = [*self._one_action_chunks, actions][-len(actions) :]
+            self._one_action_chunks = recent if ensembled else []
         chunk, index = self._chunk, self._next
         self._next += 1
         if self._next >= self._limit:
@@ -134,32 +135,24 @@ class ActionChunkBroker:
             if self.commit_steps:
                 planned = np.asarray(chunk["actions"], dtype=np.float32)
                 self._committed = planned[self._next : self._next + self.commit_steps]
+        action = self._ensembled() if self._one_action_chunks else chunk["actions"][index]
         return {
-            "action": np.asarray(chunk["actions"][index], dtype=np.float32),
+            "action": np.asarray(action, dtype=np.float32),
             "contact": bool(chunk["contact"]),
             "tactile_activity": float(chunk["tactile_activity"]),
             "chunk_step": index,
         }
 
-    def _ensembled(self, chunk: InferResult, actions: np.ndarray) -> BrokerStep:
-        """ACT's temporal ensemble of this one-action chunk with those of the steps before."""
-        assert self.ensemble is not None
-        self._one_action_chunks = [*self._one_action_chunks, actions][-actions.shape[0] :]
+    def _ensembled(self) -> np.ndarray:
+        """ACT's temporal ensemble of the one-action chunks for this step (float64)."""
+        assert self.ensemble is not None  # chunks are kept only with an ensemble
+        chunks = self._one_action_chunks  # oldest first
         # the chunk inferred k steps ago predicts this step at its index k
-        ages = range(len(self._one_action_chunks) - 1, -1, -1)
-        predictions = np.stack(
-            [c[age] for c, age in zip(self._one_action_chunks, ages, strict=True)]
-        )
-        weights = np.exp(-self.ensemble * np.arange(len(predictions)))  # 0: the oldest
+        predictions = np.stack([c[len(chunks) - 1 - i] for i, c in enumerate(chunks)])
+        weights = np.exp(-self.ensemble * np.arange(len(chunks)))  # 0: the oldest
         action = weights @ predictions / weights.sum()
-        action[self.fresh_dims] = actions[0, self.fresh_dims]
-        self._chunk = None
-        return {
-            "action": action.astype(np.float32),
-            "contact": bool(chunk["contact"]),
-            "tactile_activity": float(chunk["tactile_activity"]),
-            "chunk_step": 0,
-        }
+        action[self.fresh_dims] = chunks[-1][0, self.fresh_dims]
+        return action
 
     def _steps_for(self, observation: Mapping[str, Any]) -> int:
         """Actions to run from a chunk inferred on `observation`."""
