@@ -606,3 +606,92 @@ def test_stages_in_the_pool_return_in_order_and_raise_here():
         assert _in_pool(pool, pow, calls, "pooled") == [0, 1, 4, 9, 16, 25]
         with pytest.raises(ZeroDivisionError):
             _in_pool(pool, operator.truediv, [(1, 1), (1, 0)], "failing")
+
+
+def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_cache():
+    from tacvla.benchmark.profiles import CONTACT_AWARE, PAPER_EXECUTION
+
+    source, derived = PROFILES["full_lossless_regression"], PROFILES["full_contact_aware"]
+    assert (derived.execution.free_steps, derived.execution.ensemble) == (1, 0.01)
+    back = dict(name=source.name, note=source.note, execution=PAPER_EXECUTION, models_from=None)
+    assert dataclasses.replace(derived, **back) == source  # nothing else differs
+    assert (derived.cache_name, source.cache_name) == (source.name, source.name)
+    assert (derived.eval_stage, source.eval_stage) == ("eval_contact_aware", "eval")
+    assert "contact-aware execution" in derived.protocol_text()
+    assert "execution" not in source.protocol_text()
+    assert CONTACT_AWARE.text() != PAPER_EXECUTION.text()
+
+
+def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):
+    from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
+    from tacvla.benchmark.profiles import CONTACT_AWARE
+
+    source, derived = PROFILES["full_lossless_regression"], PROFILES["full_contact_aware"]
+    cache = tmp_path / source.cache_name
+    check_cache(source, cache)
+    stamp = json.loads((cache / PROFILE_STAMP).read_text())
+    stamp["settings"] |= {"name": source.name, "note": source.note}  # as stamps before held
+    (cache / PROFILE_STAMP).write_text(json.dumps(stamp))
+    check_cache(derived, cache)  # the same training and cells, another execution
+    check_cache(source, cache)
+    executions = json.loads((cache / PROFILE_STAMP).read_text())["executions"]
+    assert executions["contact_aware"] == dataclasses.asdict(CONTACT_AWARE)
+    assert set(executions) == {"chunked", "contact_aware"}
+    with pytest.raises(SystemExit, match="different `full_contact_aware` configuration"):
+        check_cache(dataclasses.replace(derived, episodes=100), cache)
+    # the execution's name now meaning other settings: refused once it has episodes
+    retuned = dataclasses.replace(
+        derived, execution=dataclasses.replace(CONTACT_AWARE, ensemble=0.1)
+    )
+    check_cache(retuned, cache)
+    check_cache(derived, cache)
+    (cache / "eval_contact_aware" / "tacvla").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="episodes of execution 'contact_aware'"):
+        check_cache(retuned, cache)
+    (cache / "train" / "tacvla").mkdir(parents=True)  # a method's settings, as before
+    other = dataclasses.replace(derived, learning_rates={"tacvla": 1.0})
+    with pytest.raises(SystemExit, match="eval_contact_aware/tacvla"):
+        check_cache(other, cache)
+
+
+def test_the_eval_stage_runs_the_profiles_execution_into_its_own_folder(tmp_path, monkeypatch):
+    from tacvla.benchmark import stages
+    from tacvla.benchmark.cache import stage_seconds
+    from tacvla.benchmark.costs import read_costs
+
+    plans = []
+
+    def fake_evaluate(source, plan, output, pool):
+        plans.append(plan)
+        for (task, condition), seed in zip(plan.cell_list(), plan.seeds, strict=False):
+            record = EpisodeRecord(
+                plan.method_label, task, condition, seed, plan.free_steps == 1, 10, None, 0, 0.1
+            )
+            append_record(output / "episodes.jsonl", record)
+
+    monkeypatch.setattr(stages, "evaluate", fake_evaluate)
+    source = dataclasses.replace(PROFILES["micro"], methods=("tacvla",))
+    derived = dataclasses.replace(
+        source,
+        name="micro_ca",
+        execution=PROFILES["full_contact_aware"].execution,
+        models_from="micro",
+    )
+    cache = tmp_path / "cache" / "micro"
+    for profile in (source, derived):
+        stages._evaluate(profile, cache, "tacvla", "all", tmp_path / "p", tmp_path / "cache", None)
+    assert [(p.free_steps, p.ensemble) for p in plans] == [(None, None), (1, 0.01)]
+    assert (cache / "eval" / "tacvla" / "all.done").is_file()
+    assert (cache / "eval_contact_aware" / "tacvla" / "all.done").is_file()
+    costs = read_costs(tmp_path / "cache")
+    assert {"eval_step/tacvla", "eval_step/tacvla@contact_aware"} <= set(costs)
+    for profile, won in ((source, 0), (derived, 1)):
+        out = write_results(profile, cache, tmp_path / profile.name, "tacvla benchmark", 1.0, [])
+        cells = json.loads((out / "summary.json").read_text())["cells"]
+        assert [c["successes"] for c in cells] == [won]  # each reads its own episodes
+        ledger_s, _ = stage_seconds(profile, cache)
+        assert ledger_s == pytest.approx(
+            json.loads((cache / "stage_seconds.json").read_text())[
+                f"{profile.eval_stage}/tacvla/all"
+            ]
+        )

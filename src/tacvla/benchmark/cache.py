@@ -33,6 +33,8 @@ ADDED_METHOD_SETTINGS = {"ema_decay": None}
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
+# A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
+SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from"}
 
 
 def check_cache(profile: Profile, cache: Path) -> None:
@@ -45,8 +47,14 @@ def check_cache(profile: Profile, cache: Path) -> None:
     only the fit, which checks its own count); under the per-task protocol every stage
     belongs to one task, so runs over different task subsets share a cache too. A method's
     own settings (config, overrides, learning rate) may change as long as the cache holds
-    no stage of that method; otherwise the error names the folders to delete."""
+    no stage of that method; otherwise the error names the folders to delete.
+
+    A profile evaluating another's models (`Profile.models_from`) shares that cache: its
+    name, note and execution are not settings of the cache. Each execution keeps its own
+    evaluation folder (`Profile.eval_stage`); the stamp holds every execution by name and
+    refuses one whose name now means other settings while its folder holds episodes."""
     ignored = {"methods", "eval_workers", "fit_frames", "validation_demos", *PER_METHOD_FIELDS}
+    ignored |= SHARED_CACHE_FIELDS
     if profile.protocol == "per_task":
         ignored.add("tasks")
     settings = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
@@ -54,7 +62,7 @@ def check_cache(profile: Profile, cache: Path) -> None:
     ours = _method_settings(dataclasses.asdict(profile), profile.methods)
     path = cache / PROFILE_STAMP
     stamp = _read_stamp(path, profile.methods)
-    if stamp is not None and _without_added_defaults(stamp["settings"]) != _jsonable(settings):
+    if stamp is not None and _settings_of(stamp) != _jsonable(settings):
         raise SystemExit(
             f"{cache} was written by a different `{profile.name}` configuration (see "
             f"{path}); delete it or pass another --cache-dir"
@@ -62,7 +70,8 @@ def check_cache(profile: Profile, cache: Path) -> None:
     methods = {m: ADDED_METHOD_SETTINGS | e for m, e in stamp["methods"].items()} if stamp else {}
     for method, entry in ours.items():
         previous = methods.get(method)
-        stages = [cache / stage / method for stage in ("train", "eval", "fit")]
+        stages = [cache / stage / method for stage in ("train", "fit")]
+        stages += sorted(cache.glob(f"eval*/{method}"))
         if previous not in (None, entry) and any(p.exists() for p in stages):
             raise SystemExit(
                 f"{cache} holds {method} stages trained or evaluated with other settings "
@@ -70,9 +79,27 @@ def check_cache(profile: Profile, cache: Path) -> None:
                 "them, or pass another --cache-dir"
             )
         methods[method] = entry
+    executions = dict(stamp.get("executions", {})) if stamp else {}
+    execution = _jsonable(dataclasses.asdict(profile.execution))
+    previous = executions.get(profile.execution.name)
+    if previous not in (None, execution) and (cache / profile.eval_stage).exists():
+        raise SystemExit(
+            f"{cache} holds episodes of execution {profile.execution.name!r} with other "
+            f"settings ({previous}, now {execution}): delete {cache / profile.eval_stage} "
+            "to rerun them, or name the execution anew"
+        )
+    executions[profile.execution.name] = execution
     cache.mkdir(parents=True, exist_ok=True)
-    text = json.dumps({"settings": settings, "methods": methods}, indent=2, sort_keys=True)
-    path.write_text(text + "\n")
+    stamped = {"settings": settings, "methods": methods, "executions": executions}
+    path.write_text(json.dumps(stamped, indent=2, sort_keys=True) + "\n")
+
+
+def _settings_of(stamp: dict) -> dict:
+    # A stamp's cache settings, without those that are not (written before they were
+    # left out) and without settings added since at their default.
+    return _without_added_defaults(
+        {k: v for k, v in stamp["settings"].items() if k not in SHARED_CACHE_FIELDS}
+    )
 
 
 def _without_added_defaults(settings: dict) -> dict:
@@ -120,10 +147,13 @@ def stage_seconds(profile: Profile, cache: Path) -> tuple[float, list[str]]:
 def _ours(profile: Profile, stage: str) -> bool:
     # Whether a ledger entry (collect/TASK, validation/TASK, train|eval/METHOD/UNIT or
     # fit/METHOD/TASK) belongs to this profile's tasks and methods: a partial run of a
-    # shared per-task cache counts its own stages, not its neighbours'.
+    # shared per-task cache counts its own stages, not its neighbours', and a profile its
+    # own execution's evaluations, not another's (eval_<execution>/METHOD/UNIT).
     kind, *rest = stage.split("/")
     if kind in ("collect", "validation"):
         return rest[0] in profile.tasks
+    if kind.startswith("eval") and kind != profile.eval_stage:
+        return False
     method, unit = rest
     return method in profile.methods and unit in (*profile.unit_names(), *profile.tasks)
 
@@ -136,7 +166,7 @@ def _finished_stages(profile: Profile, cache: Path) -> dict[str, Path]:
         f"{stage}/{m}/{u}": cache / stage / m / u
         for m in profile.methods
         for u in profile.unit_names()
-        for stage in ("train", "eval")
+        for stage in ("train", profile.eval_stage)
     }
     return {stage: _marker(path) for stage, path in paths.items() if done(path)}
 

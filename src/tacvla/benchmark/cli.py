@@ -25,7 +25,9 @@ class BenchmarkArgs:
     """micro (tests), quick (the README's first command), full, or full on DART-style
     (full_dart), losslessly recorded (full_lossless) or both, with pad shifts
     (full_dart_lossless), demonstrations; full_lossless_camera_blank adds camera dropout
-    for the TacVLA family, full_lossless_regression its regression objective."""
+    for the TacVLA family, full_lossless_regression its regression objective;
+    full_contact_aware evaluates full_lossless_regression's models (its cache) with
+    contact-aware execution."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

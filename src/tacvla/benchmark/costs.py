@@ -35,6 +35,13 @@ def eval_workers(profile: Profile) -> int:
     return profile.eval_workers or available_cores()
 
 
+def eval_cost_id(profile: Profile, method: str) -> str:
+    """A method's name in the evaluation costs: an execution that re-plans more often costs
+    more per control step than the paper's broker, so each keeps its own measurements."""
+    default = profile.eval_stage == "eval"
+    return method if default else f"{method}@{profile.execution.name}"
+
+
 def pool_key(method: str, workers: int) -> str:
     """The costs.json key of a whole evaluation stage's seconds per control step."""
     return f"eval_pool_step/{method}/workers{workers}"
@@ -88,9 +95,10 @@ def format_plan(profile: Profile, costs: dict[str, float], skipped: list[str]) -
 
     def eval_step_cost(method: str) -> float:
         # A stage measured with this many workers, else one worker's cost over the pool.
-        if pool_key(method, workers) in costs:
-            return costs[pool_key(method, workers)]
-        single = costs.get(f"eval_step/{method}", DEFAULT_COSTS["eval_step"])
+        key = eval_cost_id(profile, method)
+        if pool_key(key, workers) in costs:
+            return costs[pool_key(key, workers)]
+        single = costs.get(f"eval_step/{key}", DEFAULT_COSTS["eval_step"])
         return single / (1 + (workers - 1) * DEFAULT_EVAL_EFFICIENCY)
 
     eval_s = {m: len(cells) * profile.episodes * steps * eval_step_cost(m) for m in profile.methods}

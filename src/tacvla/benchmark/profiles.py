@@ -1,5 +1,5 @@
-"""The benchmark's sizes (`PROFILES`: micro, quick, full), the methods it compares and the
-model overrides every run applies."""
+"""The benchmark's sizes (`PROFILES`: micro, quick, full), the methods it compares, the
+model overrides every run applies and the ways evaluation runs a policy's chunks."""
 
 from __future__ import annotations
 
@@ -31,6 +31,42 @@ MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
 # instead of N(0, I). With its own 6,000-step schedule the same recipe reached 11/20 on
 # those validation seeds (`results/learning/full_in_box/`).
 FULL_TACVLA = ("state_input=token", "sampling_noise_scale=0")
+
+
+@dataclass(frozen=True)
+class Execution:
+    """How evaluation runs a trained policy's action chunks (`tacvla.serve.ActionChunkBroker`;
+    `tacvla eval --free-steps --ensemble`). The default is the paper's: every chunk runs its
+    method's `execute_steps` actions, then the policy re-plans."""
+
+    name: str = "chunked"
+    # Re-plan after this many actions of a chunk inferred while the pad feels nothing.
+    free_steps: int | None = None
+    # With free_steps=1: each free-space action is ACT's temporal ensemble of those chunks.
+    ensemble: float | None = None
+
+    def text(self) -> str:
+        """The execution in a clause, for the plan and the report."""
+        if self.free_steps is None:
+            return "each chunk runs its method's execute_steps actions (the paper's broker)"
+        ensembled = (
+            f", each free-space action ACT's temporal ensemble of those chunks (decay "
+            f"{self.ensemble})"
+            if self.ensemble is not None
+            else ""
+        )
+        return (
+            f"contact-aware execution: a re-plan after {self.free_steps} action(s) while the "
+            f"pad feels nothing{ensembled}, execute_steps in contact"
+        )
+
+
+PAPER_EXECUTION = Execution()
+# Beyond the paper (`results/diagnosis/contact_aware_execution/`): chosen on 50 validation
+# seeds per task with the graded-gate models of `full_lossless_regression`, where it solved
+# 152 of 250 against the paper's broker's 108 (re-planning alone after 1 or 2 actions: 105,
+# 120; ensembled at every step, the pad unread: 144). ACT's published decay, not tuned.
+CONTACT_AWARE = Execution("contact_aware", free_steps=1, ensemble=0.01)
 
 
 @dataclass(frozen=True)
@@ -80,6 +116,22 @@ class Profile:
     export_every: int | None = None
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
     validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
+    execution: Execution = PAPER_EXECUTION
+    # The profile whose cache (demonstrations, trained models, fits) this one evaluates under
+    # its own `execution`, every other setting equal to that profile's; None: its own cache.
+    models_from: str | None = None
+
+    @property
+    def cache_name(self) -> str:
+        """The folder of this profile's cache under the cache root."""
+        return self.models_from or self.name
+
+    @property
+    def eval_stage(self) -> str:
+        """The cache folder (and ledger stage) of its evaluations: one per execution, so
+        that profiles sharing a cache keep their episodes apart."""
+        default = self.execution == PAPER_EXECUTION
+        return "eval" if default else f"eval_{self.execution.name}"
 
     def ema_decay_of(self, method: str) -> float | None:
         """The EMA decay `method` trains with (None: the method's default)."""
@@ -109,9 +161,11 @@ class Profile:
             demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
         if self.lossless_video:
             demos += ", cameras stored losslessly"
+        execution = "" if self.execution == PAPER_EXECUTION else f"; {self.execution.text()}"
         return (
             f"{models}; {demos}, {self.train_steps} steps at "
             f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
+            f"{execution}"
         )
 
 
@@ -277,4 +331,20 @@ PROFILES["full_lossless_regression"] = dataclasses.replace(
             for m in TACVLA_FAMILY
         },
     },
+)
+# `full_lossless_regression`'s data and trained models, every method evaluated with the
+# contact-aware execution (`CONTACT_AWARE`; beyond the paper, the README's "Beyond the paper:
+# contact-aware execution"). Its evaluations share that profile's cache: no stage but the
+# evaluation runs again.
+PROFILES["full_contact_aware"] = dataclasses.replace(
+    PROFILES["full_lossless_regression"],
+    name="full_contact_aware",
+    note=(
+        "`full_lossless_regression`'s models, every method evaluated with contact-aware "
+        "execution: while the pad feels nothing the policy re-plans after every action and "
+        "the arm follows ACT's temporal ensemble of those chunks; in contact each chunk runs "
+        "its execute_steps actions (the same models, seeds and cells)."
+    ),
+    execution=CONTACT_AWARE,
+    models_from="full_lossless_regression",
 )

@@ -59,7 +59,7 @@ def write_results(
     records = [
         r
         for method in profile.methods
-        for r in read_records(cache / "eval" / method / EPISODES_FILE)
+        for r in read_records(cache / profile.eval_stage / method / EPISODES_FILE)
         if (r.task, r.condition) in profile.cells() and r.method == method
     ]
     staged, unclocked = stage_seconds(profile, cache)

@@ -25,7 +25,14 @@ from tacvla.benchmark.cache import (
     stage_clock,
     write_json,
 )
-from tacvla.benchmark.costs import eval_workers, format_plan, pool_key, read_costs, record_cost
+from tacvla.benchmark.costs import (
+    eval_cost_id,
+    eval_workers,
+    format_plan,
+    pool_key,
+    read_costs,
+    record_cost,
+)
 from tacvla.benchmark.profiles import Profile
 from tacvla.benchmark.report import write_results
 from tacvla.evaluate import EvalPlan, PolicySource, eval_seeds, evaluate
@@ -46,7 +53,7 @@ def run_benchmark(
     """Every stage of `profile`, skipping finished ones; returns `results/<profile>/`.
     `require_clean`: see `BenchmarkArgs.require_clean`."""
     started = time.perf_counter()
-    cache = cache_root / profile.name
+    cache = cache_root / profile.cache_name
     available, skipped = _available_tasks(profile.tasks)
     profile = dataclasses.replace(profile, tasks=available)
     costs = read_costs(cache_root)
@@ -181,13 +188,15 @@ def _evaluate(
     root: Path,
     pool: Pool | None,
 ) -> None:
-    output = cache / "eval" / method
+    output = cache / profile.eval_stage / method
     marker = output / unit
     if done(marker):
         return
     plan = EvalPlan(
         cells=tuple((t, c) for t, c in profile.cells() if unit in ("all", t)),
         seeds=eval_seeds(profile.episodes),
+        free_steps=profile.execution.free_steps,
+        ensemble=profile.execution.ensemble,
         max_steps=profile.max_steps,
         image_size=profile.image_size,
         workers=eval_workers(profile),
@@ -195,14 +204,15 @@ def _evaluate(
         videos=2,  # the first seed of the first two nominal cells
     )
     before = len(read_records(output / EPISODES_FILE))
-    with stage_clock(cache, f"eval/{method}/{unit}") as clock:
+    with stage_clock(cache, f"{profile.eval_stage}/{method}/{unit}") as clock:
         evaluate(PolicySource(checkpoint=str(policy)), plan, output, pool)
     stage_s = clock.seconds
     new = read_records(output / EPISODES_FILE)[before:]
     steps = sum(r.steps for r in new)
     if steps > 0:  # seconds per control step: one worker's (policy + simulation), the pool's
-        record_cost(root, f"eval_step/{method}", sum(r.wall_s for r in new) / steps)
-        record_cost(root, pool_key(method, plan.workers), stage_s / steps)
+        key = eval_cost_id(profile, method)
+        record_cost(root, f"eval_step/{key}", sum(r.wall_s for r in new) / steps)
+        record_cost(root, pool_key(key, plan.workers), stage_s / steps)
     mark_done(marker)
 
 
