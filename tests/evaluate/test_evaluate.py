@@ -269,3 +269,32 @@ def test_one_pool_serves_several_evaluations_and_keeps_its_envs(tmp_path, export
     built = (tmp_path / ENV_LOG).read_text().split()
     assert len(built) == len(set(built))  # no worker built an env twice: the second reused
     assert 2 <= len(built) <= 4  # two tasks, in one or both of the same two workers
+
+
+def test_a_resumed_evaluation_with_other_settings_is_refused_and_each_run_logged(
+    tmp_path, exported
+):
+    from tacvla.evaluate.runner import RUNS_FILE
+
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,))
+    source, out = PolicySource(checkpoint=exported), tmp_path / "eval"
+    evaluate(source, plan, out)
+    evaluate(source, replace(plan, seeds=(100, 101), workers=2, videos=1), out)  # same settings
+    evaluate(source, plan, out)  # nothing to run: not logged
+    runs = json.loads((out / RUNS_FILE).read_text())
+    assert [r["episodes"] for r in runs["invocations"]] == [1, 1]
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True)
+    assert runs["invocations"][0]["commit"].removesuffix("-dirty") == head.stdout.strip()
+    assert runs["invocations"][0]["policy"] == exported
+    assert runs["settings"]["free_steps"] is None
+    with pytest.raises(ValueError, match="free_steps None there, 1 now"):
+        evaluate(source, replace(plan, free_steps=1), out)
+    with pytest.raises(ValueError, match="max_steps None there, 5 now"):
+        evaluate(source, replace(plan, max_steps=5), out)
+    with pytest.raises(ValueError, match="sampling_noise_scale"):
+        evaluate(replace(source, sampling_noise_scale=0.0), plan, out)
+    assert len(read_records(out / "episodes.jsonl")) == 2  # nothing mixed in
+    # records from before runs.json existed: taken as this run's, and stamped
+    (out / RUNS_FILE).unlink()
+    evaluate(source, replace(plan, free_steps=1), out)
+    assert json.loads((out / RUNS_FILE).read_text())["settings"]["free_steps"] == 1

@@ -8,11 +8,17 @@ BLAS and none for the renderer (`tacvla.threads`: without these limits the pool 
 its workers' BLAS threads spinning on each other); a worker opens the policy with the first
 job of an evaluation that reaches it. One worker runs in this process, with the same limits.
 `default_workers` is one worker per core.
+
+`runs.json` beside the records holds the settings every episode there ran with (how the
+chunks were executed, the time limit, the image size, the noise scale) and, per invocation
+that ran episodes, the commit, command, date, policy and count: a resumed evaluation with other
+settings is refused rather than mixed into the same records.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -22,7 +28,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from tacvla import keys
+from tacvla import keys, provenance
+from tacvla.atomic_files import write_text_atomic
 from tacvla.contact_rule import check_pad_rule, metadata_rule
 from tacvla.evaluate.report import append_record, read_records
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
@@ -32,6 +39,7 @@ from tacvla.task_facts import TASK_FACTS, TASK_IDS
 from tacvla.threads import ThreadLimits, available_cores, child_environment, limit_process_threads
 
 EPISODES_FILE = "episodes.jsonl"
+RUNS_FILE = "runs.json"  # the settings of the records beside it and who ran them
 
 
 @dataclass(frozen=True)
@@ -175,6 +183,7 @@ def evaluate(
     jobs = [(t, c, s) for t, c in plan.cell_list() for s in plan.seeds]
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
+    _log_run(output, source, plan, len(todo))
     run = _Run(source, plan, output)
     in_process = pool is None and plan.workers <= 1
     if todo and in_process:  # before the progress bar: a bad policy is one line alone
@@ -204,6 +213,48 @@ def evaluate(
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
     return [done[job] for job in jobs]
+
+
+def episode_settings(source: PolicySource, plan: EvalPlan) -> dict[str, Any]:
+    """What an episode's outcome depends on beyond its policy, cell and seed."""
+    return {
+        "execute_steps": plan.execute_steps,
+        "commit_steps": plan.commit_steps,
+        "free_steps": plan.free_steps,
+        "ensemble": plan.ensemble,
+        "fresh_dims": list(plan.fresh_dims),
+        "max_steps": plan.max_steps,
+        "image_size": plan.image_size,
+        "sampling_noise_scale": source.sampling_noise_scale,
+    }
+
+
+def _log_run(output: Path, source: PolicySource, plan: EvalPlan, episodes: int) -> None:
+    # Refuse settings other than those of the records already in `output` (records written
+    # before runs.json existed are taken as this run's); log an invocation that runs some.
+    path = output / RUNS_FILE
+    runs = json.loads(path.read_text()) if path.is_file() else {}
+    settings = episode_settings(source, plan)
+    if runs and runs["settings"] != settings:
+        differences = ", ".join(
+            f"{k} {runs['settings'].get(k)} there, {v} now"
+            for k, v in settings.items()
+            if runs["settings"].get(k) != v
+        )
+        raise ValueError(
+            f"{output} holds episodes run with other settings ({differences}): pass another "
+            "output folder, or delete it to rerun"
+        )
+    if episodes == 0 and runs:
+        return
+    invocation = {
+        **provenance.provenance(),
+        "policy": source.checkpoint or source.remote,
+        "episodes": episodes,
+    }
+    runs = {"settings": settings, "invocations": [*runs.get("invocations", []), invocation]}
+    output.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, json.dumps(runs, indent=2) + "\n")
 
 
 @contextlib.contextmanager
