@@ -44,7 +44,7 @@ from tacvla import keys
 from tacvla.evaluate.grasp import GraspTrace, hand_yaw, object_yaw, trace_grasp
 from tacvla.methods import load_exported
 from tacvla.model.tactile import shift_rows
-from tacvla.serve.broker import ActionChunkBroker
+from tacvla.serve.broker import ActionChunkBroker, ChunkExecution
 from tacvla.sim import STATE_NAMES, TASKS, make_env
 from tacvla.sim.demonstrator import Demonstrator
 from tacvla.sim.tasks import make_demonstrator
@@ -84,10 +84,12 @@ class Args:
     """Actions the policy runs per chunk before re-planning (None: its config's)."""
     free_steps: int | None = None
     """Actions run from a chunk inferred while the pad (the task's contact rule) feels
-    nothing, `execute_steps` from one inferred in contact (`ActionChunkBroker(free_steps=...)`)."""
+    nothing, `execute_steps` from one inferred in contact (`ChunkExecution(free_steps=...)`)."""
     ensemble: float | None = None
     """With --free-steps 1 (or --execute-steps 1): the temporal ensemble of the free-space
-    (or all) chunks, decay m (`ActionChunkBroker(ensemble=...)`)."""
+    (or all) chunks, decay m (`ChunkExecution(ensemble=...)`)."""
+    ensemble_statistic: Literal["mean", "median"] = "mean"
+    """The ensemble's weighted mean (ACT's) or weighted median (`ChunkExecution`)."""
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -172,9 +174,10 @@ def _expert(env: Any, seed: int) -> Demonstrator:
 def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
-    broker = ActionChunkBroker(
-        policy, steps, args.commit_steps, args.free_steps, env.contact_rule, args.ensemble
+    execution = ChunkExecution(
+        free_steps=args.free_steps, ensemble=args.ensemble, statistic=args.ensemble_statistic
     )
+    broker = ActionChunkBroker(policy, steps, args.commit_steps, execution, env.contact_rule)
     broker.reset()
     expert = _expert(env, seed) if args.expert_until else None
 

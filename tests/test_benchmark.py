@@ -609,7 +609,7 @@ def test_stages_in_the_pool_return_in_order_and_raise_here():
 
 
 def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_cache():
-    from tacvla.benchmark.profiles import CONTACT_AWARE, PAPER_EXECUTION
+    from tacvla.benchmark.profiles import PAPER_EXECUTION
 
     source, derived = PROFILES["full_lossless_regression"], PROFILES["full_contact_aware"]
     assert (derived.execution.free_steps, derived.execution.ensemble) == (1, 0.01)
@@ -617,9 +617,9 @@ def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_
     assert dataclasses.replace(derived, **back) == source  # nothing else differs
     assert (derived.cache_name, source.cache_name) == (source.name, source.name)
     assert (derived.eval_stage, source.eval_stage) == ("eval_contact_aware", "eval")
-    assert "contact-aware execution" in derived.protocol_text()
+    assert "execution `contact_aware`: a re-plan after 1" in derived.protocol_text()
     assert "execution" not in source.protocol_text()
-    assert CONTACT_AWARE.text() != PAPER_EXECUTION.text()
+    assert "weighted mean, decay 0.01" in derived.protocol_text()
 
 
 def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):
@@ -635,7 +635,7 @@ def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):
     check_cache(derived, cache)  # the same training and cells, another execution
     check_cache(source, cache)
     executions = json.loads((cache / PROFILE_STAMP).read_text())["executions"]
-    assert executions["contact_aware"] == dataclasses.asdict(CONTACT_AWARE)
+    assert executions["contact_aware"] == CONTACT_AWARE.settings()
     assert set(executions) == {"chunked", "contact_aware"}
     with pytest.raises(SystemExit, match="different `full_contact_aware` configuration"):
         check_cache(dataclasses.replace(derived, episodes=100), cache)
@@ -648,6 +648,17 @@ def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):
     (cache / "eval_contact_aware" / "tacvla").mkdir(parents=True)
     with pytest.raises(SystemExit, match="episodes of execution 'contact_aware'"):
         check_cache(retuned, cache)
+    stamp = json.loads((cache / PROFILE_STAMP).read_text())  # as stamps before the statistic
+    stamp["executions"]["contact_aware"] = {
+        "name": "contact_aware",
+        "free_steps": 1,
+        "ensemble": 0.01,
+    }
+    (cache / PROFILE_STAMP).write_text(json.dumps(stamp))
+    check_cache(derived, cache)
+    median = dataclasses.replace(CONTACT_AWARE, statistic="median")
+    with pytest.raises(SystemExit, match="episodes of execution 'contact_aware'"):
+        check_cache(dataclasses.replace(derived, execution=median), cache)
     (cache / "train" / "tacvla").mkdir(parents=True)  # a method's settings, as before
     other = dataclasses.replace(derived, learning_rates={"tacvla": 1.0})
     with pytest.raises(SystemExit, match="eval_contact_aware/tacvla"):
@@ -665,7 +676,15 @@ def test_the_eval_stage_runs_the_profiles_execution_into_its_own_folder(tmp_path
         plans.append(plan)
         for (task, condition), seed in zip(plan.cell_list(), plan.seeds, strict=False):
             record = EpisodeRecord(
-                plan.method_label, task, condition, seed, plan.free_steps == 1, 10, None, 0, 0.1
+                plan.method_label,
+                task,
+                condition,
+                seed,
+                plan.execution.free_steps == 1,
+                10,
+                None,
+                0,
+                0.1,
             )
             append_record(output / "episodes.jsonl", record)
 
@@ -680,7 +699,10 @@ def test_the_eval_stage_runs_the_profiles_execution_into_its_own_folder(tmp_path
     cache = tmp_path / "cache" / "micro"
     for profile in (source, derived):
         stages._evaluate(profile, cache, "tacvla", "all", tmp_path / "p", tmp_path / "cache", None)
-    assert [(p.free_steps, p.ensemble) for p in plans] == [(None, None), (1, 0.01)]
+    assert [(p.execution.free_steps, p.execution.ensemble) for p in plans] == [
+        (None, None),
+        (1, 0.01),
+    ]
     assert (cache / "eval" / "tacvla" / "all.done").is_file()
     assert (cache / "eval_contact_aware" / "tacvla" / "all.done").is_file()
     costs = read_costs(tmp_path / "cache")

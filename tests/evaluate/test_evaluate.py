@@ -21,6 +21,8 @@ from tacvla.contact_rule import VITAC_PAD
 from tacvla.evaluate import EvalPlan, PolicySource, evaluate, run_episode, write_report
 from tacvla.evaluate.report import cells_from_records, read_records
 from tacvla.evaluate.runner import worker_pool
+from tacvla.serve.broker import PAPER_EXECUTION as PAPER
+from tacvla.serve.broker import ChunkExecution
 from tacvla.task_facts import TASK_IDS
 
 
@@ -35,31 +37,33 @@ def test_episode_counts_steps_contact_and_replans():
 
 def test_free_steps_replan_every_step_until_the_pad_touches():
     ScriptedPolicy.infer_calls = 0
-    fields = run_episode(ScriptedPolicy(), ReachEnv(), 0, 3, "reach", free_steps=1)
+    free = ChunkExecution(free_steps=1)
+    fields = run_episode(ScriptedPolicy(), ReachEnv(), 0, 3, "reach", execution=free)
     assert fields["success"] and fields["steps"] == 10
     # one chunk per step at x = 0 ... 0.5, then in contact 3 actions (x = 0.6) and 1 (x = 0.9)
     assert ScriptedPolicy.infer_calls == 6 + 2
 
 
 def test_an_evaluation_plan_hands_its_free_steps_to_every_episode(tmp_path, exported):
-    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,), free_steps=1)
+    free = ChunkExecution(free_steps=1)
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,), execution=free)
     ScriptedPolicy.infer_calls = 0
-    evaluate(PolicySource(checkpoint=exported), replace(plan, free_steps=None), tmp_path / "a")
+    evaluate(PolicySource(checkpoint=exported), replace(plan, execution=PAPER), tmp_path / "a")
     assert ScriptedPolicy.infer_calls == 4  # ceil(10 / 3), as without free_steps
     ScriptedPolicy.infer_calls = 0
     evaluate(PolicySource(checkpoint=exported), plan, tmp_path / "b")
     assert ScriptedPolicy.infer_calls == 8
     ScriptedPolicy.infer_calls = 0
     records = evaluate(
-        PolicySource(checkpoint=exported), replace(plan, ensemble=0.01), tmp_path / "c"
+        PolicySource(checkpoint=exported), _with(plan, ensemble=0.01), tmp_path / "c"
     )
     assert ScriptedPolicy.infer_calls == 8 and records[0].success  # equal chunks: the same moves
     # equal chunks move alike ensembled or not: the broker's refusals show the options arrive
     source = PolicySource(checkpoint=exported)
     with pytest.raises(ValueError, match="ensemble needs free_steps=1"):
-        evaluate(source, replace(plan, free_steps=2, ensemble=0.01), tmp_path / "d")
+        evaluate(source, _with(plan, free_steps=2, ensemble=0.01), tmp_path / "d")
     with pytest.raises(ValueError, match="set ensemble"):
-        evaluate(source, replace(plan, fresh_dims=(0,)), tmp_path / "e")
+        evaluate(source, _with(plan, fresh_dims=(0,)), tmp_path / "e")
 
 
 def test_a_history_policy_sees_every_frame_in_order():
@@ -79,6 +83,11 @@ def test_failed_episode_stops_at_the_time_limit_or_max_steps():
 @pytest.fixture
 def exported(tmp_path):
     return str(SCRIPTED.export(None, tmp_path / "policy"))
+
+
+def _with(plan, **options):
+    # `plan` with its execution's options replaced
+    return replace(plan, execution=replace(plan.execution, **options))
 
 
 def _plan(**kw):
@@ -194,6 +203,11 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     assert plans[0].seeds == (1_000_000, 1_000_001, 1_000_002)
     # One worker per core by default, never more than there are episodes.
     assert plans[0].workers == min(len(os.sched_getaffinity(0)), 3 * len(TASK_IDS))
+    assert plans[0].execution == PAPER
+    flags = ["--free-steps", "1", "--ensemble", "0.01", "--ensemble-statistic", "median"]
+    with pytest.raises(SystemExit):
+        tacvla.evaluate.main([exported, *flags])
+    assert plans[1].execution == ChunkExecution(1, 0.01, "median")
 
 
 def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():
@@ -288,7 +302,7 @@ def test_a_resumed_evaluation_with_other_settings_is_refused_and_each_run_logged
     assert runs["invocations"][0]["policy"] == exported
     assert runs["settings"]["free_steps"] is None
     with pytest.raises(ValueError, match="free_steps None there, 1 now"):
-        evaluate(source, replace(plan, free_steps=1), out)
+        evaluate(source, _with(plan, free_steps=1), out)
     with pytest.raises(ValueError, match="max_steps None there, 5 now"):
         evaluate(source, replace(plan, max_steps=5), out)
     with pytest.raises(ValueError, match="sampling_noise_scale"):
@@ -296,5 +310,12 @@ def test_a_resumed_evaluation_with_other_settings_is_refused_and_each_run_logged
     assert len(read_records(out / "episodes.jsonl")) == 2  # nothing mixed in
     # records from before runs.json existed: taken as this run's, and stamped
     (out / RUNS_FILE).unlink()
-    evaluate(source, replace(plan, free_steps=1), out)
+    evaluate(source, _with(plan, free_steps=1), out)
     assert json.loads((out / RUNS_FILE).read_text())["settings"]["free_steps"] == 1
+    # a runs.json from before the ensemble's statistic was recorded: the mean, as then
+    runs = json.loads((out / RUNS_FILE).read_text())
+    del runs["settings"]["statistic"]
+    (out / RUNS_FILE).write_text(json.dumps(runs))
+    evaluate(source, _with(plan, free_steps=1), out)
+    with pytest.raises(ValueError, match="statistic mean there, median now"):
+        evaluate(source, _with(plan, free_steps=1, ensemble=0.0, statistic="median"), out)

@@ -33,6 +33,8 @@ ADDED_METHOD_SETTINGS = {"ema_decay": None}
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
+# Execution settings added after caches were stamped, with the value their absence meant.
+ADDED_EXECUTION_SETTINGS = {"statistic": "mean", "fresh_dims": []}
 # A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
 SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from"}
 
@@ -80,8 +82,11 @@ def check_cache(profile: Profile, cache: Path) -> None:
             )
         methods[method] = entry
     executions = dict(stamp.get("executions", {})) if stamp else {}
-    execution = _jsonable(dataclasses.asdict(profile.execution))
+    execution = profile.execution.settings()
     previous = executions.get(profile.execution.name)
+    if previous is not None:  # stamps before these settings existed, or held the name
+        previous = {**ADDED_EXECUTION_SETTINGS, **previous}
+        previous.pop("name", None)
     if previous not in (None, execution) and (cache / profile.eval_stage).exists():
         raise SystemExit(
             f"{cache} holds episodes of execution {profile.execution.name!r} with other "

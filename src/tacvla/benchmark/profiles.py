@@ -7,6 +7,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from tacvla.serve.broker import PAPER_EXECUTION, ChunkExecution
 from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_IDS
 
 ALL_METHODS = ("tacvla", "no_gating", "no_tactile", "diffusion_policy", "dp3")
@@ -33,40 +34,30 @@ MODEL_OVERRIDES: dict[str, tuple[str, ...]] = {
 FULL_TACVLA = ("state_input=token", "sampling_noise_scale=0")
 
 
-@dataclass(frozen=True)
-class Execution:
-    """How evaluation runs a trained policy's action chunks (`tacvla.serve.ActionChunkBroker`;
-    `tacvla eval --free-steps --ensemble`). The default is the paper's: every chunk runs its
-    method's `execute_steps` actions, then the policy re-plans."""
-
-    name: str = "chunked"
-    # Re-plan after this many actions of a chunk inferred while the pad feels nothing.
-    free_steps: int | None = None
-    # With free_steps=1: each free-space action is ACT's temporal ensemble of those chunks.
-    ensemble: float | None = None
-
-    def text(self) -> str:
-        """The execution in a clause, for the plan and the report."""
-        if self.free_steps is None:
-            return "each chunk runs its method's execute_steps actions (the paper's broker)"
-        ensembled = (
-            f", each free-space action ACT's temporal ensemble of those chunks (decay "
-            f"{self.ensemble})"
-            if self.ensemble is not None
-            else ""
+def execution_text(execution: ChunkExecution) -> str:
+    """A profile's execution in a clause, for the plan and the report."""
+    if execution == PAPER_EXECUTION:
+        return "each chunk runs its method's execute_steps actions (the paper's broker)"
+    parts = [f"execution `{execution.name}`"]
+    if execution.free_steps is not None:
+        parts.append(
+            f"a re-plan after {execution.free_steps} action(s) while the pad feels nothing "
+            "and execute_steps in contact"
         )
-        return (
-            f"contact-aware execution: a re-plan after {self.free_steps} action(s) while the "
-            f"pad feels nothing{ensembled}, execute_steps in contact"
+    if execution.ensemble is not None:
+        parts.append(
+            f"the temporal ensemble of the one-action chunks (weighted {execution.statistic}, "
+            f"decay {execution.ensemble})"
         )
+    head, *rest = parts
+    return head + (": " + ", ".join(rest) if rest else "")
 
 
-PAPER_EXECUTION = Execution()
 # Beyond the paper (`results/diagnosis/contact_aware_execution/`): chosen on 50 validation
 # seeds per task with the graded-gate models of `full_lossless_regression`, where it solved
 # 152 of 250 against the paper's broker's 108 (re-planning alone after 1 or 2 actions: 105,
 # 120; ensembled at every step, the pad unread: 144). ACT's published decay, not tuned.
-CONTACT_AWARE = Execution("contact_aware", free_steps=1, ensemble=0.01)
+CONTACT_AWARE = ChunkExecution(free_steps=1, ensemble=0.01, name="contact_aware")
 
 
 @dataclass(frozen=True)
@@ -116,7 +107,7 @@ class Profile:
     export_every: int | None = None
     fit_frames: int = 64  # demonstration frames per task for the open-loop fit
     validation_demos: int = 10  # held-out demonstrations per task for the open-loop fit
-    execution: Execution = PAPER_EXECUTION
+    execution: ChunkExecution = PAPER_EXECUTION
     # The profile whose cache (demonstrations, trained models, fits) this one evaluates under
     # its own `execution`, every other setting equal to that profile's; None: its own cache.
     models_from: str | None = None
@@ -161,7 +152,8 @@ class Profile:
             demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
         if self.lossless_video:
             demos += ", cameras stored losslessly"
-        execution = "" if self.execution == PAPER_EXECUTION else f"; {self.execution.text()}"
+        default = self.execution == PAPER_EXECUTION
+        execution = "" if default else f"; {execution_text(self.execution)}"
         return (
             f"{models}; {demos}, {self.train_steps} steps at "
             f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"

@@ -195,8 +195,7 @@ def _evaluate(
     plan = EvalPlan(
         cells=tuple((t, c) for t, c in profile.cells() if unit in ("all", t)),
         seeds=eval_seeds(profile.episodes),
-        free_steps=profile.execution.free_steps,
-        ensemble=profile.execution.ensemble,
+        execution=profile.execution,
         max_steps=profile.max_steps,
         image_size=profile.image_size,
         workers=eval_workers(profile),

@@ -18,6 +18,7 @@ import json
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -25,6 +26,7 @@ from tacvla.evaluate.report import Cell, cells_from_records, plot_condition_bars
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.evaluate.runner import EvalPlan, PolicySource, default_workers, evaluate
 from tacvla.evaluate.wilson import wilson_interval
+from tacvla.serve.broker import ChunkExecution
 from tacvla.task_facts import TASK_IDS
 
 __all__ = [
@@ -71,6 +73,8 @@ class EvalArgs:
     """With --free-steps 1: each free-space action is ACT's temporal ensemble of the chunks
     inferred since contact ended, weights exp(-m * i), i = 0 the oldest (m = this; ACT's 0.01);
     with --execute-steps 1 (no --free-steps), every action is."""
+    ensemble_statistic: Literal["mean", "median"] = "mean"
+    """The ensemble's weighted mean (ACT's) or weighted median, per action dimension."""
     ensemble_fresh_dims: tuple[int, ...] = ()
     """Action dimensions the ensemble takes from the newest chunk instead (6: the simulated
     arm's gripper)."""
@@ -139,9 +143,12 @@ def main(argv: list[str] | None = None) -> None:
         seeds=seeds,
         execute_steps=args.execute_steps,
         commit_steps=args.commit_steps,
-        free_steps=args.free_steps,
-        ensemble=args.ensemble,
-        fresh_dims=args.ensemble_fresh_dims,
+        execution=ChunkExecution(
+            free_steps=args.free_steps,
+            ensemble=args.ensemble,
+            statistic=args.ensemble_statistic,
+            fresh_dims=args.ensemble_fresh_dims,
+        ),
         max_steps=args.max_steps,
         image_size=args.image_size,
         workers=workers,

@@ -12,7 +12,7 @@ import numpy as np
 
 from tacvla import keys
 from tacvla.interface import ChunkPolicy, NonFiniteActionError
-from tacvla.serve.broker import ActionChunkBroker, BrokerStep
+from tacvla.serve.broker import PAPER_EXECUTION, ActionChunkBroker, BrokerStep, ChunkExecution
 
 
 @dataclass(frozen=True)
@@ -49,28 +49,23 @@ def run_episode(
     max_steps: int | None = None,
     on_step: FrameHook | None = None,
     commit_steps: int = 0,
-    free_steps: int | None = None,
-    ensemble: float | None = None,
-    fresh_dims: tuple[int, ...] = (),
+    execution: ChunkExecution = PAPER_EXECUTION,
 ) -> dict[str, Any]:
     """Roll out one episode from `env.reset(seed=seed)`; returns the record's episode fields
     (seed, success, steps, first_contact_step, gate_open_steps, wall_s, failure).
 
     Executes `execute_steps` actions of every chunk, then re-plans (from the next
     `commit_steps` planned actions, `ActionChunkBroker`, which also passes the frames
-    between re-plans to a policy that keeps an observation history); with `free_steps`, only
-    that many of a chunk inferred while the env's pad rule finds no contact (and with
-    `ensemble`, the temporal ensemble of those chunks but in `fresh_dims`;
-    `ActionChunkBroker`). The first contact
+    between re-plans to a policy that keeps an observation history), as `execution` says
+    (`ChunkExecution`: re-planning while the env's pad rule finds no contact, the temporal
+    ensemble). The first contact
     is the simulator's ground truth (`info["contact_true"]`) where the env reports it, else
     the env's pad rule (`env.contact_rule`) on the tactile frame. `on_step(obs, step)` sees
     every observation with the action chosen for it (rollout videos). A chunk with NaN or inf
     actions ends the episode as a failure, with the reason in `failure`."""
     start = time.perf_counter()
-    rule = env.contact_rule if free_steps is not None else None
-    broker = ActionChunkBroker(
-        policy, execute_steps, commit_steps, free_steps, rule, ensemble, fresh_dims
-    )
+    rule = env.contact_rule if execution.free_steps is not None else None
+    broker = ActionChunkBroker(policy, execute_steps, commit_steps, execution, rule)
     broker.reset()
     obs, info = env.reset(seed=seed)
     success, steps, first_contact, gate_open = bool(info.get("success", False)), 0, None, 0

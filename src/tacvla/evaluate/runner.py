@@ -34,12 +34,14 @@ from tacvla.contact_rule import check_pad_rule, metadata_rule
 from tacvla.evaluate.report import append_record, read_records
 from tacvla.evaluate.rollout import EpisodeRecord, run_episode
 from tacvla.interface import ChunkPolicy
-from tacvla.serve.broker import BrokerStep
+from tacvla.serve.broker import PAPER_EXECUTION, BrokerStep, ChunkExecution
 from tacvla.task_facts import TASK_FACTS, TASK_IDS
 from tacvla.threads import ThreadLimits, available_cores, child_environment, limit_process_threads
 
 EPISODES_FILE = "episodes.jsonl"
 RUNS_FILE = "runs.json"  # the settings of the records beside it and who ran them
+# Episode settings added after runs.json files were written, with what their absence meant.
+ADDED_EPISODE_SETTINGS = {"statistic": "mean"}
 
 
 @dataclass(frozen=True)
@@ -150,12 +152,9 @@ class EvalPlan:
     # TacVLA: start each re-planned chunk with this many actions the last one planned and
     # did not run (`ActionChunkBroker`; beyond the paper); 0: openpi's broker
     commit_steps: int = 0
-    # Actions run from a chunk inferred while the pad feels nothing (`ActionChunkBroker`;
-    # beyond the paper); None: execute_steps always
-    free_steps: int | None = None
-    # with free_steps=1 (or execute_steps=1): ACT's temporal ensemble, decay m
-    ensemble: float | None = None
-    fresh_dims: tuple[int, ...] = ()  # action dimensions the ensemble leaves to the newest chunk
+    # Re-planning while the pad feels nothing, the temporal ensemble (`ChunkExecution`;
+    # beyond the paper); the default: openpi's broker
+    execution: ChunkExecution = PAPER_EXECUTION
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     workers: int = 1
@@ -220,9 +219,7 @@ def episode_settings(source: PolicySource, plan: EvalPlan) -> dict[str, Any]:
     return {
         "execute_steps": plan.execute_steps,
         "commit_steps": plan.commit_steps,
-        "free_steps": plan.free_steps,
-        "ensemble": plan.ensemble,
-        "fresh_dims": list(plan.fresh_dims),
+        **plan.execution.settings(),
         "max_steps": plan.max_steps,
         "image_size": plan.image_size,
         "sampling_noise_scale": source.sampling_noise_scale,
@@ -235,11 +232,12 @@ def _log_run(output: Path, source: PolicySource, plan: EvalPlan, episodes: int) 
     path = output / RUNS_FILE
     runs = json.loads(path.read_text()) if path.is_file() else {}
     settings = episode_settings(source, plan)
-    if runs and runs["settings"] != settings:
+    recorded = {**ADDED_EPISODE_SETTINGS, **runs.get("settings", {})}
+    if runs and recorded != settings:
         differences = ", ".join(
-            f"{k} {runs['settings'].get(k)} there, {v} now"
+            f"{k} {recorded.get(k)} there, {v} now"
             for k, v in settings.items()
-            if runs["settings"].get(k) != v
+            if recorded.get(k) != v
         )
         raise ValueError(
             f"{output} holds episodes run with other settings ({differences}): pass another "
@@ -353,9 +351,7 @@ def _run_job(item: tuple[_Run, tuple[str, str, int]]) -> EpisodeRecord:
         plan.max_steps,
         on_step=video.add if video else None,
         commit_steps=plan.commit_steps,
-        free_steps=plan.free_steps,
-        ensemble=plan.ensemble,
-        fresh_dims=plan.fresh_dims,
+        execution=plan.execution,
     )
     if video is not None:
         video.write(run.output / "videos" / f"{task}_{condition}_seed{seed}.mp4")

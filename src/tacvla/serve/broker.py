@@ -15,13 +15,18 @@ inferred in contact: closed-loop reaching, open-loop manipulation (beyond the pa
 With `ensemble=m` each action of a chunk that runs one action (all of them with
 `execute_steps=1`, the free-space ones with `free_steps=1`) is ACT's temporal ensemble
 (Zhao et al. 2023) of the consecutive one-action chunks, at most H back: their
-predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk.
+predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk, or
+with `statistic="median"` their weighted median, dimension by dimension (beyond ACT: a
+median keeps one of the predictions where chunks disagree, a re-grasp's open and closed
+hand say, where the mean hands out a grip between the two). `ChunkExecution` holds these
+options as one value (the evaluation plan's and the benchmark profile's).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, TypedDict
+from dataclasses import dataclass
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 
@@ -39,44 +44,41 @@ class BrokerStep(TypedDict):
     chunk_step: int  # index of this action inside its chunk (0 = freshly inferred)
 
 
-class ActionChunkBroker:
-    """Executes `execute_steps` actions of each chunk, then asks `policy` for a new one.
+@dataclass(frozen=True)
+class ChunkExecution:
+    """How `ActionChunkBroker` runs chunks beyond `execute_steps` (beyond the paper); the
+    defaults are openpi's broker.
 
-    Args:
-        policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
-        execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
-        commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
-            as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
-            against each chunk. Only a policy that reads the key (TacVLA's) honours it.
-        free_steps: actions run from a chunk inferred while `contact_rule` finds no contact
-            on the observation's tactile frame (None: `execute_steps` always). The broker
-            reads the pad itself, so the rule applies to every method alike, a policy
-            without tactile tokens included.
-        contact_rule: the pad's rule; required with `free_steps`.
-        ensemble: with `free_steps=1` (or `execute_steps=1`), hand out the temporal
-            ensemble of the free-space (or all) chunks with this weight decay m (ACT's
-            default: 0.01; 0: their plain mean) instead of the newest chunk's first action.
-        fresh_dims: action dimensions the ensemble leaves to the newest chunk (e.g. the
-            gripper's: averaged with older chunks it lags the close the newest one asks for).
-
-    A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
-    actions is handed out.
+    free_steps: actions run from a chunk inferred while the pad's contact rule finds no
+        contact on the observation's tactile frame (None: `execute_steps` always). The
+        broker reads the pad itself, so the rule applies to every method alike, a policy
+        without tactile tokens included.
+    ensemble: with `free_steps=1` (or `execute_steps=1`), hand out the temporal ensemble
+        of the free-space (or all) chunks with this weight decay m (ACT's default: 0.01;
+        0: equal weights) instead of the newest chunk's first action.
+    statistic: the ensemble's weighted "mean" (ACT's) or "median".
+    fresh_dims: action dimensions the ensemble leaves to the newest chunk.
+    name: what results and caches call it (the benchmark's `eval_<name>/` folders).
     """
 
-    def __init__(
-        self,
-        policy: ChunkPolicy,
-        execute_steps: int,
-        commit_steps: int = 0,
-        free_steps: int | None = None,
-        contact_rule: ContactRule | None = None,
-        ensemble: float | None = None,
-        fresh_dims: tuple[int, ...] = (),
-    ) -> None:
-        if execute_steps < 1:
-            raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
-        if commit_steps < 0:
-            raise ValueError(f"commit_steps must be >= 0, got {commit_steps}")
+    free_steps: int | None = None
+    ensemble: float | None = None
+    statistic: Literal["mean", "median"] = "mean"
+    fresh_dims: tuple[int, ...] = ()
+    name: str = "chunked"
+
+    def settings(self) -> dict[str, Any]:
+        """The options as JSON values, without the name (an evaluation's record)."""
+        return {
+            "free_steps": self.free_steps,
+            "ensemble": self.ensemble,
+            "statistic": self.statistic,
+            "fresh_dims": list(self.fresh_dims),
+        }
+
+    def check(self, execute_steps: int, commit_steps: int, contact_rule: object) -> None:
+        """Raise ValueError for options that cannot run together."""
+        free_steps, ensemble = self.free_steps, self.ensemble
         if free_steps is not None and free_steps < 1:
             raise ValueError(f"free_steps must be >= 1, got {free_steps}")
         if free_steps is not None and contact_rule is None:
@@ -88,15 +90,52 @@ class ActionChunkBroker:
                 f"decay >= 0; got execute_steps={execute_steps}, free_steps={free_steps}, "
                 f"commit_steps={commit_steps}, ensemble={ensemble}"
             )
+        if self.statistic not in ("mean", "median"):
+            raise ValueError(f"statistic must be 'mean' or 'median', got {self.statistic!r}")
+        if ensemble is None and (self.fresh_dims or self.statistic != "mean"):
+            raise ValueError("fresh_dims and statistic shape the ensemble: set ensemble")
+
+
+PAPER_EXECUTION = ChunkExecution()
+
+
+class ActionChunkBroker:
+    """Executes `execute_steps` actions of each chunk, then asks `policy` for a new one.
+
+    Args:
+        policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
+        execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
+        commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
+            as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
+            against each chunk. Only a policy that reads the key (TacVLA's) honours it.
+        execution: re-planning in free space and the temporal ensemble (`ChunkExecution`).
+        contact_rule: the pad's rule; required with `execution.free_steps`.
+
+    A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
+    actions is handed out.
+    """
+
+    def __init__(
+        self,
+        policy: ChunkPolicy,
+        execute_steps: int,
+        commit_steps: int = 0,
+        execution: ChunkExecution = PAPER_EXECUTION,
+        contact_rule: ContactRule | None = None,
+    ) -> None:
+        if execute_steps < 1:
+            raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
+        if commit_steps < 0:
+            raise ValueError(f"commit_steps must be >= 0, got {commit_steps}")
+        execution.check(execute_steps, commit_steps, contact_rule)
         self.policy = policy
         self.execute_steps = execute_steps
         self.commit_steps = commit_steps
-        self.free_steps = free_steps
+        self.execution = execution
+        self.free_steps = execution.free_steps
         self.contact_rule = contact_rule
-        if fresh_dims and ensemble is None:
-            raise ValueError("fresh_dims chooses dimensions the ensemble skips: set ensemble")
-        self.ensemble = ensemble
-        self.fresh_dims = list(fresh_dims)
+        self.ensemble = execution.ensemble
+        self.fresh_dims = list(execution.fresh_dims)
         self._one_action_chunks: list[np.ndarray] = []  # one per step, oldest first
         self._chunk: InferResult | None = None
         self._next = 0
@@ -150,7 +189,10 @@ class ActionChunkBroker:
         # the chunk inferred k steps ago predicts this step at its index k
         predictions = np.stack([c[len(chunks) - 1 - i] for i, c in enumerate(chunks)])
         weights = np.exp(-self.ensemble * np.arange(len(chunks)))  # 0: the oldest
-        action = weights @ predictions / weights.sum()
+        if self.execution.statistic == "median":
+            action = _weighted_median(predictions.astype(np.float64), weights)
+        else:
+            action = weights @ predictions / weights.sum()
         action[self.fresh_dims] = chunks[-1][0, self.fresh_dims]
         return action
 
@@ -169,3 +211,13 @@ class ActionChunkBroker:
         self.policy.reset()
         self._chunk, self._next, self._committed = None, 0, None
         self._one_action_chunks = []
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per column of `values` (n, A), the smallest value whose cumulative weight, in
+    ascending order of the values, reaches half of the total: (A,), one of the n values."""
+    order = np.argsort(values, axis=0, kind="stable")
+    cumulative = np.cumsum(weights[order], axis=0)  # (n, A)
+    first = np.argmax(cumulative >= cumulative[-1] / 2, axis=0)
+    columns = np.arange(values.shape[1])
+    return values[order[first, columns], columns]
