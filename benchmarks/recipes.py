@@ -43,6 +43,7 @@ from tacvla.evaluate.runner import EPISODES_FILE
 from tacvla.evaluate.wilson import wilson_interval
 from tacvla.methods import get_method
 from tacvla.provenance import git_commit
+from tacvla.serve.broker import ChunkExecution
 from tacvla.train.loop import CHECKPOINT_DIR, POLICY_DIR, RAW_POLICY_DIR, export_raw_weights
 
 # The simulated pad's calibrated contact rule (tacvla.sim.tactile_pad), which the scripted
@@ -512,7 +513,7 @@ def train_seed_cell(run: Path) -> str:
 class Variant:
     """How a snapshot is rolled out: the trained sampler and chunking (all defaults), another
     flow noise scale (`PolicySource.sampling_noise_scale`), another number of executed
-    actions per chunk (`EvalPlan.execute_steps`), chunks started from committed actions
+    actions per chunk (`ChunkExecution.execute_steps`), chunks started from committed actions
     (`EvalPlan.commit_steps`), for an `estimated_pose` recipe the simulator's true pose in
     place of the estimate it trained on, or another episode condition (`block_camera`). The
     same weights either way, except `raw_weights`: for a recipe that exports an EMA, the same
@@ -612,7 +613,7 @@ def evaluate_snapshots(args: Args) -> None:
                     plan = EvalPlan(
                         cells=((task, variant.condition),),
                         seeds=seeds,
-                        execute_steps=variant.execute_steps,
+                        execution=ChunkExecution(execute_steps=variant.execute_steps),
                         commit_steps=variant.commit_steps,
                         method_label=label,
                         env_factory=_env_factory(args, RECIPES[name], variant),

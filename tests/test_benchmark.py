@@ -620,6 +620,11 @@ def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_
     assert "execution `contact_aware`: a re-plan after 1" in derived.protocol_text()
     assert "execution" not in source.protocol_text()
     assert "weighted mean, decay 0.01" in derived.protocol_text()
+    median = PROFILES["full_median_ensemble"]
+    assert dataclasses.replace(median, **back) == source
+    assert (median.cache_name, median.eval_stage) == (source.name, "eval_median_ensemble")
+    assert "each chunk runs 1 action(s)" in median.protocol_text()
+    assert "weighted median" in median.protocol_text()
 
 
 def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):

@@ -173,7 +173,9 @@ def test_a_remote_policy_is_evaluated_through_the_server(tmp_path):
     pytest.importorskip("websockets")
     from tacvla.serve.server import serve_in_background
 
-    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), execute_steps=3)
+    plan = _plan(
+        tasks=("tight_shaft",), conditions=("nominal",), execution=ChunkExecution(execute_steps=3)
+    )
     with serve_in_background(ScriptedPolicy()) as server:
         remote = evaluate(PolicySource(remote=server.url), plan, tmp_path / "remote")
     local = evaluate(
@@ -207,7 +209,7 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     flags = ["--free-steps", "1", "--ensemble", "0.01", "--ensemble-statistic", "median"]
     with pytest.raises(SystemExit):
         tacvla.evaluate.main([exported, *flags])
-    assert plans[1].execution == ChunkExecution(1, 0.01, "median")
+    assert plans[1].execution == ChunkExecution(free_steps=1, ensemble=0.01, statistic="median")
 
 
 def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():

@@ -25,6 +25,15 @@ def test_executes_k_actions_per_chunk_then_reinfers():
     assert steps[0]["action"].shape == (2,) and steps[0]["action"].dtype == np.float32
 
 
+def test_the_executions_execute_steps_overrides_the_methods_own():
+    policy = _policy()
+    broker = ActionChunkBroker(policy, 3, execution=ChunkExecution(execute_steps=1))
+    steps = [broker.step(policy.fake_observation(float(t))) for t in range(3)]
+    assert [s["chunk_step"] for s in steps] == [0, 0, 0] and policy.calls == 3
+    with pytest.raises(ValueError, match="execute_steps must be >= 1"):
+        ActionChunkBroker(policy, 0, execution=ChunkExecution())
+
+
 def test_the_frames_between_inferences_go_to_a_policy_that_keeps_a_history():
     policy = _policy()
     seen = []

@@ -39,6 +39,8 @@ def execution_text(execution: ChunkExecution) -> str:
     if execution == PAPER_EXECUTION:
         return "each chunk runs its method's execute_steps actions (the paper's broker)"
     parts = [f"execution `{execution.name}`"]
+    if execution.execute_steps is not None:
+        parts.append(f"each chunk runs {execution.execute_steps} action(s)")
     if execution.free_steps is not None:
         parts.append(
             f"a re-plan after {execution.free_steps} action(s) while the pad feels nothing "
@@ -58,6 +60,14 @@ def execution_text(execution: ChunkExecution) -> str:
 # 152 of 250 against the paper's broker's 108 (re-planning alone after 1 or 2 actions: 105,
 # 120; ensembled at every step, the pad unread: 144). ACT's published decay, not tuned.
 CONTACT_AWARE = ChunkExecution(free_steps=1, ensemble=0.01, name="contact_aware")
+# Beyond the paper (`results/diagnosis/contact_aware_execution/`): a re-plan after every
+# action, everywhere, each action the weighted median of the chunks' predictions for it
+# (ACT's weights) instead of their mean. Chosen on the same 250 validation episodes, where
+# it solved 186 against `CONTACT_AWARE`'s 152 (the mean at every step: 144; the median in
+# free space only: see the README). It needs no pad.
+MEDIAN_ENSEMBLE = ChunkExecution(
+    execute_steps=1, ensemble=0.01, statistic="median", name="median_ensemble"
+)
 
 
 @dataclass(frozen=True)
@@ -339,4 +349,15 @@ PROFILES["full_contact_aware"] = dataclasses.replace(
     ),
     execution=CONTACT_AWARE,
     models_from="full_lossless_regression",
+)
+# The same models again, every method evaluated with `MEDIAN_ENSEMBLE` (beyond the paper).
+PROFILES["full_median_ensemble"] = dataclasses.replace(
+    PROFILES["full_contact_aware"],
+    name="full_median_ensemble",
+    note=(
+        "`full_lossless_regression`'s models, every method evaluated with a re-plan after "
+        "every action and each action the weighted median of the overlapping chunks' "
+        "predictions for it (a temporal ensemble; the same models, seeds and cells)."
+    ),
+    execution=MEDIAN_ENSEMBLE,
 )

@@ -148,12 +148,12 @@ class EvalPlan:
     conditions: tuple[str, ...] = ("nominal",)
     cells: tuple[tuple[str, str], ...] | None = None  # (task, condition); None: tasks x conditions
     seeds: tuple[int, ...] = ()
-    execute_steps: int | None = None  # None: the method's own (TacVLA 5 of 10, DP 8 of 16)
     # TacVLA: start each re-planned chunk with this many actions the last one planned and
     # did not run (`ActionChunkBroker`; beyond the paper); 0: openpi's broker
     commit_steps: int = 0
-    # Re-planning while the pad feels nothing, the temporal ensemble (`ChunkExecution`;
-    # beyond the paper); the default: openpi's broker
+    # Actions per chunk (None: the method's own, TacVLA 5 of 10, DP 8 of 16), re-planning
+    # while the pad feels nothing, the temporal ensemble (`ChunkExecution`); the default:
+    # openpi's broker
     execution: ChunkExecution = PAPER_EXECUTION
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
@@ -217,7 +217,6 @@ def evaluate(
 def episode_settings(source: PolicySource, plan: EvalPlan) -> dict[str, Any]:
     """What an episode's outcome depends on beyond its policy, cell and seed."""
     return {
-        "execute_steps": plan.execute_steps,
         "commit_steps": plan.commit_steps,
         **plan.execution.settings(),
         "max_steps": plan.max_steps,
@@ -322,7 +321,7 @@ def _open_run(run: _Run) -> None:
         run=run,
         policy=policy,
         method=run.plan.method_label or method,
-        execute_steps=run.plan.execute_steps or execute_steps,
+        execute_steps=execute_steps,  # the method's own; the plan's execution may override it
         needs=needs,
         checked_cells=set(),
     )

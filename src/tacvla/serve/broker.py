@@ -46,9 +46,11 @@ class BrokerStep(TypedDict):
 
 @dataclass(frozen=True)
 class ChunkExecution:
-    """How `ActionChunkBroker` runs chunks beyond `execute_steps` (beyond the paper); the
-    defaults are openpi's broker.
+    """How `ActionChunkBroker` runs a policy's chunks; the defaults are openpi's broker with
+    the method's own `execute_steps`, the other options are beyond the paper.
 
+    execute_steps: actions run from each chunk before re-planning (None: the method's own,
+        the broker's `execute_steps` argument).
     free_steps: actions run from a chunk inferred while the pad's contact rule finds no
         contact on the observation's tactile frame (None: `execute_steps` always). The
         broker reads the pad itself, so the rule applies to every method alike, a policy
@@ -61,6 +63,7 @@ class ChunkExecution:
     name: what results and caches call it (the benchmark's `eval_<name>/` folders).
     """
 
+    execute_steps: int | None = None
     free_steps: int | None = None
     ensemble: float | None = None
     statistic: Literal["mean", "median"] = "mean"
@@ -70,6 +73,7 @@ class ChunkExecution:
     def settings(self) -> dict[str, Any]:
         """The options as JSON values, without the name (an evaluation's record)."""
         return {
+            "execute_steps": self.execute_steps,
             "free_steps": self.free_steps,
             "ensemble": self.ensemble,
             "statistic": self.statistic,
@@ -104,7 +108,8 @@ class ActionChunkBroker:
 
     Args:
         policy: any `ChunkPolicy` (in-process or `RemotePolicy`).
-        execute_steps: k, with 1 <= k <= H; checked against each chunk's length.
+        execute_steps: k, with 1 <= k <= H, unless `execution.execute_steps` sets another;
+            checked against each chunk's length.
         commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
             as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
             against each chunk. Only a policy that reads the key (TacVLA's) honours it.
@@ -123,6 +128,7 @@ class ActionChunkBroker:
         execution: ChunkExecution = PAPER_EXECUTION,
         contact_rule: ContactRule | None = None,
     ) -> None:
+        execute_steps = execution.execute_steps or execute_steps
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         if commit_steps < 0:
