@@ -32,6 +32,8 @@ def test_the_executions_execute_steps_overrides_the_methods_own():
     assert [s["chunk_step"] for s in steps] == [0, 0, 0] and policy.calls == 3
     with pytest.raises(ValueError, match="execute_steps must be >= 1"):
         ActionChunkBroker(policy, 0, execution=ChunkExecution())
+    with pytest.raises(ValueError, match="execute_steps must be >= 1"):
+        ActionChunkBroker(policy, 3, execution=ChunkExecution(execute_steps=0))
 
 
 def test_the_frames_between_inferences_go_to_a_policy_that_keeps_a_history():

@@ -26,8 +26,8 @@ class BenchmarkArgs:
     (full_dart), losslessly recorded (full_lossless) or both, with pad shifts
     (full_dart_lossless), demonstrations; full_lossless_camera_blank adds camera dropout
     for the TacVLA family, full_lossless_regression its regression objective;
-    full_contact_aware evaluates full_lossless_regression's models (its cache) with
-    contact-aware execution."""
+    full_contact_aware and full_median_ensemble evaluate full_lossless_regression's models
+    (its cache) with contact-aware execution and with the median temporal ensemble."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

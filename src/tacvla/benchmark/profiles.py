@@ -64,7 +64,7 @@ CONTACT_AWARE = ChunkExecution(free_steps=1, ensemble=0.01, name="contact_aware"
 # action, everywhere, each action the weighted median of the chunks' predictions for it
 # (ACT's weights) instead of their mean. Chosen on the same 250 validation episodes, where
 # it solved 186 against `CONTACT_AWARE`'s 152 (the mean at every step: 144; the median in
-# free space only: see the README). It needs no pad.
+# free space only, contact chunks run as planned: 154). It reads no pad.
 MEDIAN_ENSEMBLE = ChunkExecution(
     execute_steps=1, ensemble=0.01, statistic="median", name="median_ensemble"
 )

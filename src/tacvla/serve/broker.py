@@ -113,7 +113,8 @@ class ActionChunkBroker:
         commit_steps: K >= 0 unexecuted actions of each chunk sent with the next inference
             as `keys.ACTION_PREFIX` (0: none, openpi's behaviour); k + K <= H, checked
             against each chunk. Only a policy that reads the key (TacVLA's) honours it.
-        execution: re-planning in free space and the temporal ensemble (`ChunkExecution`).
+        execution: the actions run per chunk, re-planning in free space and the temporal
+            ensemble (`ChunkExecution`).
         contact_rule: the pad's rule; required with `execution.free_steps`.
 
     A chunk with a NaN or infinite action raises `NonFiniteActionError` before any of its
@@ -128,7 +129,8 @@ class ActionChunkBroker:
         execution: ChunkExecution = PAPER_EXECUTION,
         contact_rule: ContactRule | None = None,
     ) -> None:
-        execute_steps = execution.execute_steps or execute_steps
+        if execution.execute_steps is not None:
+            execute_steps = execution.execute_steps
         if execute_steps < 1:
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         if commit_steps < 0:
