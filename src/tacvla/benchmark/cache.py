@@ -34,7 +34,11 @@ PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
 # Execution settings added after caches were stamped, with the value their absence meant.
-ADDED_EXECUTION_SETTINGS = {"execute_steps": None, "statistic": "mean", "fresh_dims": []}
+ADDED_EXECUTION_SETTINGS: dict[str, object] = {
+    "execute_steps": None,
+    "statistic": "mean",
+    "fresh_dims": [],
+}
 # A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
 SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from"}
 
