@@ -15,6 +15,7 @@ from pathlib import Path
 from tacvla import provenance
 from tacvla.atomic_files import write_text_atomic
 from tacvla.benchmark.profiles import Profile
+from tacvla.serve.broker import PAPER_EXECUTION
 
 STAGE_SECONDS_FILE = "stage_seconds.json"  # per profile: seconds each stage ran, all invocations
 STAGE_COMMITS_FILE = "stage_commits.json"  # per profile: the commits each stage ran at, in order
@@ -33,12 +34,6 @@ ADDED_METHOD_SETTINGS = {"ema_decay": None}
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
-# Execution settings added after caches were stamped, with the value their absence meant.
-ADDED_EXECUTION_SETTINGS: dict[str, object] = {
-    "execute_steps": None,
-    "statistic": "mean",
-    "fresh_dims": [],
-}
 # A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
 SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from"}
 
@@ -89,7 +84,7 @@ def check_cache(profile: Profile, cache: Path) -> None:
     execution = profile.execution.settings()
     previous = executions.get(profile.execution.name)
     if previous is not None:  # stamps before these settings existed, or held the name
-        previous = {**ADDED_EXECUTION_SETTINGS, **previous}
+        previous = {**PAPER_EXECUTION.settings(), **previous}
         previous.pop("name", None)
     if previous not in (None, execution) and (cache / profile.eval_stage).exists():
         raise SystemExit(

@@ -40,8 +40,6 @@ from tacvla.threads import ThreadLimits, available_cores, child_environment, lim
 
 EPISODES_FILE = "episodes.jsonl"
 RUNS_FILE = "runs.json"  # the settings of the records beside it and who ran them
-# Episode settings added after runs.json files were written, with what their absence meant.
-ADDED_EPISODE_SETTINGS = {"statistic": "mean"}
 
 
 @dataclass(frozen=True)
@@ -231,7 +229,8 @@ def _log_run(output: Path, source: PolicySource, plan: EvalPlan, episodes: int) 
     path = output / RUNS_FILE
     runs = json.loads(path.read_text()) if path.is_file() else {}
     settings = episode_settings(source, plan)
-    recorded = {**ADDED_EPISODE_SETTINGS, **runs.get("settings", {})}
+    # a setting added after a runs.json was written: its absence meant the default
+    recorded = {**PAPER_EXECUTION.settings(), **runs.get("settings", {})}
     if runs and recorded != settings:
         differences = ", ".join(
             f"{k} {recorded.get(k)} there, {v} now"

@@ -140,10 +140,7 @@ class ActionChunkBroker:
         self.execute_steps = execute_steps
         self.commit_steps = commit_steps
         self.execution = execution
-        self.free_steps = execution.free_steps
         self.contact_rule = contact_rule
-        self.ensemble = execution.ensemble
-        self.fresh_dims = list(execution.fresh_dims)
         self._one_action_chunks: list[np.ndarray] = []  # one per step, oldest first
         self._chunk: InferResult | None = None
         self._next = 0
@@ -161,17 +158,16 @@ class ActionChunkBroker:
                 observation = {**observation, keys.ACTION_PREFIX: self._committed}
             chunk = self.policy.infer(observation)
             actions = check_finite_actions(np.asarray(chunk["actions"]))  # (H, A)
-            needed = max(self.execute_steps, self.free_steps or 0) + self.commit_steps
+            free_steps = self.execution.free_steps
+            needed = max(self.execute_steps, free_steps or 0) + self.commit_steps
             if actions.ndim != 2 or actions.shape[0] < needed:
-                steps = (
-                    "execute_steps" if self.free_steps is None else "max(execute_steps, free_steps)"
-                )
+                steps = "execute_steps" if free_steps is None else "max(execute_steps, free_steps)"
                 raise ValueError(
                     f"policy returned {keys.ACTION} chunk of shape {list(actions.shape)}; "
                     f"expected (H, A) with H >= {steps} + commit_steps = {needed}"
                 )
             self._chunk, self._next, self._limit = chunk, 0, limit
-            ensembled = self.ensemble is not None and limit == 1
+            ensembled = self.execution.ensemble is not None and limit == 1
             # the one-action chunks of the steps up to this one, at most H; none otherwise
             recent = [*self._one_action_chunks, actions][-len(actions) :]
             self._one_action_chunks = recent if ensembled else []
@@ -192,27 +188,28 @@ class ActionChunkBroker:
 
     def _ensembled(self) -> np.ndarray:
         """ACT's temporal ensemble of the one-action chunks for this step (float64)."""
-        assert self.ensemble is not None  # chunks are kept only with an ensemble
+        assert self.execution.ensemble is not None  # chunks are kept only with an ensemble
         chunks = self._one_action_chunks  # oldest first
         # the chunk inferred k steps ago predicts this step at its index k
         predictions = np.stack([c[len(chunks) - 1 - i] for i, c in enumerate(chunks)])
-        weights = np.exp(-self.ensemble * np.arange(len(chunks)))  # 0: the oldest
+        weights = np.exp(-self.execution.ensemble * np.arange(len(chunks)))  # 0: the oldest
         if self.execution.statistic == "median":
             action = _weighted_median(predictions.astype(np.float64), weights)
         else:
             action = weights @ predictions / weights.sum()
-        action[self.fresh_dims] = chunks[-1][0, self.fresh_dims]
+        dims = list(self.execution.fresh_dims)
+        action[dims] = chunks[-1][0, dims]
         return action
 
     def _steps_for(self, observation: Mapping[str, Any]) -> int:
         """Actions to run from a chunk inferred on `observation`."""
-        if self.free_steps is None:
+        if self.execution.free_steps is None:
             return self.execute_steps
         assert self.contact_rule is not None  # checked in __init__
         if keys.TACTILE not in observation:
             raise ValueError(f"free_steps reads the pad: the observation has no {keys.TACTILE}")
         touching = bool(self.contact_rule.contact(np.asarray(observation[keys.TACTILE])))
-        return self.execute_steps if touching else self.free_steps
+        return self.execute_steps if touching else self.execution.free_steps
 
     def reset(self) -> None:
         """Drop the current chunk and reset the policy (call at each episode start)."""
