@@ -94,7 +94,6 @@ class Args:
     """Action dimensions where a gap of more than --ensemble-restart-gap between the newest
     chunk and the ensemble starts the ensemble again (`ChunkExecution(restart_dims=...)`)."""
     ensemble_restart_gap: float = 0.5
-    ensemble_restart_steps: int = 2
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -185,7 +184,6 @@ def _policy(
         statistic=args.ensemble_statistic,
         restart_dims=args.ensemble_restart_dims,
         restart_gap=args.ensemble_restart_gap,
-        restart_steps=args.ensemble_restart_steps,
     )
     broker = ActionChunkBroker(policy, steps, args.commit_steps, execution, env.contact_rule)
     broker.reset()

@@ -227,36 +227,23 @@ def test_the_median_ensemble_hands_out_one_of_the_chunks_predictions():
 
 
 def test_a_change_of_plan_in_a_watched_dimension_starts_the_ensemble_again():
-    # action[t] = marker + t: the chunks of steps 0-2 agree (markers 0, 1, 2: the action is
-    # 2 at step 2); the one of step 3 (marker 10) moves to 10, 8 away, where the three old
-    # chunks' median moves to 3: a change of plan (a re-grasp begun, say)
+    # action[t] = marker + t: the chunks of steps 0-2 agree (markers 0, 1, 2); the one of
+    # step 3 (marker 10) plans 7 ahead of what they planned for it, a re-grasp begun, say
     policy = _policy()
+    markers = [0.0, 1.0, 2.0, 10.0, 11.0]
 
-    def run(execution: ChunkExecution, markers: list[float]) -> list[float]:
+    def run(execution: ChunkExecution) -> list[float]:
         broker = ActionChunkBroker(policy, 1, execution=execution)
         return [broker.step(policy.fake_observation(m))["action"][0] for m in markers]
 
-    replan = [0.0, 1.0, 2.0, 10.0, 11.0]
     median = ChunkExecution(ensemble=0.0, statistic="median")
-    assert run(median, replan) == pytest.approx([0, 1, 2, 3, 4])  # the old chunks outvote it
-    watched = dataclasses.replace(median, restart_dims=(1,), restart_gap=1.5)
+    assert run(median) == pytest.approx([0, 1, 2, 3, 4])  # the three old chunks outvote it
+    watched = dataclasses.replace(median, restart_dims=(1,))
     # every dimension follows the newest chunk from step 3, and the ensemble goes on from it
-    assert run(watched, replan) == pytest.approx([0, 1, 2, 10, 11])
-    assert run(dataclasses.replace(watched, restart_gap=8.0), replan) == pytest.approx(
-        [0, 1, 2, 3, 4]
-    )
-    # a move the ensemble makes and the newest chunk keeps putting off is no change of plan:
-    # every chunk plans "0 now, then 1, 2, ..." and the median of their plans moves on, by
-    # at most 1 a step, while the newest chunk's first action ends 2 behind it
-    put_off = [0.0] * 6
-    assert run(watched, put_off) == run(median, put_off) == pytest.approx([0, 0, 1, 1, 2, 2])
-    # read off the newest chunk's first action alone, step 5's "0 now" (2 behind) restarts
-    one_step = dataclasses.replace(watched, restart_steps=1)
-    assert run(one_step, put_off) == pytest.approx([0, 0, 1, 1, 2, 0])
+    assert run(watched) == pytest.approx([0, 1, 2, 10, 11])
+    assert run(dataclasses.replace(watched, restart_gap=8.0)) == pytest.approx([0, 1, 2, 3, 4])
     assert watched.settings()["restart_dims"] == [1]
     with pytest.raises(ValueError, match="restart_dims and statistic shape the ensemble"):
         ActionChunkBroker(policy, 1, execution=ChunkExecution(restart_dims=(1,)))
     with pytest.raises(ValueError, match="restart_gap must be > 0"):
         ActionChunkBroker(policy, 1, execution=dataclasses.replace(watched, restart_gap=0.0))
-    with pytest.raises(ValueError, match="restart_steps must be >= 1"):
-        ActionChunkBroker(policy, 1, execution=dataclasses.replace(watched, restart_steps=0))

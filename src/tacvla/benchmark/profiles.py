@@ -53,9 +53,8 @@ def execution_text(execution: ChunkExecution) -> str:
         )
     if execution.restart_dims:
         parts.append(
-            f"started again from the newest chunk where its first {execution.restart_steps} "
-            f"actions move action dimension(s) {list(execution.restart_dims)} more than "
-            f"{execution.restart_gap} and the ensemble does not"
+            f"started again from the newest chunk where it departs from the ensemble by more "
+            f"than {execution.restart_gap} in action dimension(s) {list(execution.restart_dims)}"
         )
     head, *rest = parts
     return head + (": " + ", ".join(rest) if rest else "")

@@ -83,8 +83,6 @@ class EvalArgs:
     differs from the ensemble's by more than --ensemble-restart-gap in one of them, the
     ensemble starts again from that chunk (6: the simulated arm's gripper)."""
     ensemble_restart_gap: float = 0.5
-    ensemble_restart_steps: int = 2
-    """How many of the newest chunk's actions must keep that move."""
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -157,7 +155,6 @@ def main(argv: list[str] | None = None) -> None:
             fresh_dims=args.ensemble_fresh_dims,
             restart_dims=args.ensemble_restart_dims,
             restart_gap=args.ensemble_restart_gap,
-            restart_steps=args.ensemble_restart_steps,
         ),
         max_steps=args.max_steps,
         image_size=args.image_size,

@@ -19,13 +19,11 @@ predictions for this step averaged with weights exp(-m * i), i = 0 the oldest ch
 with `statistic="median"` their weighted median, dimension by dimension (beyond ACT: a
 median keeps one of the predictions where chunks disagree, a re-grasp's open and closed
 hand say, where the mean hands out a grip between the two). With `restart_dims` the ensemble
-starts again from the newest chunk whenever that chunk's first `restart_steps` actions all
-move one of those dimensions more than `restart_gap` from the last action handed out and the
-ensemble's action does not: chunks planned
-before a change of plan (a slip seen, a re-grasp begun) stop outvoting the chunks planned
-after it, while a move the ensemble makes and the newest chunk keeps putting off (a grasp
-"in two steps", every step) still happens (beyond the paper). `ChunkExecution` holds these
-options as one value (the evaluation plan's and the benchmark profile's).
+starts again from the newest chunk whenever that chunk's first action is more than
+`restart_gap` from the ensemble's in one of those dimensions: chunks planned before a change
+of plan (a slip seen, a re-grasp begun) stop outvoting the chunks planned after it (beyond
+the paper). `ChunkExecution` holds these options as one value (the evaluation plan's and the
+benchmark profile's).
 """
 
 from __future__ import annotations
@@ -67,12 +65,9 @@ class ChunkExecution:
     statistic: the ensemble's weighted "mean" (ACT's) or "median".
     fresh_dims: action dimensions the ensemble leaves to the newest chunk.
     restart_dims: action dimensions watched for a change of plan: where the newest chunk's
-        first `restart_steps` actions all move one of them more than `restart_gap` from the
-        last action handed out and the ensemble's action does not, the older chunks are
-        dropped and the newest one's action is handed out.
-    restart_gap: the move, in action units, that counts as a change of plan.
-    restart_steps: how many of the newest chunk's actions must keep the move (a plan, not
-        one step it puts off: "open now, close next step", every step, is no re-grasp).
+        first action differs from the ensemble's by more than `restart_gap` in one of them,
+        the older chunks are dropped and the newest one's action is handed out.
+    restart_gap: the difference, in action units, that counts as a change of plan.
     name: what results and caches call it (the benchmark's `eval_<name>/` folders).
     """
 
@@ -83,7 +78,6 @@ class ChunkExecution:
     fresh_dims: tuple[int, ...] = ()
     restart_dims: tuple[int, ...] = ()
     restart_gap: float = 0.5
-    restart_steps: int = 2
     name: str = "chunked"
 
     def settings(self) -> dict[str, Any]:
@@ -96,7 +90,6 @@ class ChunkExecution:
             "fresh_dims": list(self.fresh_dims),
             "restart_dims": list(self.restart_dims),
             "restart_gap": self.restart_gap,
-            "restart_steps": self.restart_steps,
         }
 
     def check(self, execute_steps: int, commit_steps: int, contact_rule: object) -> None:
@@ -121,8 +114,6 @@ class ChunkExecution:
             )
         if self.restart_gap <= 0:
             raise ValueError(f"restart_gap must be > 0, got {self.restart_gap}")
-        if self.restart_steps < 1:
-            raise ValueError(f"restart_steps must be >= 1, got {self.restart_steps}")
 
 
 PAPER_EXECUTION = ChunkExecution()
@@ -167,7 +158,6 @@ class ActionChunkBroker:
         self.execution = execution
         self.contact_rule = contact_rule
         self._one_action_chunks: list[np.ndarray] = []  # one per step, oldest first
-        self._last_action: np.ndarray | None = None  # handed out at the previous step
         self._chunk: InferResult | None = None
         self._next = 0
         self._limit = execute_steps  # actions to run from the current chunk
@@ -205,9 +195,8 @@ class ActionChunkBroker:
                 planned = np.asarray(chunk["actions"], dtype=np.float32)
                 self._committed = planned[self._next : self._next + self.commit_steps]
         action = self._ensembled() if self._one_action_chunks else chunk["actions"][index]
-        self._last_action = np.asarray(action, dtype=np.float32)
         return {
-            "action": self._last_action,
+            "action": np.asarray(action, dtype=np.float32),
             "contact": bool(chunk["contact"]),
             "tactile_activity": float(chunk["tactile_activity"]),
             "chunk_step": index,
@@ -225,24 +214,13 @@ class ActionChunkBroker:
         else:
             action = weights @ predictions / weights.sum()
         newest = chunks[-1][0].astype(np.float64)
-        if self._replans(chunks[-1], action):
-            self._one_action_chunks = [chunks[-1]]  # start the ensemble again from it
+        watched = list(self.execution.restart_dims)
+        if np.any(np.abs(action[watched] - newest[watched]) > self.execution.restart_gap):
+            self._one_action_chunks = [chunks[-1]]  # a change of plan: start again from it
             return newest
         dims = list(self.execution.fresh_dims)
         action[dims] = newest[dims]
         return action
-
-    def _replans(self, newest: np.ndarray, ensembled: np.ndarray) -> bool:
-        """Whether the newest chunk (H, A) moves a watched dimension that the ensemble's
-        action holds, for its first `restart_steps` actions."""
-        watched, gap = list(self.execution.restart_dims), self.execution.restart_gap
-        if not watched or self._last_action is None:
-            return False
-        last = self._last_action[watched]
-        planned = newest[: self.execution.restart_steps, watched]  # (steps, watched)
-        moves = np.all(np.abs(planned - last) > gap, axis=0)
-        holds = np.abs(ensembled[watched] - last) <= gap
-        return bool(np.any(moves & holds))
 
     def _steps_for(self, observation: Mapping[str, Any]) -> int:
         """Actions to run from a chunk inferred on `observation`."""
@@ -258,7 +236,7 @@ class ActionChunkBroker:
         """Drop the current chunk and reset the policy (call at each episode start)."""
         self.policy.reset()
         self._chunk, self._next, self._committed = None, 0, None
-        self._one_action_chunks, self._last_action = [], None
+        self._one_action_chunks = []
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
