@@ -90,10 +90,6 @@ class Args:
     (or all) chunks, decay m (`ChunkExecution(ensemble=...)`)."""
     ensemble_statistic: Literal["mean", "median"] = "mean"
     """The ensemble's weighted mean (ACT's) or weighted median (`ChunkExecution`)."""
-    ensemble_restart_dims: tuple[int, ...] = ()
-    """Action dimensions where a gap of more than --ensemble-restart-gap between the newest
-    chunk and the ensemble starts the ensemble again (`ChunkExecution(restart_dims=...)`)."""
-    ensemble_restart_gap: float = 0.5
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -179,11 +175,7 @@ def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
     execution = ChunkExecution(
-        free_steps=args.free_steps,
-        ensemble=args.ensemble,
-        statistic=args.ensemble_statistic,
-        restart_dims=args.ensemble_restart_dims,
-        restart_gap=args.ensemble_restart_gap,
+        free_steps=args.free_steps, ensemble=args.ensemble, statistic=args.ensemble_statistic
     )
     broker = ActionChunkBroker(policy, steps, args.commit_steps, execution, env.contact_rule)
     broker.reset()

@@ -207,12 +207,9 @@ def test_evaluation_seeds_start_at_one_million(monkeypatch, exported):
     assert plans[0].workers == min(len(os.sched_getaffinity(0)), 3 * len(TASK_IDS))
     assert plans[0].execution == PAPER
     flags = ["--free-steps", "1", "--ensemble", "0.01", "--ensemble-statistic", "median"]
-    restart = ["--ensemble-restart-dims", "6", "--ensemble-restart-gap", "0.3"]
     with pytest.raises(SystemExit):
-        tacvla.evaluate.main([exported, *flags, *restart])
-    assert plans[1].execution == ChunkExecution(
-        free_steps=1, ensemble=0.01, statistic="median", restart_dims=(6,), restart_gap=0.3
-    )
+        tacvla.evaluate.main([exported, *flags])
+    assert plans[1].execution == ChunkExecution(free_steps=1, ensemble=0.01, statistic="median")
 
 
 def test_reports_and_the_benchmark_label_tasks_without_importing_mujoco():

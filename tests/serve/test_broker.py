@@ -1,5 +1,3 @@
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -224,26 +222,3 @@ def test_the_median_ensemble_hands_out_one_of_the_chunks_predictions():
         ActionChunkBroker(policy, 1, execution=ChunkExecution(statistic="median"))
     with pytest.raises(ValueError, match="'mean' or 'median'"):
         ActionChunkBroker(policy, 1, execution=ChunkExecution(ensemble=0.0, statistic="mode"))
-
-
-def test_a_change_of_plan_in_a_watched_dimension_starts_the_ensemble_again():
-    # action[t] = marker + t: the chunks of steps 0-2 agree (markers 0, 1, 2); the one of
-    # step 3 (marker 10) plans 7 ahead of what they planned for it, a re-grasp begun, say
-    policy = _policy()
-    markers = [0.0, 1.0, 2.0, 10.0, 11.0]
-
-    def run(execution: ChunkExecution) -> list[float]:
-        broker = ActionChunkBroker(policy, 1, execution=execution)
-        return [broker.step(policy.fake_observation(m))["action"][0] for m in markers]
-
-    median = ChunkExecution(ensemble=0.0, statistic="median")
-    assert run(median) == pytest.approx([0, 1, 2, 3, 4])  # the three old chunks outvote it
-    watched = dataclasses.replace(median, restart_dims=(1,))
-    # every dimension follows the newest chunk from step 3, and the ensemble goes on from it
-    assert run(watched) == pytest.approx([0, 1, 2, 10, 11])
-    assert run(dataclasses.replace(watched, restart_gap=8.0)) == pytest.approx([0, 1, 2, 3, 4])
-    assert watched.settings()["restart_dims"] == [1]
-    with pytest.raises(ValueError, match="restart_dims and statistic shape the ensemble"):
-        ActionChunkBroker(policy, 1, execution=ChunkExecution(restart_dims=(1,)))
-    with pytest.raises(ValueError, match="restart_gap must be > 0"):
-        ActionChunkBroker(policy, 1, execution=dataclasses.replace(watched, restart_gap=0.0))

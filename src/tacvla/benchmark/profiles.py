@@ -51,11 +51,6 @@ def execution_text(execution: ChunkExecution) -> str:
             f"the temporal ensemble of the one-action chunks (weighted {execution.statistic}, "
             f"decay {execution.ensemble})"
         )
-    if execution.restart_dims:
-        parts.append(
-            f"started again from the newest chunk where it departs from the ensemble by more "
-            f"than {execution.restart_gap} in action dimension(s) {list(execution.restart_dims)}"
-        )
     head, *rest = parts
     return head + (": " + ", ".join(rest) if rest else "")
 

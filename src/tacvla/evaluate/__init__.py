@@ -78,11 +78,6 @@ class EvalArgs:
     ensemble_fresh_dims: tuple[int, ...] = ()
     """Action dimensions the ensemble takes from the newest chunk instead (6: the simulated
     arm's gripper)."""
-    ensemble_restart_dims: tuple[int, ...] = ()
-    """Action dimensions watched for a change of plan: where the newest chunk's first action
-    differs from the ensemble's by more than --ensemble-restart-gap in one of them, the
-    ensemble starts again from that chunk (6: the simulated arm's gripper)."""
-    ensemble_restart_gap: float = 0.5
     sampling_noise_scale: float | None = None
     """TacVLA: start the flow from this times N(0, I); None: the trained config's scale."""
     max_steps: int | None = None
@@ -153,8 +148,6 @@ def main(argv: list[str] | None = None) -> None:
             ensemble=args.ensemble,
             statistic=args.ensemble_statistic,
             fresh_dims=args.ensemble_fresh_dims,
-            restart_dims=args.ensemble_restart_dims,
-            restart_gap=args.ensemble_restart_gap,
         ),
         max_steps=args.max_steps,
         image_size=args.image_size,

@@ -18,12 +18,8 @@ With `ensemble=m` each action of a chunk that runs one action (all of them with
 predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk, or
 with `statistic="median"` their weighted median, dimension by dimension (beyond ACT: a
 median keeps one of the predictions where chunks disagree, a re-grasp's open and closed
-hand say, where the mean hands out a grip between the two). With `restart_dims` the ensemble
-starts again from the newest chunk whenever that chunk's first action is more than
-`restart_gap` from the ensemble's in one of those dimensions: chunks planned before a change
-of plan (a slip seen, a re-grasp begun) stop outvoting the chunks planned after it (beyond
-the paper). `ChunkExecution` holds these options as one value (the evaluation plan's and the
-benchmark profile's).
+hand say, where the mean hands out a grip between the two). `ChunkExecution` holds these
+options as one value (the evaluation plan's and the benchmark profile's).
 """
 
 from __future__ import annotations
@@ -64,10 +60,6 @@ class ChunkExecution:
         0: equal weights) instead of the newest chunk's first action.
     statistic: the ensemble's weighted "mean" (ACT's) or "median".
     fresh_dims: action dimensions the ensemble leaves to the newest chunk.
-    restart_dims: action dimensions watched for a change of plan: where the newest chunk's
-        first action differs from the ensemble's by more than `restart_gap` in one of them,
-        the older chunks are dropped and the newest one's action is handed out.
-    restart_gap: the difference, in action units, that counts as a change of plan.
     name: what results and caches call it (the benchmark's `eval_<name>/` folders).
     """
 
@@ -76,8 +68,6 @@ class ChunkExecution:
     ensemble: float | None = None
     statistic: Literal["mean", "median"] = "mean"
     fresh_dims: tuple[int, ...] = ()
-    restart_dims: tuple[int, ...] = ()
-    restart_gap: float = 0.5
     name: str = "chunked"
 
     def settings(self) -> dict[str, Any]:
@@ -88,8 +78,6 @@ class ChunkExecution:
             "ensemble": self.ensemble,
             "statistic": self.statistic,
             "fresh_dims": list(self.fresh_dims),
-            "restart_dims": list(self.restart_dims),
-            "restart_gap": self.restart_gap,
         }
 
     def check(self, execute_steps: int, commit_steps: int, contact_rule: object) -> None:
@@ -108,12 +96,8 @@ class ChunkExecution:
             )
         if self.statistic not in ("mean", "median"):
             raise ValueError(f"statistic must be 'mean' or 'median', got {self.statistic!r}")
-        if ensemble is None and (self.fresh_dims or self.restart_dims or self.statistic != "mean"):
-            raise ValueError(
-                "fresh_dims, restart_dims and statistic shape the ensemble: set ensemble"
-            )
-        if self.restart_gap <= 0:
-            raise ValueError(f"restart_gap must be > 0, got {self.restart_gap}")
+        if ensemble is None and (self.fresh_dims or self.statistic != "mean"):
+            raise ValueError("fresh_dims and statistic shape the ensemble: set ensemble")
 
 
 PAPER_EXECUTION = ChunkExecution()
@@ -213,13 +197,8 @@ class ActionChunkBroker:
             action = _weighted_median(predictions.astype(np.float64), weights)
         else:
             action = weights @ predictions / weights.sum()
-        newest = chunks[-1][0].astype(np.float64)
-        watched = list(self.execution.restart_dims)
-        if np.any(np.abs(action[watched] - newest[watched]) > self.execution.restart_gap):
-            self._one_action_chunks = [chunks[-1]]  # a change of plan: start again from it
-            return newest
         dims = list(self.execution.fresh_dims)
-        action[dims] = newest[dims]
+        action[dims] = chunks[-1][0, dims]
         return action
 
     def _steps_for(self, observation: Mapping[str, Any]) -> int:
