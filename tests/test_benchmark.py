@@ -1,6 +1,7 @@
 import dataclasses
 import importlib.util
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -722,3 +723,56 @@ def test_the_eval_stage_runs_the_profiles_execution_into_its_own_folder(tmp_path
                 f"{profile.eval_stage}/tacvla/all"
             ]
         )
+
+
+def test_a_training_seed_trains_and_evaluates_beside_seed_0_in_the_same_cache(
+    tmp_path, monkeypatch
+):
+    import tacvla.train
+    from tacvla.benchmark import stages
+    from tacvla.benchmark.cache import check_cache, stage_commits
+
+    trained = []
+
+    def fake_train(config):
+        trained.append((config.seed, Path(config.output_dir).relative_to(cache).parts[0]))
+
+    def fake_evaluate(source, plan, output, pool):
+        record = EpisodeRecord(
+            "tacvla",
+            "tight_shaft",
+            "nominal",
+            plan.seeds[0],
+            "seed1" in str(output),
+            9,
+            None,
+            0,
+            0.1,
+        )
+        append_record(output / "episodes.jsonl", record)
+
+    monkeypatch.setattr(tacvla.train, "train_on_datasets", fake_train)
+    monkeypatch.setattr(stages, "evaluate", fake_evaluate)
+    seed0 = dataclasses.replace(PROFILES["micro"], methods=("tacvla",))
+    seed1 = dataclasses.replace(seed0, name="micro_seed1", models_from="micro", train_seed=1)
+    cache = tmp_path / "cache" / "micro"
+    for profile in (seed0, seed1):
+        check_cache(profile, cache)  # one cache: the seed is not a setting of it
+        policy = stages._train(profile, cache, "tacvla", "all", [], tmp_path / "cache")
+        stages._evaluate(profile, cache, "tacvla", "all", policy, tmp_path / "cache", None)
+    assert trained == [(0, "train"), (1, "train_seed1")]
+    assert (cache / "eval_seed1" / "tacvla" / "all.done").is_file()
+    assert "from training seed 1" in seed1.protocol_text()
+    assert "training seed" not in seed0.protocol_text()
+    for profile, won in ((seed0, 0), (seed1, 1)):
+        out = write_results(profile, cache, tmp_path / profile.name, "tacvla benchmark", 1.0, [])
+        cells = json.loads((out / "summary.json").read_text())["cells"]
+        assert [c["successes"] for c in cells] == [won]  # each reads its own models' episodes
+        own = {s.split("/")[0] for s in stage_commits(profile, cache)}
+        assert own == {profile.train_stage, profile.eval_stage}
+    # a method's settings changed while only the seed-1 folders hold its stages: refused
+    for seed_0_stage in ("train", "eval"):
+        shutil.rmtree(cache / seed_0_stage / "tacvla")
+    other = dataclasses.replace(seed0, learning_rates={"tacvla": 1.0})
+    with pytest.raises(SystemExit, match="train_seed1/tacvla"):
+        check_cache(other, cache)

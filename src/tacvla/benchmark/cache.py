@@ -35,7 +35,7 @@ PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
 ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
 # A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
-SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from"}
+SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from", "train_seed"}
 
 
 def check_cache(profile: Profile, cache: Path) -> None:
@@ -71,8 +71,9 @@ def check_cache(profile: Profile, cache: Path) -> None:
     methods = {m: ADDED_METHOD_SETTINGS | e for m, e in stamp["methods"].items()} if stamp else {}
     for method, entry in ours.items():
         previous = methods.get(method)
-        stages = [cache / stage / method for stage in ("train", "fit")]
-        stages += sorted(cache.glob(f"eval*/{method}"))
+        stages = sorted(
+            p for kind in ("train", "fit", "eval") for p in cache.glob(f"{kind}*/{method}")
+        )
         if previous not in (None, entry) and any(p.exists() for p in stages):
             raise SystemExit(
                 f"{cache} holds {method} stages trained or evaluated with other settings "
@@ -152,11 +153,12 @@ def _ours(profile: Profile, stage: str) -> bool:
     # Whether a ledger entry (collect/TASK, validation/TASK, train|eval/METHOD/UNIT or
     # fit/METHOD/TASK) belongs to this profile's tasks and methods: a partial run of a
     # shared per-task cache counts its own stages, not its neighbours', and a profile its
-    # own execution's evaluations, not another's (eval_<execution>/METHOD/UNIT).
+    # own execution's evaluations and its own training seed's stages, not another's
+    # (eval_<execution>/METHOD/UNIT, train_seed<S>/METHOD/UNIT).
     kind, *rest = stage.split("/")
     if kind in ("collect", "validation"):
         return rest[0] in profile.tasks
-    if kind.startswith("eval") and kind != profile.eval_stage:
+    if kind not in (profile.train_stage, profile.eval_stage, profile.fit_stage):
         return False
     method, unit = rest
     return method in profile.methods and unit in (*profile.unit_names(), *profile.tasks)
@@ -170,7 +172,7 @@ def _finished_stages(profile: Profile, cache: Path) -> dict[str, Path]:
         f"{stage}/{m}/{u}": cache / stage / m / u
         for m in profile.methods
         for u in profile.unit_names()
-        for stage in ("train", profile.eval_stage)
+        for stage in (profile.train_stage, profile.eval_stage)
     }
     return {stage: _marker(path) for stage, path in paths.items() if done(path)}
 
@@ -185,9 +187,9 @@ def stage_commits(profile: Profile, cache: Path) -> dict[str, str]:
         commits[stage] = ", ".join(recorded)
     for method in profile.methods:
         for task in profile.tasks:
-            fit = read_json(cache / "fit" / method / f"{task}.json")
+            fit = read_json(cache / profile.fit_stage / method / f"{task}.json")
             if fit:
-                commits[f"fit/{method}/{task}"] = fit.get("commit", NOT_RECORDED)
+                commits[f"{profile.fit_stage}/{method}/{task}"] = fit.get("commit", NOT_RECORDED)
     return commits
 
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from tacvla.benchmark.cache import read_json, update_json
 from tacvla.benchmark.profiles import Profile
+from tacvla.serve.broker import PAPER_EXECUTION
 from tacvla.threads import available_cores
 
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
@@ -38,7 +39,7 @@ def eval_workers(profile: Profile) -> int:
 def eval_cost_id(profile: Profile, method: str) -> str:
     """A method's name in the evaluation costs: an execution that re-plans more often costs
     more per control step than the paper's broker, so each keeps its own measurements."""
-    default = profile.eval_stage == "eval"
+    default = profile.execution == PAPER_EXECUTION
     return method if default else f"{method}@{profile.execution.name}"
 
 

@@ -121,6 +121,10 @@ class Profile:
     # The profile whose cache (demonstrations, trained models, fits) this one evaluates under
     # its own `execution`, every other setting equal to that profile's; None: its own cache.
     models_from: str | None = None
+    # The seed every model trains from (weights, batches, augmentation); another seed trains
+    # and evaluates in folders of its own (`train_seed<S>/`, ...) beside seed 0's in the same
+    # cache, on the same data: the spread between models that only the seed tells apart.
+    train_seed: int = 0
 
     @property
     def cache_name(self) -> str:
@@ -132,7 +136,21 @@ class Profile:
         """The cache folder (and ledger stage) of its evaluations: one per execution, so
         that profiles sharing a cache keep their episodes apart."""
         default = self.execution == PAPER_EXECUTION
-        return "eval" if default else f"eval_{self.execution.name}"
+        return ("eval" if default else f"eval_{self.execution.name}") + self._seed_suffix
+
+    @property
+    def train_stage(self) -> str:
+        """The cache folder (and ledger stage) of its trained models."""
+        return "train" + self._seed_suffix
+
+    @property
+    def fit_stage(self) -> str:
+        """The cache folder (and ledger stage) of its models' open-loop fits."""
+        return "fit" + self._seed_suffix
+
+    @property
+    def _seed_suffix(self) -> str:
+        return f"_seed{self.train_seed}" if self.train_seed else ""
 
     def ema_decay_of(self, method: str) -> float | None:
         """The EMA decay `method` trains with (None: the method's default)."""
@@ -166,8 +184,9 @@ class Profile:
         execution = "" if default else f"; {execution_text(self.execution)}"
         return (
             f"{models}; {demos}, {self.train_steps} steps at "
-            f"batch {self.batch_size} for every method, {self.episodes} episodes per cell"
-            f"{execution}"
+            f"batch {self.batch_size} for every method"
+            f"{f' from training seed {self.train_seed}' if self.train_seed else ''}, "
+            f"{self.episodes} episodes per cell{execution}"
         )
 
 
@@ -360,4 +379,15 @@ PROFILES["full_median_ensemble"] = dataclasses.replace(
         "predictions for it (a temporal ensemble; the same models, seeds and cells)."
     ),
     execution=MEDIAN_ENSEMBLE,
+)
+# The headline's models again at training seed 1 (models, evaluations and fits in the
+# shared cache's `*_seed1/` folders; the same data, recipe, execution and cells).
+PROFILES["full_median_ensemble_seed1"] = dataclasses.replace(
+    PROFILES["full_median_ensemble"],
+    name="full_median_ensemble_seed1",
+    note=(
+        "`full_median_ensemble` with every model trained again from training seed 1 (the "
+        "same demonstrations, recipe, execution, seeds and cells)."
+    ),
+    train_seed=1,
 )

@@ -193,7 +193,7 @@ def _cached_fits(profile: Profile, cache: Path) -> list[Fit]:
         Fit(method, task, fit["train"]["mean"], fit["held_out"]["mean"])
         for method in profile.methods
         for task in profile.tasks
-        if "held_out" in (fit := read_json(cache / "fit" / method / f"{task}.json"))
+        if "held_out" in (fit := read_json(cache / profile.fit_stage / method / f"{task}.json"))
     ]
 
 

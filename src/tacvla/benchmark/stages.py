@@ -146,7 +146,7 @@ def _train(
     from tacvla.train.loop import POLICY_DIR
     from tacvla.train.metrics import read_metrics
 
-    output = cache / "train" / method / unit
+    output = cache / profile.train_stage / method / unit
     if not done(output):
         config = TrainConfig(
             method=method,
@@ -162,10 +162,11 @@ def _train(
             save_every=max(1, min(500, profile.train_steps // 4)),
             export_every=profile.export_every,
             log_every=max(1, min(10, profile.train_steps // 10)),
+            seed=profile.train_seed,
             resume=True,
         )
         from_scratch = not (output / "metrics.jsonl").exists()
-        with stage_clock(cache, f"train/{method}/{unit}") as clock:
+        with stage_clock(cache, f"{profile.train_stage}/{method}/{unit}") as clock:
             train_on_datasets(config)
         stage_s = clock.seconds
         rates = [r["samples_per_s"] for r in read_metrics(output / "metrics.jsonl")[1:]]
@@ -228,7 +229,7 @@ def _fit(
     from tacvla.evaluate.open_loop import method_open_loop_fit
     from tacvla.methods import load_exported
 
-    output = cache / "fit" / method / f"{task}.json"
+    output = cache / profile.fit_stage / method / f"{task}.json"
     cached = read_json(output)
     if cached.get("frames_asked") == profile.fit_frames and "held_out" in cached:
         return
@@ -237,7 +238,7 @@ def _fit(
         "commit": provenance.git_commit(),
     }
     frames = 0
-    with stage_clock(cache, f"fit/{method}/{task}") as clock:
+    with stage_clock(cache, f"{profile.fit_stage}/{method}/{task}") as clock:
         spec, model = load_exported(policy)
         for split, dataset in zip(("train", "held_out"), data, strict=True):
             fit = method_open_loop_fit(spec, model, dataset, frames=profile.fit_frames)
