@@ -31,7 +31,7 @@ def _check_summary(summary: dict, profile: str):
 
 
 def test_profiles_plan_the_papers_cells():
-    full = PROFILES["full"]
+    full = PROFILES["full_flow"]
     cells = full.cells()
     assert len(cells) == 5 + 4 + 1
     assert ("in_box", "block_camera") not in cells and ("in_box", "human_disturbance") in cells
@@ -44,7 +44,7 @@ def test_the_plan_evaluates_on_every_core_at_the_measured_pool_cost():
     from tacvla.benchmark.costs import pool_key
     from tacvla.threads import available_cores
 
-    full = dataclasses.replace(PROFILES["full"], methods=("tacvla",))
+    full = dataclasses.replace(PROFILES["full_flow"], methods=("tacvla",))
     cores = available_cores()
     assert f"evaluation in {cores} worker process" in format_plan(full, {}, [])
     two = dataclasses.replace(full, eval_workers=2)
@@ -85,16 +85,16 @@ def test_task_and_method_overrides_shape_the_plan(capsys):
 def test_a_cache_refuses_other_settings_but_shares_per_task_subsets(tmp_path):
     from tacvla.benchmark.cache import check_cache
 
-    per_task = PROFILES["full"]
+    per_task = PROFILES["full_flow"]
     assert per_task.protocol == "per_task"
     multi = dataclasses.replace(per_task, protocol="multi_task")
     check_cache(multi, tmp_path / "multi")
     check_cache(dataclasses.replace(multi, methods=("tacvla",), eval_workers=2), tmp_path / "multi")
-    with pytest.raises(SystemExit, match="different `full` configuration"):
+    with pytest.raises(SystemExit, match="different `full_flow` configuration"):
         check_cache(dataclasses.replace(multi, tasks=("in_box",)), tmp_path / "multi")
     check_cache(dataclasses.replace(per_task, tasks=("in_box",)), tmp_path / "per_task")
     check_cache(dataclasses.replace(per_task, tasks=("tight_shaft",)), tmp_path / "per_task")
-    with pytest.raises(SystemExit, match="different `full` configuration"):
+    with pytest.raises(SystemExit, match="different `full_flow` configuration"):
         check_cache(dataclasses.replace(per_task, train_steps=10), tmp_path / "per_task")
 
 
@@ -103,7 +103,7 @@ def test_a_methods_own_settings_may_change_until_it_has_stages(tmp_path):
 
     from tacvla.benchmark.cache import check_cache
 
-    profile = PROFILES["full"]
+    profile = PROFILES["full_flow"]
     cache = tmp_path / "full"
     check_cache(profile, cache)
     changed = {**profile.model_overrides, "diffusion_policy": ("noise.inference_steps=25",)}
@@ -129,7 +129,7 @@ def test_a_stamp_of_the_earlier_flat_layout_still_reads(tmp_path):
 
     from tacvla.benchmark.cache import check_cache
 
-    profile = PROFILES["full"]
+    profile = PROFILES["full_flow"]
     cache = tmp_path / "full"
     ignored = ("methods", "eval_workers", "fit_frames", "validation_demos", "tasks")
     flat = {k: v for k, v in dataclasses.asdict(profile).items() if k not in ignored}
@@ -262,7 +262,9 @@ def test_a_partial_runs_stage_time_counts_only_its_own_stages(tmp_path):
         "fit/tacvla/in_box": 40.0,
     }
     (cache / STAGE_SECONDS_FILE).write_text(json.dumps(ledger))
-    profile = dataclasses.replace(PROFILES["full"], tasks=("tight_shaft",), methods=("tacvla",))
+    profile = dataclasses.replace(
+        PROFILES["full_flow"], tasks=("tight_shaft",), methods=("tacvla",)
+    )
     assert stage_seconds(profile, cache) == (127.0, [])
     both = dataclasses.replace(profile, tasks=("tight_shaft", "in_box"))
     assert stage_seconds(both, cache)[0] == 127.0 + 10.0 + 1000.0 + 40.0
@@ -478,13 +480,13 @@ def test_full_dart_perturbs_only_the_training_demonstrations(tmp_path, monkeypat
         return collect_module.CollectReport(0, 0, 0, 0.0, config.seed_start)
 
     monkeypatch.setattr(collect_module, "collect", fake_collect)
-    for name, std in (("full", 0.0), ("full_dart", 0.02)):
+    for name, std in (("full_flow", 0.0), ("full_dart", 0.02)):
         cache = tmp_path / name
         _collect(PROFILES[name], cache, "tight_shaft", tmp_path)
         _collect(PROFILES[name], cache, "tight_shaft", tmp_path, validation=True)
         assert recorded[-2:] == [("data", 0, std), ("validation", 500_000, 0.0)]
     assert "DART" in PROFILES["full_dart"].protocol_text()
-    assert "DART" not in PROFILES["full"].protocol_text()
+    assert "DART" not in PROFILES["full_flow"].protocol_text()
 
 
 def test_a_lossless_profile_records_every_demonstration_losslessly(tmp_path, monkeypatch):
@@ -498,29 +500,29 @@ def test_a_lossless_profile_records_every_demonstration_losslessly(tmp_path, mon
         return collect_module.CollectReport(0, 0, 0, 0.0, config.seed_start)
 
     monkeypatch.setattr(collect_module, "collect", fake_collect)
-    lossless = dataclasses.replace(PROFILES["full"], lossless_video=True)
-    for profile, expected in ((PROFILES["full"], False), (lossless, True)):
+    lossless = dataclasses.replace(PROFILES["full_flow"], lossless_video=True)
+    for profile, expected in ((PROFILES["full_flow"], False), (lossless, True)):
         cache = tmp_path / str(expected)
         _collect(profile, cache, "tight_shaft", tmp_path)
         _collect(profile, cache, "tight_shaft", tmp_path, validation=True)
         assert recorded[-2:] == [("data", expected), ("validation", expected)]
     assert "losslessly" in lossless.protocol_text()
-    assert "losslessly" not in PROFILES["full"].protocol_text()
+    assert "losslessly" not in PROFILES["full_flow"].protocol_text()
     named = PROFILES["full_lossless"]  # `full` but for the recording
     assert dataclasses.replace(
-        named, name="full", note=PROFILES["full"].note
-    ) == dataclasses.replace(PROFILES["full"], lossless_video=True)
+        named, name="full_flow", note=PROFILES["full_flow"].note
+    ) == dataclasses.replace(PROFILES["full_flow"], lossless_video=True)
 
 
 def test_full_dart_lossless_is_full_on_both_recordings_with_pad_shifts_for_tacvla_only():
     both = PROFILES["full_dart_lossless"]
-    full = PROFILES["full"]
+    full = PROFILES["full_flow"]
     assert (both.demo_perturb_std, both.lossless_video) == (0.02, True)
     for method, overrides in full.model_overrides.items():
         extra = ("tactile_shift_rows=3",) if method in TACVLA_FAMILY else ()
         assert both.model_overrides[method] == (*overrides, *extra)
     assert "DART" in both.protocol_text() and "losslessly" in both.protocol_text()
-    rest = dict(name="full", note=full.note, model_overrides=full.model_overrides)
+    rest = dict(name="full_flow", note=full.note, model_overrides=full.model_overrides)
     assert dataclasses.replace(both, **rest) == dataclasses.replace(
         full, demo_perturb_std=0.02, lossless_video=True
     )
@@ -566,33 +568,33 @@ def test_a_stamp_from_before_per_method_ema_still_reads(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
 
     cache = tmp_path / "full"
-    check_cache(PROFILES["full"], cache)
+    check_cache(PROFILES["full_flow"], cache)
     stamp = json.loads((cache / PROFILE_STAMP).read_text())
     for entry in stamp["methods"].values():
         del entry["ema_decay"]  # what stamps before it held
     (cache / PROFILE_STAMP).write_text(json.dumps(stamp))
     (cache / "train" / "tacvla" / "in_box").mkdir(parents=True)
-    check_cache(PROFILES["full"], cache)
+    check_cache(PROFILES["full_flow"], cache)
     with pytest.raises(SystemExit, match="holds tacvla stages"):
-        check_cache(dataclasses.replace(PROFILES["full"], ema_decays={"tacvla": 0.99}), cache)
+        check_cache(dataclasses.replace(PROFILES["full_flow"], ema_decays={"tacvla": 0.99}), cache)
 
 
 def test_a_full_cache_stamped_before_dart_existed_still_reads(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
 
     cache = tmp_path / "full"
-    check_cache(PROFILES["full"], cache)
+    check_cache(PROFILES["full_flow"], cache)
     stamp = json.loads((cache / PROFILE_STAMP).read_text())
     assert "demo_perturb_std" not in stamp["settings"]  # what stamps before it held
-    check_cache(PROFILES["full"], cache)
+    check_cache(PROFILES["full_flow"], cache)
     with pytest.raises(SystemExit, match="different `full_dart` configuration"):
         check_cache(PROFILES["full_dart"], cache)
     check_cache(PROFILES["full_dart"], tmp_path / "full_dart")
     dart = json.loads((tmp_path / "full_dart" / PROFILE_STAMP).read_text())
     assert dart["settings"]["demo_perturb_std"] == 0.02
     assert "lossless_video" not in stamp["settings"]  # nor did they hold this one
-    with pytest.raises(SystemExit, match="different `full` configuration"):
-        check_cache(dataclasses.replace(PROFILES["full"], lossless_video=True), cache)
+    with pytest.raises(SystemExit, match="different `full_flow` configuration"):
+        check_cache(dataclasses.replace(PROFILES["full_flow"], lossless_video=True), cache)
 
 
 def test_stages_in_the_pool_return_in_order_and_raise_here():
@@ -621,7 +623,7 @@ def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_
     assert "execution `contact_aware`: a re-plan after 1" in derived.protocol_text()
     assert "execution" not in source.protocol_text()
     assert "weighted mean, decay 0.01" in derived.protocol_text()
-    median = PROFILES["full_median_ensemble"]
+    median = PROFILES["full"]
     assert dataclasses.replace(median, **back) == source
     assert (median.cache_name, median.eval_stage) == (source.name, "eval_median_ensemble")
     assert "each chunk runs 1 action(s)" in median.protocol_text()

@@ -13,7 +13,7 @@ from tacvla.threads import available_cores
 COSTS_FILE = "costs.json"  # measured per-unit costs, kept across profiles for estimates
 # Used until a run on this machine has measured its own (REFERENCE section 7 and the first
 # runs on 2 CPU cores): seconds per collected demo, per training step at batch 32, per
-# control step of an evaluation episode in one process (`results/full/episodes.jsonl`:
+# control step of an evaluation episode in one process (`results/full_flow/episodes.jsonl`:
 # 0.010-0.036 s per method, median 0.012).
 # Also: seconds a training stage spends outside its steps (building the model, decoding
 # the frames, exporting), and per frame of the open-loop fit (loading the policy included).

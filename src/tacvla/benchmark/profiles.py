@@ -227,7 +227,7 @@ _PROFILES = (
         validation_demos=1,
     ),
     Profile(
-        name="full",
+        name="full_flow",
         note=(
             "50 demonstrations per task, one model per method and task trained 6,000 "
             "steps (about 64 epochs), 20 episodes per cell on evaluation seeds disjoint "
@@ -246,54 +246,55 @@ _PROFILES = (
     ),
 )
 PROFILES: dict[str, Profile] = {p.name: p for p in _PROFILES}
-# `full` on DART-style demonstrations (beyond the paper; see `Profile.demo_perturb_std` and
+# `full_flow` on DART-style demonstrations (beyond the paper; see `Profile.demo_perturb_std` and
 # the README's deviations): the same seeds, expert, budget and evaluation.
 PROFILES["full_dart"] = dataclasses.replace(
-    PROFILES["full"],
+    PROFILES["full_flow"],
     name="full_dart",
     note=(
-        "`full` with every method trained on DART-style demonstrations: the expert's "
+        "`full_flow` with every method trained on DART-style demonstrations: the expert's "
         "free-space moves executed with 2 cm of Gaussian noise per step, its corrections "
         "recorded (the same 50 seeds per task and the same evaluation)."
     ),
     demo_perturb_std=0.02,
 )
-# `full` with the cameras recorded losslessly (beyond the paper; see `Profile.lossless_video`
-# and the README's deviations). Chosen on validation seeds for T4 alone: there the `full`
+# `full_flow` with the cameras recorded losslessly (beyond the paper; see `Profile.lossless_video`
+# and the README's deviations). Chosen on validation seeds for T4 alone: there the `full_flow`
 # TacVLA recipe solved 16 and 14 of 20 at 4,500 and 6,000 steps on lossless demonstrations
 # against 6 and 6 on AV1 ones; on T1 (DART data) and T3 it did not help
 # (`results/learning/lossless/`, `results/learning/full_t4/`).
 PROFILES["full_lossless"] = dataclasses.replace(
-    PROFILES["full"],
+    PROFILES["full_flow"],
     name="full_lossless",
     note=(
-        "`full` with every demonstration's cameras stored losslessly (H.264 in RGB at CRF 0) "
+        "`full_flow` with every demonstration's cameras stored losslessly (H.264 in RGB at CRF 0) "
         "instead of in LeRobot's AV1: the image methods train on the frames evaluation "
         "renders (the same seeds, expert, budget and evaluation)."
     ),
     lossless_video=True,
 )
-# `full` on DART-style and losslessly recorded demonstrations at once, with training-only
+# `full_flow` on DART-style and losslessly recorded demonstrations at once, with training-only
 # pad shifts for the TacVLA family (`tactile_shift_rows=3`; a no-op without tactile tokens;
 # beyond the paper, see the README's deviations). Chosen on validation seeds for T2 alone,
 # where neither change of data alone moved it: the `tactile_shift` recipe solved 1, 6, 5, 4
 # of 20 at 1,500-6,000 steps on these demonstrations against 2, 0, 0, 0 on AV1 ones, and
-# the `full` TacVLA recipe on them 1, 0, 0, 0 (`results/learning/dart_lossless_t2_t3/`,
+# the `full_flow` TacVLA recipe on them 1, 0, 0, 0 (`results/learning/dart_lossless_t2_t3/`,
 # `results/learning/tactile_shift/`); on T3 it solved 0 of 20 at every snapshot.
 PROFILES["full_dart_lossless"] = dataclasses.replace(
     PROFILES["full_lossless"],
     name="full_dart_lossless",
     note=(
-        "`full` with every method trained on DART-style demonstrations (2 cm of Gaussian "
+        "`full_flow` with every method trained on DART-style demonstrations (2 cm of Gaussian "
         "noise per step on the expert's free-space moves) whose cameras are stored "
         "losslessly, and the TacVLA family's pad images shifted a random 0-3 rows per "
         "training sample (the same seeds, expert, budget and evaluation)."
     ),
     demo_perturb_std=PROFILES["full_dart"].demo_perturb_std,
     model_overrides={
-        **PROFILES["full"].model_overrides,
+        **PROFILES["full_flow"].model_overrides,
         **{
-            m: (*PROFILES["full"].model_overrides[m], "tactile_shift_rows=3") for m in TACVLA_FAMILY
+            m: (*PROFILES["full_flow"].model_overrides[m], "tactile_shift_rows=3")
+            for m in TACVLA_FAMILY
         },
     },
 )
@@ -342,10 +343,10 @@ PROFILES["full_lossless_regression"] = dataclasses.replace(
     train_steps=3000,
     ema_decays={m: 0.99 for m in TACVLA_FAMILY},
     model_overrides={
-        **PROFILES["full"].model_overrides,
+        **PROFILES["full_flow"].model_overrides,
         **{
             m: (
-                *PROFILES["full"].model_overrides[m],
+                *PROFILES["full_flow"].model_overrides[m],
                 "tactile_shift_rows=3",
                 "objective=regression",
             )
@@ -369,10 +370,12 @@ PROFILES["full_contact_aware"] = dataclasses.replace(
     execution=CONTACT_AWARE,
     models_from="full_lossless_regression",
 )
-# The same models again, every method evaluated with `MEDIAN_ENSEMBLE` (beyond the paper).
-PROFILES["full_median_ensemble"] = dataclasses.replace(
+# The benchmark (`tacvla benchmark --profile full`): the same models again, every method
+# evaluated with `MEDIAN_ENSEMBLE` (beyond the paper). Named `full_median_ensemble` until
+# stop 41; the `full` of before, the first per-task recipe, is `full_flow`.
+PROFILES["full"] = dataclasses.replace(
     PROFILES["full_contact_aware"],
-    name="full_median_ensemble",
+    name="full",
     note=(
         "`full_lossless_regression`'s models, every method evaluated with a re-plan after "
         "every action and each action the weighted median of the overlapping chunks' "
@@ -380,14 +383,14 @@ PROFILES["full_median_ensemble"] = dataclasses.replace(
     ),
     execution=MEDIAN_ENSEMBLE,
 )
-# The headline's models again at training seed 1 (models, evaluations and fits in the
+# The benchmark's models again at training seed 1 (models, evaluations and fits in the
 # shared cache's `*_seed1/` folders; the same data, recipe, execution and cells).
-PROFILES["full_median_ensemble_seed1"] = dataclasses.replace(
-    PROFILES["full_median_ensemble"],
-    name="full_median_ensemble_seed1",
+PROFILES["full_seed1"] = dataclasses.replace(
+    PROFILES["full"],
+    name="full_seed1",
     note=(
-        "`full_median_ensemble` with every model trained again from training seed 1 (the "
-        "same demonstrations, recipe, execution, seeds and cells)."
+        "`full` with every model trained again from training seed 1 (the same "
+        "demonstrations, recipe, execution, seeds and cells)."
     ),
     train_seed=1,
 )
