@@ -238,16 +238,17 @@ RECIPES: dict[str, Recipe] = {
 
 
 def _full_profile_recipes() -> dict[str, Recipe]:
-    # The full benchmark's TacVLA-family runs under their method names, so that
-    # `eval tacvla no_tactile --cache-dir cache/benchmark/full/train` draws the validation
-    # learning curves of the very models the benchmark reports (from their exported
-    # snapshots); `train` with these names trains the same recipe here.
-    full = PROFILES["full"]
+    # The `full_flow` benchmark's TacVLA-family runs (the profile called `full` until stop
+    # 41) under their method names, so that `eval tacvla no_tactile --cache-dir
+    # cache/benchmark/full_flow/train` draws the validation learning curves of the very
+    # models it reports (from their exported snapshots); `train` with these names trains
+    # the same recipe here.
+    full = PROFILES["full_flow"]
     return {
         m: Recipe(
             m,
             full.model_overrides[m],
-            f"the full benchmark profile's {m}",
+            f"the full_flow benchmark profile's {m}",
             steps=full.train_steps,
             batch_size=full.batch_size,
             lr=full.learning_rates.get(m),
@@ -259,7 +260,7 @@ def _full_profile_recipes() -> dict[str, Recipe]:
 
 RECIPES |= _full_profile_recipes()
 # Diffusion Policy on a pretrained encoder (the issue's alternative to its from-scratch
-# ResNets): the full profile's budget, sampled with DDIM 10 as the profile's Diffusion Policy
+# ResNets): the full_flow profile's budget, sampled with DDIM 10 as the profile's Diffusion Policy
 # was when this ran (`results/learning/dp_effnet/`); the profile has since moved to DDPM 10.
 RECIPES["dp_effnet"] = Recipe(
     "diffusion_policy",
@@ -271,17 +272,17 @@ RECIPES["dp_effnet"] = Recipe(
 
 
 def _full_tacvla_with(override: str, note: str) -> Recipe:
-    """The full profile's TacVLA recipe with one model override more."""
+    """The full_flow profile's TacVLA recipe with one model override more."""
     full = RECIPES["tacvla"]
     return replace(full, overrides=(*full.overrides, override), note=note)
 
 
 # Against the proprioceptive shortcut the pose probes measured (results/diagnosis/): the
-# full profile's TacVLA recipe with training-only noise on the normalized state.
+# full_flow profile's TacVLA recipe with training-only noise on the normalized state.
 RECIPES |= {
     f"state_noise_{std:g}": _full_tacvla_with(
         f"state_noise_std={std}",
-        f"the full profile's tacvla with training-only N(0, {std:g}^2) noise on the "
+        f"the full_flow profile's tacvla with training-only N(0, {std:g}^2) noise on the "
         "normalized state",
     )
     for std in (0.2, 1.0)
@@ -291,14 +292,14 @@ RECIPES |= {
 # squeeze at the 7th action of every re-planned 10-action chunk, of which 5 run.
 RECIPES["tacvla_h16"] = _full_tacvla_with(
     "action_horizon=16",
-    "the full profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
+    "the full_flow profile's tacvla predicting 16 actions and running 8 (the baselines' chunking)",
 )
 # Against the blocked-camera collapse `full_lossless` measured on T4 (every TacVLA variant
 # from 15 or fewer to 2 of 20 with the front camera black; no demonstration shows one):
 # training-only camera dropout, each camera's frame black in a quarter of the samples.
 RECIPES["camera_blank"] = _full_tacvla_with(
     "camera_blank_prob=0.25",
-    "the full profile's tacvla with each training sample's frame of each camera replaced "
+    "the full_flow profile's tacvla with each training sample's frame of each camera replaced "
     "by a black one with probability 0.25",
 )
 # Against the approach the dropout broke at one of three training seeds on T4 (seed 1: 3 of 20
@@ -312,13 +313,14 @@ RECIPES["camera_blank_no_tactile"] = replace(
     RECIPES["camera_blank"],
     method="no_tactile",
     overrides=(*RECIPES["no_tactile"].overrides, "camera_blank_prob=0.25"),
-    note="camera_blank without tactile tokens (the full profile's no_tactile, camera dropout)",
+    note="camera_blank without tactile tokens (the full_flow profile's no_tactile, camera dropout)",
 )
 RECIPES["camera_blank_no_gating"] = replace(
     RECIPES["camera_blank"],
     method="no_gating",
     overrides=(*RECIPES["no_gating"].overrides, "camera_blank_prob=0.25"),
-    note="camera_blank without the contact gate (the full profile's no_gating, camera dropout)",
+    note="camera_blank without the contact gate (the full_flow profile's no_gating, camera "
+    "dropout)",
 )
 # Against the shortcut the localization probes measured: the object's position read off the
 # cells alone (`tacvla.pose_readout`), handed to the policy in its state token.
@@ -326,7 +328,7 @@ RECIPES["estimated_pose"] = replace(
     RECIPES["tacvla"],
     method="tacvla_privileged",
     estimated_pose=True,
-    note="the full profile's tacvla reading, in its state token, the object pose a ridge "
+    note="the full_flow profile's tacvla reading, in its state token, the object pose a ridge "
     "readout of the frozen tower's cells estimates (out of fold in training)",
 )
 # What touch adds once the pose is read: the same recipe without tactile tokens.
@@ -339,7 +341,7 @@ RECIPES["estimated_pose_no_tactile"] = replace(
 # contact 2 pad rows, and the model then never carries the freed clip to the bowl.
 RECIPES["tactile_shift"] = _full_tacvla_with(
     "tactile_shift_rows=3",
-    "the full profile's tacvla with each training sample's pad image moved a random 0-3 "
+    "the full_flow profile's tacvla with each training sample's pad image moved a random 0-3 "
     "rows up or down",
 )
 # The third variant of the family: the `full_dart_lossless` profile's no_gating (pad shifts,
@@ -347,7 +349,7 @@ RECIPES["tactile_shift"] = _full_tacvla_with(
 RECIPES["no_gating_shift"] = replace(
     RECIPES["no_gating"],
     overrides=(*RECIPES["no_gating"].overrides, "tactile_shift_rows=3"),
-    note="the full profile's no_gating with tactile_shift's pad shifts",
+    note="the full_flow profile's no_gating with tactile_shift's pad shifts",
 )
 
 
