@@ -87,7 +87,7 @@ GRIP_BINS = [-1.0, 0.05, 0.55, 1.01]
 class Args:
     out: str = "results/diagnosis/probes.json"
     tasks: tuple[str, ...] = ("tight_shaft", "in_box")
-    data_dir: str = "cache/benchmark/full/data"
+    data_dir: str = "cache/benchmark/full_flow/data"
     runs_dir: str = "cache/recipes"
     episodes: int = 20
     replay_episodes: int = 20
@@ -104,18 +104,18 @@ class Args:
     heldout_dir: str = "cache/heldout_pose"
     pose_frames: int = 256
     probes: tuple[str, ...] = ("replay", "execute_steps", "noise_scale", "grip_modes")
-    dp_policy: str = "cache/benchmark/full/train/diffusion_policy/{task}/policy"
-    dp_held_out_dir: str = "cache/benchmark/full/validation"
+    dp_policy: str = "cache/benchmark/full_flow/train/diffusion_policy/{task}/policy"
+    dp_held_out_dir: str = "cache/benchmark/full_flow/validation"
     samplers: tuple[str, ...] = ("ddim:10", "ddpm:10", "ddpm:25", "ddpm:100")
     """scheduler:steps for `dp_samplers`"""
     fit_frames: int = 64
-    offset_datasets: tuple[str, ...] = ("cache/benchmark/full/data",)
+    offset_datasets: tuple[str, ...] = ("cache/benchmark/full_flow/data",)
     """folders of task datasets for `grasp_offsets`"""
     expert_offsets_mm: tuple[float, ...] = (-25.0, -15.0, -10.0, -5.0, 5.0, 10.0, 15.0, 25.0)
     expert_offset_seeds: int = 5
     localization_resolutions: tuple[int, ...] = (96, 192)
     localization_every: int = 2  # every this many pre-grasp frames
-    rollout_policy: str = "cache/benchmark/full/train/tacvla/{task}/policy"
+    rollout_policy: str = "cache/benchmark/full_flow/train/tacvla/{task}/policy"
     """`localization_rollout`: the policy whose own rollouts give the frames"""
 
 

@@ -1,6 +1,6 @@
 """Where a trained policy's gripper goes, next to the scripted expert's, on one seed.
 
-    python benchmarks/grasp_trace.py cache/benchmark/full/train/tacvla/all/policy \\
+    python benchmarks/grasp_trace.py cache/benchmark/full_flow/train/tacvla/all/policy \\
         --task tight_shaft --seed 0
 
 Prints one row every `--every` control steps for the expert, then for the policy: the

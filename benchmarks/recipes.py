@@ -6,7 +6,7 @@
     python benchmarks/recipes.py report --out results/diagnosis privileged_mlp ...
 
 A recipe is a method, model overrides and a training budget, trained per task on the
-benchmark's demonstrations (`cache/benchmark/full/data/<task>`, demo seeds from 0), with a
+benchmark's demonstrations (`cache/benchmark/full_flow/data/<task>`, demo seeds from 0), with a
 policy snapshot every `--export-every` steps. Every snapshot is rolled out on `--episodes`
 validation seeds from `seeds.SELECTION_SEED_START` (2,000,000): disjoint from the
 demonstrations, the held-out demonstrations and the evaluation seeds, so choosing a recipe
@@ -414,8 +414,8 @@ class Args:
     tasks: tuple[str, ...] = ("tight_shaft", "in_box")
     episodes: int = 10
     export_every: int = 1000
-    data_dir: str = "cache/benchmark/full/data"
-    held_out_dir: str = "cache/benchmark/full/validation"
+    data_dir: str = "cache/benchmark/full_flow/data"
+    held_out_dir: str = "cache/benchmark/full_flow/validation"
     """fit: the held-out demonstrations (the benchmark's fit stage's)."""
     fit_frames: int = 64
     cache_dir: str = "cache/recipes"

@@ -46,7 +46,7 @@ import tyro
 from tacvla import keys
 from tacvla.provenance import write_result_json
 
-DATASETS = Path("cache/benchmark/full/data")
+DATASETS = Path("cache/benchmark/full_flow/data")
 MAX_FALSE_ALARM = 1e-3
 MIN_DETECTION = 0.5
 
