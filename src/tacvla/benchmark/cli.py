@@ -23,13 +23,13 @@ class BenchmarkArgs:
 
     profile: str = "quick"
     """micro (tests), quick (the README's first command), full (the benchmark:
-    full_lossless_regression's models run with the median temporal ensemble; full_seed1:
-    its models trained again from seed 1), or an earlier profile: full_flow (the first
-    per-task recipe), on DART-style (full_dart), losslessly recorded (full_lossless) or
-    both, with pad shifts (full_dart_lossless), demonstrations; full_lossless_camera_blank
-    adds camera dropout for the TacVLA family, full_lossless_regression its regression
-    objective; full_contact_aware evaluates full_lossless_regression's models with
-    contact-aware execution."""
+    full_lossless_regression's models run with the median temporal ensemble; full_seed1
+    to full_seed4: its models trained again from that seed), or an earlier profile:
+    full_flow (the first per-task recipe), on DART-style (full_dart), losslessly recorded
+    (full_lossless) or both, with pad shifts (full_dart_lossless), demonstrations;
+    full_lossless_camera_blank adds camera dropout for the TacVLA family,
+    full_lossless_regression its regression objective; full_contact_aware evaluates
+    full_lossless_regression's models with contact-aware execution."""
     protocol: Literal["multi_task", "per_task"] | None = None
     """Override the profile's training protocol."""
     methods: tuple[str, ...] | None = None

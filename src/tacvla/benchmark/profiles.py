@@ -383,14 +383,16 @@ PROFILES["full"] = dataclasses.replace(
     ),
     execution=MEDIAN_ENSEMBLE,
 )
-# The benchmark's models again at training seed 1 (models, evaluations and fits in the
-# shared cache's `*_seed1/` folders; the same data, recipe, execution and cells).
-PROFILES["full_seed1"] = dataclasses.replace(
-    PROFILES["full"],
-    name="full_seed1",
-    note=(
-        "`full` with every model trained again from training seed 1 (the same "
-        "demonstrations, recipe, execution, seeds and cells)."
-    ),
-    train_seed=1,
-)
+# The benchmark's models again at training seeds 1-4 (models, evaluations and fits in the
+# shared cache's `*_seed<S>/` folders; the same data, recipe, execution and cells).
+for _seed in range(1, 5):
+    PROFILES[f"full_seed{_seed}"] = dataclasses.replace(
+        PROFILES["full"],
+        name=f"full_seed{_seed}",
+        note=(
+            f"`full` with every model trained again from training seed {_seed} (the same "
+            "demonstrations, recipe, execution, seeds and cells)."
+        ),
+        train_seed=_seed,
+    )
+del _seed
