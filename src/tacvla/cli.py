@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("tacvla.train:main", "fine-tune a policy on LeRobot v3 datasets"),
     "eval": ("tacvla.evaluate:main", "evaluate a policy on the simulated tasks"),
     "compare": ("tacvla.evaluate.compare:main", "success rates side by side, with exact tests"),
+    "seeds": ("tacvla.evaluate.training_seeds:main", "methods across training seeds, exact tests"),
     "benchmark": ("tacvla.benchmark:main", "collect, train and evaluate every method"),
     "collect": ("tacvla.data.collect:main", "record scripted demonstrations (LeRobot v3)"),
     "sim": ("tacvla.sim.cli:main", "render episodes and benchmark the simulator"),

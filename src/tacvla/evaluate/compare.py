@@ -75,7 +75,7 @@ class OneRate:
     p: float | None  # Freeman-Halton exact test; None when too large to enumerate
 
 
-def _episodes_file(path: Path) -> Path:
+def episodes_file(path: Path) -> Path:
     file = path / "episodes.jsonl" if path.is_dir() else path
     if not file.is_file():
         raise FileNotFoundError(f"{path}: no episodes.jsonl there")
@@ -94,7 +94,7 @@ def load_outcomes(
         label, named, path = source.partition("=")
         if not named:  # a bare path
             label, path = "", source
-        records = read_records(_episodes_file(Path(path)))
+        records = read_records(episodes_file(Path(path)))
         if not records:
             raise ValueError(f"{path}: no complete episode records")
         cells: dict[CellKey, dict[int, bool]] = {}
