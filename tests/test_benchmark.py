@@ -630,6 +630,14 @@ def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_
     assert "weighted median" in median.protocol_text()
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_the_training_seed_profiles_are_full_but_for_the_seed(seed):
+    full, again = PROFILES["full"], PROFILES[f"full_seed{seed}"]
+    assert again.train_seed == seed and full.train_seed == 0
+    assert dataclasses.replace(again, name="full", note=full.note, train_seed=0) == full
+    assert again.cache_name == full.cache_name  # the same demonstrations, beside seed 0
+
+
 def test_profiles_sharing_a_cache_keep_their_executions_apart(tmp_path):
     from tacvla.benchmark.cache import PROFILE_STAMP, check_cache
     from tacvla.benchmark.profiles import CONTACT_AWARE
