@@ -88,7 +88,7 @@ def test_each_training_seed_is_one_difference_and_the_pooled_test_pairs_every_ep
 def test_per_task_adds_each_task_and_labels_must_differ(tmp_path):
     sources = _three_seeds(tmp_path)
     groups = {group for _, _, group in load_outcomes(sources, per_task=True)}
-    assert groups == {"disassembly", "tight_shaft", "press_clip", "picking", "in_box"}
+    assert groups == {"disassembly", "tight_shaft", "press_clip", "picking"}  # in-box once
     with pytest.raises(ValueError, match="share a label"):
         load_outcomes([f"a={sources[0]}", f"a={sources[1]}"])
     with pytest.raises(ValueError, match="at least two"):

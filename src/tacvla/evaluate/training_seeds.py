@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -117,9 +118,11 @@ def _label_sources(sources: Sequence[str]) -> list[tuple[str, Path]]:
 
 def load_outcomes(sources: Sequence[str], per_task: bool = False) -> Outcomes:
     """Success per (task, evaluation seed) for every method, condition, task group and
-    training seed. A seed recorded twice in one source (a resumed run) counts once."""
+    training seed. A seed recorded twice in one source (a resumed run) counts once.
+    `per_task`: each task of a kind with several tasks is also a group of its own."""
     if len(sources) < 2:
         raise ValueError(f"name at least two training seeds' evaluations, got {len(sources)}")
+    tasks_of_kind = Counter(facts.kind for facts in TASK_FACTS.values())
     outcomes: Outcomes = {}
     for label, path in _label_sources(sources):
         records = read_records(episodes_file(path))
@@ -127,7 +130,9 @@ def load_outcomes(sources: Sequence[str], per_task: bool = False) -> Outcomes:
             raise ValueError(f"{path}: no complete episode records")
         for record in records:
             kind = TASK_FACTS[record.task].kind if record.task in TASK_FACTS else record.task
-            groups = [kind] + ([record.task] if per_task and record.task != kind else [])
+            # a task alone, unless it is its kind's only task (in-box picking): the same cells
+            alone = per_task and record.task != kind and tasks_of_kind[kind] > 1
+            groups = [kind] + ([record.task] if alone else [])
             for group in groups:
                 by_seed = outcomes.setdefault((record.method, record.condition, group), {})
                 by_seed.setdefault(label, {})[(record.task, record.seed)] = record.success
