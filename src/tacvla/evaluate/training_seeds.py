@@ -171,7 +171,7 @@ def compare_methods(
 ) -> list[SeedComparison]:
     """Every pair of `methods` in every condition and group all training seeds evaluated."""
     complete = _complete(outcomes, seeds)
-    cells = sorted({(c, g) for (_, c, g) in complete}, key=lambda cg: (cg[1], cg[0]))
+    cells = sorted({(c, g) for (_, c, g) in complete}, key=lambda cg: (_group_order(cg[1]), cg[0]))
     comparisons = []
     for condition, group in cells:
         for a, b in itertools.combinations(methods, 2):
@@ -203,6 +203,17 @@ def compare_methods(
                 )
             )
     return comparisons
+
+
+def _group_order(group: str) -> tuple[int, int]:
+    """The paper's order: the kinds of task (disassembly, in-box picking), then each task
+    (T1-T4); a group no task names last."""
+    kinds = list(dict.fromkeys(facts.kind for facts in TASK_FACTS.values()))
+    if group in kinds:
+        return (0, kinds.index(group))
+    if group in TASK_FACTS:
+        return (1, list(TASK_FACTS).index(group))
+    return (2, 0)
 
 
 def _group_label(group: str) -> str:
@@ -251,18 +262,25 @@ def format_tables(rows: Sequence[MethodAcrossSeeds], comparisons: Sequence[SeedC
 
 
 def plot_seeds(rows: Sequence[MethodAcrossSeeds], methods: Sequence[str], path: Path) -> Path:
-    """One panel per (task group, condition): each method's success rate per training seed,
-    a line joining one seed's methods (the paired comparison), the mean as a bar."""
+    """One panel per (task group, condition), four to a row: each method's success rate per
+    training seed, a line joining one seed's methods (the paired comparison), the mean as a
+    bar."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = sorted({(r.group, r.condition) for r in rows})
+    panels = sorted(
+        {(r.group, r.condition) for r in rows}, key=lambda gc: (_group_order(gc[0]), gc[1])
+    )
     by_key = {(r.method, r.condition, r.group): r for r in rows}
-    fig, axes = plt.subplots(1, len(panels), figsize=(3.4 * len(panels), 3.8), squeeze=False)
+    columns = min(4, len(panels))
+    lines = -(-len(panels) // columns)
+    fig, axes = plt.subplots(lines, columns, figsize=(3.4 * columns, 3.8 * lines), squeeze=False)
     colours = plt.get_cmap("tab10")
-    for ax, (group, condition) in zip(axes[0], panels, strict=True):
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    for ax, (group, condition) in zip(axes.flat, panels, strict=False):  # the rest: hidden
         present = [m for m in methods if (m, condition, group) in by_key]
         cells = [by_key[(m, condition, group)] for m in present]
         means = [100 * sum(c.successes) / sum(c.episodes) for c in cells]
@@ -278,8 +296,9 @@ def plot_seeds(rows: Sequence[MethodAcrossSeeds], methods: Sequence[str], path: 
         ax.set_title(f"{_group_label(group)},\n{condition_label}", fontsize=9)
         ax.set_ylim(0, 100)
         ax.grid(axis="y", alpha=0.3)
-    axes[0][0].set_ylabel("success rate (%), bar: mean")
-    axes[0][-1].legend(fontsize=7, title="training seed", title_fontsize=7)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success rate (%), bar: mean")
+    axes.flat[len(panels) - 1].legend(fontsize=7, title="training seed", title_fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -297,7 +316,7 @@ def main(argv: list[str] | None = None) -> None:
     if missing:
         raise ValueError(f"no source-complete cells for {missing}; every seed holds {held}")
     rows = [r for r in across_seeds(outcomes, seeds) if r.method in methods]
-    rows.sort(key=lambda r: (r.group, r.condition, methods.index(r.method)))
+    rows.sort(key=lambda r: (_group_order(r.group), r.condition, methods.index(r.method)))
     comparisons = compare_methods(outcomes, seeds, methods)
     print(format_tables(rows, comparisons))
     if args.plot is not None:
