@@ -109,6 +109,7 @@ def test_main_prints_writes_json_and_plots_and_refuses_unknown_methods(tmp_path,
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     main([*sources, "--per-task", "--plot", str(plot)])
     groups = [line.split(" | ")[2] for line in capsys.readouterr().out.splitlines()[2:8]]
-    assert groups == [g for g in ("disassembly", "T1 tight shaft", "T2 press clip") for _ in "ab"]
+    paper_order = ["disassembly", "disassembly", "T1 tight shaft", "T1 tight shaft"]
+    assert groups == [*paper_order, "T2 press clip", "T2 press clip"]
     with pytest.raises(ValueError, match="dp3"):
         main([*sources, "--methods", "tacvla", "dp3"])

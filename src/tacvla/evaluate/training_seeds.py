@@ -6,7 +6,7 @@ Each source is one training seed's evaluation (an `episodes.jsonl` or a folder h
 a benchmark's `results/<profile>/`), labelled `seed0, seed1, ...` in the order given unless
 `LABEL=PATH` names it; every source must have rolled out the same evaluation seeds for the
 comparison to pair them. Tasks are pooled by kind (the four disassembly tasks, in-box
-picking; `--per-task` adds each task alone).
+picking; `--per-task` adds each task of a kind that has several).
 
 Why a separate command: `tacvla compare` tests episodes, which measures a *model* (the
 100-seed cells of stop 41 pinned the seed-0 models to p = 2e-6) but not a *recipe*: two
@@ -275,8 +275,10 @@ def plot_seeds(rows: Sequence[MethodAcrossSeeds], methods: Sequence[str], path: 
     )
     by_key = {(r.method, r.condition, r.group): r for r in rows}
     columns = min(4, len(panels))
-    lines = -(-len(panels) // columns)
-    fig, axes = plt.subplots(lines, columns, figsize=(3.4 * columns, 3.8 * lines), squeeze=False)
+    panel_rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(
+        panel_rows, columns, figsize=(3.4 * columns, 3.8 * panel_rows), squeeze=False
+    )
     colours = plt.get_cmap("tab10")
     for ax in axes.flat[len(panels) :]:
         ax.set_visible(False)
