@@ -122,7 +122,7 @@ def load_outcomes(sources: Sequence[str], per_task: bool = False) -> Outcomes:
     `per_task`: each task of a kind with several tasks is also a group of its own."""
     if len(sources) < 2:
         raise ValueError(f"name at least two training seeds' evaluations, got {len(sources)}")
-    tasks_of_kind = Counter(facts.kind for facts in TASK_FACTS.values())
+    tasks_of_kind: Counter[str] = Counter(facts.kind for facts in TASK_FACTS.values())
     outcomes: Outcomes = {}
     for label, path in _label_sources(sources):
         records = read_records(episodes_file(path))
