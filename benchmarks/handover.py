@@ -1,0 +1,255 @@
+"""Before or after the grasp: where a benchmark profile's failures happen.
+
+    python benchmarks/handover.py run --profile full_seed2 --out cache/handover/full_seed2
+    python benchmarks/handover.py report --profile full_seed2 --out cache/handover/full_seed2 \\
+        --episodes results/full_seed2/episodes.jsonl \\
+        --results-dir results/diagnosis/handover_full_seed2
+
+`run` rolls each of the profile's trained models (`--methods`, default the TacVLA family) out
+again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default the
+disassembly tasks, nominal and with the front camera blocked). This time the scripted expert
+drives each episode until its hand is open at the grasp pose, and the policy does the rest
+under the profile's execution (`grasp_trace.py --expert-until grasp`). Each cell is written
+to `--out` as it finishes, and a cell already there is skipped.
+
+`report` puts each cell beside the same model's own episodes from the benchmark
+(`--episodes`, its `episodes.jsonl`): "own" is the benchmark's count, and "from the grasp
+pose" is this one's.
+- A failure that the handover turns into a success lay in the approach, before anything was
+  touched. There the gate is closed and the pad reads nothing, in every method.
+- A failure that remains lies in the contact phase, where the paper says touch helps.
+Between methods, an exact McNemar test over the handover episodes (paired by task,
+condition and seed) compares them once the approach is the same. It takes the trained models
+as fixed, as the benchmark's own pooled tests do.
+
+Diagnosis of reported results: nothing is chosen from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Literal
+
+import tyro
+from tqdm import tqdm
+
+from tacvla.benchmark.profiles import PROFILES, Profile
+from tacvla.evaluate import eval_seeds
+from tacvla.evaluate.grasp import trace_grasp
+from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
+from tacvla.evaluate.significance import mcnemar_exact
+from tacvla.methods import load_exported
+from tacvla.provenance import write_result_json
+from tacvla.sim import TASKS
+from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_FACTS
+from tacvla.train.loop import POLICY_DIR
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grasp_trace  # the sibling script whose handover this runs
+
+FAMILY = ("tacvla", "no_gating", "no_tactile")
+PHASE = "grasp"  # the expert's phase at which it hands over: the open hand at the grasp pose
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    command: tyro.conf.Positional[Literal["run", "report"]]
+    profile: str = "full"
+    out: str = "cache/handover/full"
+    """One JSON file per (method, task, condition) cell."""
+    methods: tuple[str, ...] = FAMILY
+    tasks: tuple[str, ...] = tuple(DISASSEMBLY_TASKS)
+    conditions: tuple[str, ...] = ("nominal", "block_camera")
+    cache_dir: str = "cache/benchmark"
+    episodes: str = ""
+    """report: the benchmark's episodes.jsonl for the same profile (each model's own run)."""
+    results_dir: str = ""
+    """report: also write results.md and summary.json here."""
+
+
+def policy_path(profile: Profile, cache_dir: Path, method: str, task: str) -> Path:
+    """Where the benchmark exported `method`'s model for `task` (per-task protocol)."""
+    unit = "all" if profile.protocol == "multi_task" else task
+    return cache_dir / profile.cache_name / profile.train_stage / method / unit / POLICY_DIR
+
+
+def cell_file(out: Path, method: str, task: str, condition: str) -> Path:
+    return out / f"{method}__{task}__{condition}.json"
+
+
+def trace_args(profile: Profile, policy: Path, task: str, condition: str) -> grasp_trace.Args:
+    """`grasp_trace.py`'s settings for one cell: the profile's images and execution, handed
+    over at the grasp pose."""
+    execution = profile.execution
+    return grasp_trace.Args(
+        policy=str(policy),
+        task=task,
+        condition=condition,
+        image_size=profile.image_size,
+        execute_steps=execution.execute_steps,
+        free_steps=execution.free_steps,
+        ensemble=execution.ensemble,
+        ensemble_statistic=execution.statistic,
+        expert_until=PHASE,
+    )
+
+
+def run_cell(profile: Profile, policy: Path, task: str, condition: str) -> list[dict]:
+    """Every evaluation seed of one cell, handed over at the grasp pose: one row each."""
+    args = trace_args(profile, policy, task, condition)
+    method, model = load_exported(policy)
+    wrapped = method.wrap(model)
+    steps = args.execute_steps or method.execute_steps(model.config)
+    rows = []
+    for seed in tqdm(eval_seeds(profile.episodes), desc=f"{policy.parts[-3]} {task} {condition}"):
+        env = grasp_trace._make(args, method)
+        act = grasp_trace._policy(args, wrapped, steps, TASKS[task].prompt, env, seed)
+        grasp = trace_grasp(env, act, seed)
+        env.close()
+        rows.append({"seed": seed, **dataclasses.asdict(grasp)})
+    return rows
+
+
+def run(args: Args) -> None:
+    profile, out = PROFILES[args.profile], Path(args.out)
+    for method in args.methods:
+        for task in args.tasks:
+            policy = policy_path(profile, Path(args.cache_dir), method, task)
+            if not policy.exists():
+                raise FileNotFoundError(
+                    f"no trained model at {policy}: run `tacvla benchmark --profile "
+                    f"{args.profile} --methods {method} --tasks {task}` first"
+                )
+            for condition in args.conditions:
+                path = cell_file(out, method, task, condition)
+                if path.exists():
+                    continue
+                rows = run_cell(profile, policy, task, condition)
+                write_result_json(path, {"profile": args.profile, "policy": str(policy),
+                                         "phase": PHASE, "episodes": rows})  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One (method, task, condition): the seeds solved from the model's own approach and
+    from the grasp pose."""
+
+    method: str
+    task: str
+    condition: str
+    own: frozenset[int]
+    handed: frozenset[int]
+    seeds: frozenset[int]
+
+
+def read_cells(
+    out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
+    conditions: Iterable[str],
+) -> list[Cell]:  # fmt: skip
+    """Join the handover cells in `out` with the benchmark's own episodes; a cell missing
+    from either, or whose seeds differ, is an error."""
+    own: dict[tuple[str, str, str], dict[int, bool]] = {}
+    for r in read_records(episodes):
+        own.setdefault((r.method, r.task, r.condition), {})[r.seed] = r.success
+    cells = []
+    for method in methods:
+        for task in tasks:
+            for condition in conditions:
+                key = (method, task, condition)
+                path = cell_file(out, *key)
+                if not path.exists() or key not in own:
+                    where = path if not path.exists() else episodes
+                    raise FileNotFoundError(f"no {method} {task} {condition} episodes in {where}")
+                handed = {
+                    row["seed"]: row["success"] for row in json.loads(path.read_text())["episodes"]
+                }
+                if set(handed) != set(own[key]):
+                    raise ValueError(f"{path} and {episodes} ran different seeds for {key}")
+                cells.append(Cell(
+                    method, task, condition,
+                    own=frozenset(s for s, ok in own[key].items() if ok),
+                    handed=frozenset(s for s, ok in handed.items() if ok),
+                    seeds=frozenset(handed),
+                ))  # fmt: skip
+    return cells
+
+
+def paired(cells: list[Cell], a: str, b: str) -> tuple[int, int, float]:
+    """Handover episodes A solves and B does not, the reverse, and the exact McNemar p,
+    paired by (task, condition, seed)."""
+    solved = {
+        m: {(c.task, c.condition, s) for c in cells if c.method == m for s in c.handed}
+        for m in (a, b)
+    }
+    only_a, only_b = len(solved[a] - solved[b]), len(solved[b] - solved[a])
+    return only_a, only_b, mcnemar_exact(only_a, only_b)
+
+
+def report(cells: list[Cell], profile: str) -> str:
+    methods = list(dict.fromkeys(c.method for c in cells))
+    columns = list(dict.fromkeys((c.task, c.condition) for c in cells))
+    by_key = {(c.method, c.task, c.condition): c for c in cells}
+    head = [f"{TASK_FACTS[t].label}, {CONDITION_LABELS.get(k, k)}" for t, k in columns]
+    lines = [
+        f"# Before or after the grasp: `{profile}`",
+        "",
+        "Each cell: the benchmark's own count -> the count from the expert's grasp pose "
+        f"(`--expert-until {PHASE}`), of {len(cells[0].seeds)} evaluation seeds.",
+        "",
+        "| method | " + " | ".join(head) + " | total | approach failures fixed | still failing |",
+        "|---|" + "---|" * (len(columns) + 3),
+    ]
+    for m in methods:
+        row = [by_key[(m, t, k)] for t, k in columns]
+        own, handed = sum(len(c.own) for c in row), sum(len(c.handed) for c in row)
+        n = sum(len(c.seeds) for c in row)
+        fixed = sum(len(c.handed - c.own) for c in row)
+        lost = sum(len(c.own - c.handed) for c in row)
+        counts = " | ".join(f"{len(c.own)} -> {len(c.handed)}" for c in row)
+        lines.append(
+            f"| {method_label(m)} | {counts} | {own} -> {handed} of {n} | {fixed} "
+            f"| {n - handed} (own successes lost: {lost}) |"
+        )
+    lines += ["", "From the grasp pose, method against method (exact McNemar, paired by task, "
+              "condition and seed):", "", "| pair | only the first | only the second | p |",
+              "|---|---|---|---|"]  # fmt: skip
+    for i, a in enumerate(methods):
+        for b in methods[i + 1 :]:
+            only_a, only_b, p = paired(cells, a, b)
+            pair = f"{method_label(a)} vs {method_label(b)}"
+            lines.append(f"| {pair} | {only_a} | {only_b} | {p:.2g} |")
+    return "\n".join(lines) + "\n"
+
+
+def _jsonable(cell: Cell) -> dict:
+    sets = {f: sorted(getattr(cell, f)) for f in ("own", "handed", "seeds")}
+    return {**dataclasses.asdict(cell), **sets}
+
+
+def main(args: Args) -> None:
+    if args.command == "run":
+        run(args)
+        return
+    if not args.episodes:
+        raise SystemExit("report needs --episodes: the benchmark's episodes.jsonl for the profile")
+    out, episodes = Path(args.out), Path(args.episodes)
+    cells = read_cells(out, episodes, args.methods, args.tasks, args.conditions)
+    text = report(cells, args.profile)
+    print(text)
+    if args.results_dir:
+        results = Path(args.results_dir)
+        results.mkdir(parents=True, exist_ok=True)
+        (results / "results.md").write_text(text)
+        write_result_json(results / "summary.json", {
+            "profile": args.profile,
+            "command": "python " + " ".join(sys.argv),
+            "cells": [_jsonable(c) for c in cells],
+        })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

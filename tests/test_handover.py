@@ -1,0 +1,99 @@
+"""`benchmarks/handover.py`: each model's own benchmark episodes beside the same seeds
+handed over at the expert's grasp pose, and methods compared on the handed-over ones."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmark_scripts import load
+from tacvla.benchmark.profiles import PROFILES
+from tacvla.evaluate.report import append_record
+from tacvla.evaluate.rollout import EpisodeRecord
+
+handover = load("handover")
+
+SEEDS = (1_000_000, 1_000_001, 1_000_002, 1_000_003)
+
+
+def _own(path: Path, method: str, solved: set[int], seeds: tuple[int, ...] = SEEDS) -> None:
+    for seed in seeds:
+        record = EpisodeRecord(
+            method, "slide_pull", "nominal", seed, seed in solved, 50, 12, 30, 1.0
+        )
+        append_record(path, record)
+
+
+def _handed(out: Path, method: str, solved: set[int], seeds: tuple[int, ...] = SEEDS) -> None:
+    rows = [{"seed": s, "success": s in solved} for s in seeds]
+    path = handover.cell_file(out, method, "slide_pull", "nominal")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"episodes": rows}))
+
+
+def _cells(tmp_path: Path) -> list:
+    return handover.read_cells(
+        tmp_path / "out", tmp_path / "episodes.jsonl", ("tacvla", "no_tactile"), ("slide_pull",),
+        ("nominal",),
+    )  # fmt: skip
+
+
+def test_the_report_sets_each_models_own_outcome_beside_its_handover(tmp_path: Path) -> None:
+    episodes, out = tmp_path / "episodes.jsonl", tmp_path / "out"
+    _own(episodes, "tacvla", {1_000_000})
+    _own(episodes, "no_tactile", {1_000_000, 1_000_001})
+    _handed(out, "tacvla", {1_000_000, 1_000_001, 1_000_002, 1_000_003})
+    _handed(out, "no_tactile", {1_000_000})
+    text = handover.report(_cells(tmp_path), "full_seed2")
+    tacvla = next(line for line in text.splitlines() if line.startswith("| TacVLA |"))
+    # own 1 -> handed 4; 3 approach failures fixed, none still failing
+    assert "| 1 -> 4 | 1 -> 4 of 4 | 3 | 0 (own successes lost: 0) |" in tacvla
+    no_tactile = next(line for line in text.splitlines() if line.startswith("| pi0.5 (no"))
+    # own 2 -> handed 1: no failure fixed, the handover lost one of its own successes
+    assert "| 2 -> 1 | 2 -> 1 of 4 | 0 | 3 (own successes lost: 1) |" in no_tactile
+
+
+def test_methods_are_paired_on_the_handed_over_seeds(tmp_path: Path) -> None:
+    episodes, out = tmp_path / "episodes.jsonl", tmp_path / "out"
+    for method in ("tacvla", "no_tactile"):
+        _own(episodes, method, set())
+    _handed(out, "tacvla", {1_000_000, 1_000_001, 1_000_002})
+    _handed(out, "no_tactile", {1_000_002, 1_000_003})
+    only_a, only_b, p = handover.paired(_cells(tmp_path), "tacvla", "no_tactile")
+    assert (only_a, only_b) == (2, 1)
+    assert p == pytest.approx(1.0)  # 3 disagreements split 2:1, two-sided
+
+
+def test_a_cell_with_other_seeds_than_the_benchmarks_is_refused(tmp_path: Path) -> None:
+    episodes, out = tmp_path / "episodes.jsonl", tmp_path / "out"
+    for method in ("tacvla", "no_tactile"):
+        _own(episodes, method, set())
+        _handed(out, method, set(), seeds=SEEDS[:3])
+    with pytest.raises(ValueError, match="different seeds"):
+        _cells(tmp_path)
+
+
+def test_a_missing_cell_names_what_is_missing(tmp_path: Path) -> None:
+    _own(tmp_path / "episodes.jsonl", "tacvla", set())
+    _own(tmp_path / "episodes.jsonl", "no_tactile", set())
+    _handed(tmp_path / "out", "tacvla", set())
+    with pytest.raises(FileNotFoundError, match="no_tactile slide_pull nominal"):
+        _cells(tmp_path)
+
+
+def test_the_models_and_execution_are_the_profiles() -> None:
+    profile = PROFILES["full_seed2"]
+    policy = handover.policy_path(profile, Path("cache/benchmark"), "tacvla", "slide_pull")
+    assert policy == Path(
+        "cache/benchmark/full_lossless_regression/train_seed2/tacvla/slide_pull/policy"
+    )
+    args = handover.trace_args(profile, policy, "slide_pull", "block_camera")
+    assert args.expert_until == "grasp" and args.condition == "block_camera"
+    execution = profile.execution
+    assert (args.execute_steps, args.ensemble, args.ensemble_statistic) == (
+        execution.execute_steps, execution.ensemble, execution.statistic,
+    )  # fmt: skip
+    assert (args.execute_steps, args.ensemble_statistic) == (1, "median")
+    assert args.image_size == profile.image_size
