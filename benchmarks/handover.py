@@ -34,12 +34,13 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 import tyro
 from tqdm import tqdm
 
 from tacvla.benchmark.profiles import PROFILES, Profile
 from tacvla.evaluate import eval_seeds
-from tacvla.evaluate.grasp import trace_grasp
+from tacvla.evaluate.grasp import GraspTrace, trace_grasp
 from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
 from tacvla.evaluate.significance import mcnemar_exact
 from tacvla.methods import load_exported
@@ -98,6 +99,12 @@ def trace_args(profile: Profile, policy: Path, task: str, condition: str) -> gra
     )
 
 
+def episode_row(seed: int, grasp: GraspTrace) -> dict:
+    """One episode's JSON row: its seed and its `GraspTrace`, as plain numbers."""
+    fields = {k: v.item() if isinstance(v, np.generic) else v for k, v in vars(grasp).items()}
+    return {"seed": seed, **fields}
+
+
 def run_cell(profile: Profile, policy: Path, task: str, condition: str) -> list[dict]:
     """Every evaluation seed of one cell, handed over at the grasp pose: one row each."""
     args = trace_args(profile, policy, task, condition)
@@ -110,7 +117,7 @@ def run_cell(profile: Profile, policy: Path, task: str, condition: str) -> list[
         act = grasp_trace._policy(args, wrapped, steps, TASKS[task].prompt, env, seed)
         grasp = trace_grasp(env, act, seed)
         env.close()
-        rows.append({"seed": seed, **dataclasses.asdict(grasp)})
+        rows.append(episode_row(seed, grasp))
     return rows
 
 

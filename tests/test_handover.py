@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from benchmark_scripts import load
@@ -97,3 +98,13 @@ def test_the_models_and_execution_are_the_profiles() -> None:
     )  # fmt: skip
     assert (args.execute_steps, args.ensemble_statistic) == (1, "median")
     assert args.image_size == profile.image_size
+
+
+def test_an_episode_row_is_plain_json() -> None:
+    from tacvla.evaluate.grasp import GraspTrace
+
+    grasp = GraspTrace(steps=np.int64(120), held=np.int64(11), grasp_dz=np.float64(0.018))
+    grasp.success = np.bool_(False)
+    row = json.loads(json.dumps(handover.episode_row(1_000_015, grasp)))
+    assert row["seed"] == 1_000_015 and row["held"] == 11 and row["success"] is False
+    assert row["grasp_dz"] == pytest.approx(0.018)
