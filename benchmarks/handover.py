@@ -199,6 +199,11 @@ def paired(cells: list[Cell], a: str, b: str) -> tuple[int, int, float]:
 def report(cells: list[Cell], profile: str) -> str:
     methods = list(dict.fromkeys(c.method for c in cells))
     columns = list(dict.fromkeys((c.task, c.condition) for c in cells))
+    conditions = list(dict.fromkeys(c.condition for c in cells))
+    groups = [
+        (CONDITION_LABELS.get(k, k), [c for c in cells if c.condition == k]) for k in conditions
+    ]
+    groups += [("all", cells)] if len(conditions) > 1 else []
     by_key = {(c.method, c.task, c.condition): c for c in cells}
     head = [f"{TASK_FACTS[t].label}, {CONDITION_LABELS.get(k, k)}" for t, k in columns]
     lines = [
@@ -221,14 +226,27 @@ def report(cells: list[Cell], profile: str) -> str:
             f"| {method_label(m)} | {counts} | {own} -> {handed} of {n} | {fixed} "
             f"| {n - handed} (own successes lost: {lost}) |"
         )
-    lines += ["", "From the grasp pose, method against method (exact McNemar, paired by task, "
-              "condition and seed):", "", "| pair | only the first | only the second | p |",
-              "|---|---|---|---|"]  # fmt: skip
+    lines += ["", "By condition, own -> from the grasp pose:", "",
+              "| method | " + " | ".join(name for name, _ in groups) + " |",
+              "|---|" + "---|" * len(groups)]  # fmt: skip
+    for m in methods:
+        totals = []
+        for _, group in groups:
+            mine = [c for c in group if c.method == m]
+            own, handed = sum(len(c.own) for c in mine), sum(len(c.handed) for c in mine)
+            totals.append(f"{own} -> {handed} of {sum(len(c.seeds) for c in mine)}")
+        lines.append(f"| {method_label(m)} | " + " | ".join(totals) + " |")
+    lines += ["", "From the grasp pose, method against method: episodes only the first solves : "
+              "only the second, exact McNemar p (paired by task, condition and seed):", "",
+              "| pair | " + " | ".join(name for name, _ in groups) + " |",
+              "|---|" + "---|" * len(groups)]  # fmt: skip
     for i, a in enumerate(methods):
         for b in methods[i + 1 :]:
-            only_a, only_b, p = paired(cells, a, b)
+            tests = [paired(group, a, b) for _, group in groups]
             pair = f"{method_label(a)} vs {method_label(b)}"
-            lines.append(f"| {pair} | {only_a} | {only_b} | {p:.2g} |")
+            lines.append(
+                f"| {pair} | " + " | ".join(f"{x} : {y}, p = {p:.2g}" for x, y, p in tests) + " |"
+            )
     return "\n".join(lines) + "\n"
 
 

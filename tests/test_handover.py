@@ -108,3 +108,22 @@ def test_an_episode_row_is_plain_json() -> None:
     row = json.loads(json.dumps(handover.episode_row(1_000_015, grasp)))
     assert row["seed"] == 1_000_015 and row["held"] == 11 and row["success"] is False
     assert row["grasp_dz"] == pytest.approx(0.018)
+
+
+def test_the_methods_are_compared_per_condition_and_over_all() -> None:
+    def cell(method: str, condition: str, handed: set[int]) -> object:
+        seeds = frozenset(SEEDS)
+        return handover.Cell(method, "slide_pull", condition, frozenset(), frozenset(handed), seeds)
+
+    cells = [
+        cell("tacvla", "nominal", {1_000_000}),
+        cell("tacvla", "block_camera", set(SEEDS)),
+        cell("no_tactile", "nominal", {1_000_000, 1_000_001}),
+        cell("no_tactile", "block_camera", set()),
+    ]
+    text = handover.report(cells, "full_seed3")
+    assert "| TacVLA | 0 -> 1 of 4 | 0 -> 4 of 4 | 0 -> 5 of 8 |" in text
+    pair = next(line for line in text.splitlines() if line.startswith("| TacVLA vs"))
+    # nominal 0 : 1, blocked 4 : 0, all 4 : 1
+    assert pair.startswith("| TacVLA vs pi0.5 (no tactile) | 0 : 1, p = 1 | 4 : 0, p = 0.12 |")
+    assert pair.endswith("| 4 : 1, p = 0.38 |")
