@@ -6,8 +6,9 @@
         --results-dir results/diagnosis/handover_full_seed2
 
 `run` rolls each of the profile's trained models (`--methods`, default the TacVLA family) out
-again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default the
-disassembly tasks, nominal and with the front camera blocked). This time the scripted expert
+again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default every
+task, nominal and with the front camera blocked, where the profile runs that cell: in-box
+only nominal). This time the scripted expert
 drives each episode until its hand is open at the grasp pose, and the policy does the rest
 under the profile's execution (`grasp_trace.py --expert-until grasp`). Each cell is written
 to `--out` as it finishes, and a cell already there is skipped.
@@ -46,7 +47,7 @@ from tacvla.evaluate.significance import mcnemar_exact
 from tacvla.methods import load_exported
 from tacvla.provenance import write_result_json
 from tacvla.sim import TASKS
-from tacvla.task_facts import DISASSEMBLY_TASKS, TASK_FACTS
+from tacvla.task_facts import TASK_FACTS
 from tacvla.train.loop import POLICY_DIR
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -63,7 +64,7 @@ class Args:
     out: str = "cache/handover/full"
     """One JSON file per (method, task, condition) cell."""
     methods: tuple[str, ...] = FAMILY
-    tasks: tuple[str, ...] = tuple(DISASSEMBLY_TASKS)
+    tasks: tuple[str, ...] = tuple(TASK_FACTS)
     conditions: tuple[str, ...] = ("nominal", "block_camera")
     cache_dir: str = "cache/benchmark"
     episodes: str = ""
@@ -133,7 +134,7 @@ def run(args: Args) -> None:
                 )
             for condition in args.conditions:
                 path = cell_file(out, method, task, condition)
-                if path.exists():
+                if path.exists() or (task, condition) not in profile.cells():
                     continue
                 rows = run_cell(profile, policy, task, condition)
                 write_result_json(path, {"profile": args.profile, "policy": str(policy),
@@ -157,16 +158,20 @@ def read_cells(
     out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
     conditions: Iterable[str],
 ) -> list[Cell]:  # fmt: skip
-    """Join the handover cells in `out` with the benchmark's own episodes; a cell missing
-    from either, or whose seeds differ, is an error."""
+    """Join the handover cells in `out` with the benchmark's own episodes. A (task,
+    condition) the benchmark never ran (in-box with the front camera blocked) is left out;
+    a cell missing from either side, or whose seeds differ, is an error."""
     own: dict[tuple[str, str, str], dict[int, bool]] = {}
     for r in read_records(episodes):
         own.setdefault((r.method, r.task, r.condition), {})[r.seed] = r.success
+    ran = {(task, condition) for _, task, condition in own}
     cells = []
     for method in methods:
         for task in tasks:
             for condition in conditions:
                 key = (method, task, condition)
+                if (task, condition) not in ran:
+                    continue
                 path = cell_file(out, *key)
                 if not path.exists() or key not in own:
                     where = path if not path.exists() else episodes

@@ -127,3 +127,29 @@ def test_the_methods_are_compared_per_condition_and_over_all() -> None:
     # nominal 0 : 1, blocked 4 : 0, all 4 : 1
     assert pair.startswith("| TacVLA vs pi0.5 (no tactile) | 0 : 1, p = 1 | 4 : 0, p = 0.12 |")
     assert pair.endswith("| 4 : 1, p = 0.38 |")
+
+
+def test_a_task_and_condition_the_benchmark_never_ran_is_left_out(tmp_path: Path) -> None:
+    episodes, out = tmp_path / "episodes.jsonl", tmp_path / "out"
+    for method in ("tacvla", "no_tactile"):
+        _own(episodes, method, {1_000_000})
+        _handed(out, method, {1_000_000})
+    cells = handover.read_cells(
+        out, episodes, ("tacvla", "no_tactile"), ("slide_pull",), ("nominal", "block_camera")
+    )
+    assert {(c.method, c.condition) for c in cells} == {
+        ("tacvla", "nominal"),
+        ("no_tactile", "nominal"),
+    }
+
+
+def test_run_skips_the_cells_the_profile_does_not_run(tmp_path: Path, monkeypatch) -> None:
+    ran: list[tuple[str, str]] = []
+    monkeypatch.setattr(handover, "run_cell", lambda p, policy, t, k: ran.append((t, k)) or [])
+    monkeypatch.setattr(handover, "policy_path", lambda *a: tmp_path)  # exists
+    args = handover.Args(
+        "run", profile="full_seed2", out=str(tmp_path / "out"), methods=("tacvla",),
+        tasks=("slide_pull", "in_box"),
+    )  # fmt: skip
+    handover.run(args)
+    assert ran == [("slide_pull", "nominal"), ("slide_pull", "block_camera"), ("in_box", "nominal")]
