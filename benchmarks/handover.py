@@ -8,10 +8,10 @@
 `run` rolls each of the profile's trained models (`--methods`, default the TacVLA family) out
 again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default every
 task, nominal and with the front camera blocked, where the profile runs that cell: in-box
-only nominal). This time the scripted expert
-drives each episode until its hand is open at the grasp pose, and the policy does the rest
-under the profile's execution (`grasp_trace.py --expert-until grasp`). Each cell is written
-to `--out` as it finishes, and a cell already there is skipped.
+only nominal). This time the scripted expert drives each episode until its hand is open at
+the grasp pose, and the policy does the rest under the profile's execution
+(`grasp_trace.py --expert-until grasp`). Each cell is written to `--out` as it finishes,
+and a cell already there is skipped.
 
 `report` puts each cell beside the same model's own episodes from the benchmark
 (`--episodes`, its `episodes.jsonl`): "own" is the benchmark's count, and "from the grasp
