@@ -630,7 +630,7 @@ def test_full_contact_aware_evaluates_full_lossless_regressions_models_in_their_
     assert "weighted median" in median.protocol_text()
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
 def test_the_training_seed_profiles_are_full_but_for_the_seed(seed):
     full, again = PROFILES["full"], PROFILES[f"full_seed{seed}"]
     assert again.train_seed == seed and full.train_seed == 0

@@ -24,7 +24,7 @@ class BenchmarkArgs:
     profile: str = "quick"
     """micro (tests), quick (the README's first command), full (the benchmark:
     full_lossless_regression's models run with the median temporal ensemble; full_seed1
-    to full_seed4: its models trained again from that seed), or an earlier profile:
+    to full_seed5: its models trained again from that seed), or an earlier profile:
     full_flow (the first per-task recipe), on DART-style (full_dart), losslessly recorded
     (full_lossless) or both, with pad shifts (full_dart_lossless), demonstrations;
     full_lossless_camera_blank adds camera dropout for the TacVLA family,

@@ -383,9 +383,9 @@ PROFILES["full"] = dataclasses.replace(
     ),
     execution=MEDIAN_ENSEMBLE,
 )
-# The benchmark's models again at training seeds 1-4 (models, evaluations and fits in the
+# The benchmark's models again at training seeds 1-5 (models, evaluations and fits in the
 # shared cache's `*_seed<S>/` folders; the same data, recipe, execution and cells).
-for _seed in range(1, 5):
+for _seed in range(1, 6):
     PROFILES[f"full_seed{_seed}"] = dataclasses.replace(
         PROFILES["full"],
         name=f"full_seed{_seed}",
