@@ -77,3 +77,27 @@ def test_history_policies_see_the_previous_frame_first(tmp_path):
         _fit(StatePolicy(), tmp_path / "data", n_obs_steps=2)
     with pytest.raises(ValueError, match="execute_steps"):
         _fit(StatePolicy(), tmp_path / "data", execute_steps=HORIZON + 1)
+
+
+class LateFromPolicy(StatePolicy):
+    """Exact before frame `late_from` of each episode, two frames late from there on."""
+
+    def __init__(self, late_from: int):
+        super().__init__()
+        self.late_from = late_from
+
+    def infer(self, observation):
+        state = observation[keys.STATE]
+        return {"actions": _recorded_chunk(state, 2 if state[1] >= self.late_from else 0)}
+
+
+def test_rows_score_exactly_the_samples_asked_for(tmp_path):
+    write_synthetic(tmp_path / "data", [6, 9])  # rows 0-5: episode 0; rows 6-14: episode 1
+    policy = LateFromPolicy(late_from=3)
+    early = _fit(policy, tmp_path / "data", rows=[0, 1, 2, 6, 7, 8])
+    assert early.frames == 6 and early.relative_mse == (0.0, 0.0, 0.0)
+    late = _fit(policy, tmp_path / "data", rows=[3, 4, 9, 10, 11])
+    assert late.frames == 5 and late.relative_mse[1] > 0.1
+    for bad in ([], [15], [-1]):
+        with pytest.raises(ValueError, match="subset of the 15 samples"):
+            _fit(policy, tmp_path / "data", rows=bad)

@@ -4,7 +4,8 @@ A policy that fails in closed loop either never fit its demonstrations (its open
 on them is high too) or fit them and drifts away from the demonstrated states once its own
 actions steer (the error is low). This tells the two apart without a rollout.
 
-For `frames` frames drawn at random (fixed seed) from the datasets, the policy sees the
+For `frames` frames drawn at random (fixed seed) from the datasets (or the sample `rows`
+asked for, to score a subset such as one phase of the task), the policy sees the
 recorded observation (and its history, for the diffusion baselines) and predicts a chunk; the
 first `execute_steps` actions, the ones a rollout would run, are compared with the recorded
 ones. Per action dimension the score is the mean squared error divided by the variance of
@@ -61,9 +62,11 @@ def open_loop_fit(
     cameras: Sequence[str] = keys.CAMERAS,
     frames: int = 64,
     seed: int = 0,
+    rows: Sequence[int] | None = None,
     progress: bool = True,
 ) -> OpenLoopFit:
-    """Score `policy` on `frames` random frames of `datasets` (see the module docstring).
+    """Score `policy` on `frames` random frames of `datasets` (see the module docstring), or
+    on exactly the samples `rows` (indices into the datasets' frames, in order) if given.
 
     `n_obs_steps`, `action_horizon`, `point_cloud`, `environment_state` and `cameras` are
     the policy's data spec (`Method.data_spec`); `execute_steps` how many actions of each
@@ -86,9 +89,15 @@ def open_loop_fit(
     observe = getattr(policy, "observe", None)
     if n_obs_steps > 1 and observe is None:
         raise ValueError(f"n_obs_steps={n_obs_steps} needs a policy with `observe` (a history)")
-    rows = np.random.default_rng(seed).choice(len(data), min(frames, len(data)), replace=False)
+    if rows is not None and (len(rows) == 0 or not all(0 <= int(r) < len(data) for r in rows)):
+        raise ValueError(f"rows must be a non-empty subset of the {len(data)} samples")
+    scored = (
+        np.asarray(rows, np.int64)
+        if rows is not None
+        else np.random.default_rng(seed).choice(len(data), min(frames, len(data)), replace=False)
+    )
     predicted, recorded = [], []
-    for row in tqdm(rows, desc="open-loop fit", disable=not progress, leave=False):
+    for row in tqdm(scored, desc="open-loop fit", disable=not progress, leave=False):
         item = data[int(row)]
         history = [_frame(item, data.observation_keys, t, n_obs_steps) for t in range(n_obs_steps)]
         policy.reset()
@@ -105,7 +114,7 @@ def open_loop_fit(
     scores = tuple(
         float(m / v) if v > _CONSTANT_VARIANCE else None for m, v in zip(mse, variance, strict=True)
     )
-    return OpenLoopFit(tuple(str(r) for r in roots), len(rows), execute_steps, scores)
+    return OpenLoopFit(tuple(str(r) for r in roots), len(scored), execute_steps, scores)
 
 
 def method_open_loop_fit(
@@ -115,9 +124,10 @@ def method_open_loop_fit(
     *,
     frames: int = 64,
     execute_steps: int | None = None,
+    rows: Sequence[int] | None = None,
 ) -> OpenLoopFit:
     """`open_loop_fit` of a trained `model` of `method`, with its config's data spec and (by
-    default) its config's number of executed actions per chunk."""
+    default) its config's number of executed actions per chunk; `rows` as there."""
     spec = method.data_spec(model.config)
     return open_loop_fit(
         method.wrap(model),
@@ -129,6 +139,7 @@ def method_open_loop_fit(
         environment_state=spec.environment_state,
         cameras=spec.cameras,
         frames=frames,
+        rows=rows,
     )
 
 
