@@ -50,6 +50,7 @@ from tacvla.sim.demonstrator import Demonstrator
 from tacvla.sim.tasks import make_demonstrator
 
 STATE_Z = STATE_NAMES.index("ee_z")
+ExpertPhase = Literal["descend", "grasp", "extract"]  # where `--expert-until` hands over
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +97,7 @@ class Args:
     chunks: bool = False
     """Per-step trace: also print every chunk the policy infers, its gripper commands and
     its height steps (mm), whether or not they run."""
-    expert_until: Literal["descend", "grasp", "extract"] | None = None
+    expert_until: ExpertPhase | None = None
     """A probe: the scripted expert acts until its phase machine enters this phase
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts

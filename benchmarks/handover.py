@@ -54,7 +54,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grasp_trace  # the sibling script whose handover this runs
 
 FAMILY = ("tacvla", "no_gating", "no_tactile")
-PHASE = "grasp"  # the expert's phase at which it hands over: the open hand at the grasp pose
+# The expert's phase at which it hands over: the open hand at the grasp pose.
+PHASE: grasp_trace.ExpertPhase = "grasp"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,9 +84,15 @@ def cell_file(out: Path, method: str, task: str, condition: str) -> Path:
     return out / f"{method}__{task}__{condition}.json"
 
 
-def trace_args(profile: Profile, policy: Path, task: str, condition: str) -> grasp_trace.Args:
+def trace_args(
+    profile: Profile,
+    policy: Path,
+    task: str,
+    condition: str,
+    expert_until: grasp_trace.ExpertPhase | None = PHASE,
+) -> grasp_trace.Args:
     """`grasp_trace.py`'s settings for one cell: the profile's images and execution, handed
-    over at the grasp pose."""
+    over at the grasp pose (or at `expert_until`; None: the policy acts from the start)."""
     execution = profile.execution
     return grasp_trace.Args(
         policy=str(policy),
@@ -96,7 +103,7 @@ def trace_args(profile: Profile, policy: Path, task: str, condition: str) -> gra
         free_steps=execution.free_steps,
         ensemble=execution.ensemble,
         ensemble_statistic=execution.statistic,
-        expert_until=PHASE,
+        expert_until=expert_until,
     )
 
 
@@ -106,9 +113,16 @@ def episode_row(seed: int, grasp: GraspTrace) -> dict:
     return {"seed": seed, **fields}
 
 
-def run_cell(profile: Profile, policy: Path, task: str, condition: str) -> list[dict]:
-    """Every evaluation seed of one cell, handed over at the grasp pose: one row each."""
-    args = trace_args(profile, policy, task, condition)
+def run_cell(
+    profile: Profile,
+    policy: Path,
+    task: str,
+    condition: str,
+    expert_until: grasp_trace.ExpertPhase | None = PHASE,
+) -> list[dict]:
+    """Every evaluation seed of one cell, handed over at the grasp pose (`expert_until` as in
+    `trace_args`): one row each."""
+    args = trace_args(profile, policy, task, condition, expert_until)
     method, model = load_exported(policy)
     wrapped = method.wrap(model)
     steps = args.execute_steps or method.execute_steps(model.config)

@@ -1,0 +1,244 @@
+"""Where each model's own episodes first hold the object, and what follows from there.
+
+    python benchmarks/first_hold.py run --profile full_seed4 --out cache/first_hold/full_seed4
+    python benchmarks/first_hold.py report --profile full_seed4 --out cache/first_hold/full_seed4 \\
+        --episodes results/full_seed4/episodes.jsonl \\
+        --results-dir results/diagnosis/first_hold_full_seed4
+
+`run` rolls each of the profile's trained models (`--methods`, default the TacVLA family) out
+again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default T1-T4,
+nominal and with the front camera blocked, where the profile runs that cell), under the
+profile's execution, the policy acting from the start, and traces every episode
+(`grasp_trace.py --summary`: `tacvla.evaluate.grasp.GraspTrace`). It also traces the scripted
+expert on the same seeds, once per task, as the reference grasp. Each cell is written to
+`--out` as it finishes, and a cell already there is skipped.
+
+`report` checks that every traced episode ended as the benchmark's own (`--episodes`), then
+splits each model's episodes by its first hold (both pads on the object): how far the hand
+then is from where the expert's hand is when it first holds on the same seed (horizontal
+distance to the object's centre, and the height above it relative to the expert's), within
+`--near-mm` or beyond. It asks whether a method's lead comes from reaching a better first
+hold (the approach) or from doing better after an equally good or bad one (after the first
+touch, where the pad reads the object). Almost every failure touches the object first
+(`first_contact_step` in the benchmark's episodes), so `handover.py`'s "approach" failures
+include this first touch.
+
+Diagnosis of reported results: nothing is chosen from it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import statistics
+import sys
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Literal
+
+import tyro
+from tqdm import tqdm
+
+from tacvla.benchmark.profiles import PROFILES, Profile
+from tacvla.evaluate import eval_seeds
+from tacvla.evaluate.grasp import trace_grasp
+from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
+from tacvla.provenance import write_result_json
+from tacvla.sim import make_env
+from tacvla.task_facts import TASK_FACTS
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grasp_trace
+from handover import FAMILY, episode_row, policy_path, run_cell
+
+DISASSEMBLY = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull")
+EXPERT = "expert"
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    command: tyro.conf.Positional[Literal["run", "report"]]
+    profile: str = "full"
+    out: str = "cache/first_hold/full"
+    """One JSON file per (method, task, condition) cell, and one per task for the expert."""
+    methods: tuple[str, ...] = FAMILY
+    tasks: tuple[str, ...] = DISASSEMBLY
+    conditions: tuple[str, ...] = ("nominal", "block_camera")
+    cache_dir: str = "cache/benchmark"
+    episodes: str = ""
+    """report: the benchmark's episodes.jsonl for the same profile (each model's own run)."""
+    near_mm: float = 5.0
+    """report: a first hold within this distance (mm) of the expert's is near."""
+    results_dir: str = ""
+    """report: also write results.md and summary.json here."""
+
+
+def cell_file(out: Path, method: str, task: str, condition: str) -> Path:
+    return out / f"{method}__{task}__{condition}.json"
+
+
+def expert_rows(profile: Profile, task: str) -> list[dict]:
+    """The scripted expert's episode on every evaluation seed of `task`: one row each."""
+    rows = []
+    for seed in tqdm(eval_seeds(profile.episodes), desc=f"expert {task}"):
+        env = make_env(task, image_size=profile.image_size)
+        expert = grasp_trace._expert(env, seed)
+        rows.append(episode_row(seed, trace_grasp(env, expert.act, seed)))
+        env.close()
+    return rows
+
+
+def run(args: Args) -> None:
+    profile, out = PROFILES[args.profile], Path(args.out)
+    for task in args.tasks:
+        path = cell_file(out, EXPERT, task, "nominal")
+        if not path.exists():
+            write_result_json(
+                path, {"profile": args.profile, "episodes": expert_rows(profile, task)}
+            )
+        for method in args.methods:
+            policy = policy_path(profile, Path(args.cache_dir), method, task)
+            if not policy.exists():
+                raise FileNotFoundError(f"no trained model at {policy}: run the benchmark first")
+            for condition in args.conditions:
+                path = cell_file(out, method, task, condition)
+                if path.exists() or (task, condition) not in profile.cells():
+                    continue
+                rows = run_cell(profile, policy, task, condition, expert_until=None)
+                write_result_json(path, {"profile": args.profile, "policy": str(policy),
+                                         "episodes": rows})  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class Hold:
+    """One episode of a model: where it first held, against the expert on the same seed."""
+
+    method: str
+    task: str
+    condition: str
+    seed: int
+    success: bool
+    offset_mm: float  # distance from the expert's first hold (nan: it never held)
+
+    @property
+    def held(self) -> bool:
+        return not math.isnan(self.offset_mm)
+
+
+def first_hold_offset(row: dict, expert: dict) -> float:
+    """mm between a first hold and the expert's on the same seed: the horizontal distances to
+    the object's centre and the heights above it, differenced; nan if either never held."""
+    if not row["held"] or not expert["held"]:
+        return math.nan
+    dxy = row["grasp_xy"] - expert["grasp_xy"]
+    dz = row["grasp_dz"] - expert["grasp_dz"]
+    return 1000 * math.hypot(dxy, dz)
+
+
+def _rows(path: Path) -> dict[int, dict]:
+    if not path.exists():
+        raise FileNotFoundError(f"no traced episodes at {path}: run `first_hold.py run` first")
+    return {row["seed"]: row for row in json.loads(path.read_text())["episodes"]}
+
+
+def read_holds(
+    out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
+    conditions: Iterable[str],
+) -> list[Hold]:  # fmt: skip
+    """Every traced episode as a `Hold`. A traced episode whose outcome differs from the
+    benchmark's own, or a seed missing on either side, is an error: the trace must be the
+    benchmark's episode, run again."""
+    own = {(r.method, r.task, r.condition, r.seed): r.success for r in read_records(episodes)}
+    ran = {(task, condition) for _, task, condition, _ in own}
+    holds = []
+    for task in tasks:
+        expert = _rows(cell_file(out, EXPERT, task, "nominal"))
+        for method in methods:
+            for condition in conditions:
+                if (task, condition) not in ran:
+                    continue
+                rows = _rows(cell_file(out, method, task, condition))
+                for seed, row in rows.items():
+                    key = (method, task, condition, seed)
+                    if own.get(key) != row["success"]:
+                        raise ValueError(
+                            f"{key}: traced success {row['success']}, the benchmark's "
+                            f"{own.get(key, 'missing')}"
+                        )
+                    offset = first_hold_offset(row, expert[seed])
+                    holds.append(Hold(method, task, condition, seed, row["success"], offset))
+    return holds
+
+
+def _split(holds: Sequence[Hold], near_mm: float) -> str:
+    near = [h for h in holds if h.held and h.offset_mm <= near_mm]
+    far = [h for h in holds if h.held and h.offset_mm > near_mm]
+    never = [h for h in holds if not h.held]
+    offsets = [h.offset_mm for h in holds if h.held]
+    median = statistics.median(offsets) if offsets else math.nan
+
+    def solved(group: list[Hold]) -> str:
+        return f"{sum(h.success for h in group)}/{len(group)}"
+
+    return (
+        f"{sum(h.success for h in holds)}/{len(holds)} | {median:.1f} | {solved(near)} "
+        f"| {solved(far)} | {solved(never)}"
+    )
+
+
+def report(holds: list[Hold], profile: str, near_mm: float) -> str:
+    methods = list(dict.fromkeys(h.method for h in holds))
+    conditions = list(dict.fromkeys(h.condition for h in holds))
+    tasks = list(dict.fromkeys(h.task for h in holds))
+    head = (
+        "| method | solved | median first-hold offset, mm | solved after a near first hold "
+        "| after a far one | never held |"
+    )
+    lines = [
+        f"# Where the first hold is: `{profile}`",
+        "",
+        f"Each model's own episodes (the benchmark's, run again: every outcome matches), split "
+        f"by the first hold's distance from the expert's on the same seed: near is within "
+        f"{near_mm:g} mm.",
+    ]
+    for condition in conditions:
+        label = CONDITION_LABELS.get(condition, condition)
+        lines += ["", f"## {label}, {', '.join(TASK_FACTS[t].label for t in tasks)}", "", head,
+                  "|---" * 6 + "|"]  # fmt: skip
+        for m in methods:
+            mine = [h for h in holds if h.method == m and h.condition == condition]
+            lines.append(f"| {method_label(m)} | {_split(mine, near_mm)} |")
+        lines += ["", "Per task:", "", "| task " + head, "|---" * 7 + "|"]
+        for t in tasks:
+            for m in methods:
+                mine = [h for h in holds if (h.method, h.task, h.condition) == (m, t, condition)]
+                if mine:
+                    lines.append(f"| {TASK_FACTS[t].label} | {method_label(m)} | "
+                                 f"{_split(mine, near_mm)} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(args: Args) -> None:
+    if args.command == "run":
+        run(args)
+        return
+    if not args.episodes:
+        raise SystemExit("report needs --episodes: the benchmark's episodes.jsonl for the profile")
+    holds = read_holds(Path(args.out), Path(args.episodes), args.methods, args.tasks,
+                       args.conditions)  # fmt: skip
+    text = report(holds, args.profile, args.near_mm)
+    print(text)
+    if args.results_dir:
+        results = Path(args.results_dir)
+        results.mkdir(parents=True, exist_ok=True)
+        (results / "results.md").write_text(text)
+        write_result_json(results / "summary.json", {
+            "profile": args.profile,
+            "command": "python " + " ".join(sys.argv),
+            "episodes": [dataclasses.asdict(h) for h in holds],
+        })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

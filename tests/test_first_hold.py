@@ -1,0 +1,105 @@
+"""`benchmarks/first_hold.py`: each model's own episodes split by how far their first hold is
+from the expert's on the same seed, checked against the benchmark's own outcomes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from benchmark_scripts import load
+from tacvla.evaluate.report import append_record
+from tacvla.evaluate.rollout import EpisodeRecord
+
+first_hold = load("first_hold")
+
+SEEDS = (1_000_000, 1_000_001, 1_000_002)
+EXPERT = first_hold.EXPERT
+
+
+def _row(seed: int, success: bool, xy_mm: float | None, dz_mm: float = 2.0) -> dict:
+    held = xy_mm is not None
+    return {
+        "seed": seed, "success": success, "held": 30 if held else 0,
+        "grasp_xy": xy_mm / 1000 if held else math.nan, "grasp_dz": dz_mm / 1000,
+    }  # fmt: skip
+
+
+def _write(out: Path, method: str, rows: list[dict], condition: str = "nominal") -> None:
+    path = first_hold.cell_file(out, method, "press_clip", condition)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"episodes": rows}))
+
+
+def _own(path: Path, method: str, solved: set[int]) -> None:
+    for seed in SEEDS:
+        record = EpisodeRecord(
+            method, "press_clip", "nominal", seed, seed in solved, 50, 12, 30, 1.0
+        )
+        append_record(path, record)
+
+
+def test_the_offset_is_from_the_experts_first_hold_on_the_same_seed() -> None:
+    expert = _row(0, True, xy_mm=1.0, dz_mm=2.0)
+    assert first_hold.first_hold_offset(_row(0, True, 4.0, 6.0), expert) == pytest.approx(5.0)
+    assert math.isnan(first_hold.first_hold_offset(_row(0, False, None), expert))
+    assert math.isnan(first_hold.first_hold_offset(expert, _row(0, True, None)))
+
+
+def _holds(tmp_path: Path, traced_success: bool = True) -> list:
+    out, episodes = tmp_path / "out", tmp_path / "episodes.jsonl"
+    _write(out, "expert", [_row(s, True, 1.0) for s in SEEDS])
+    _write(out, "tacvla", [_row(SEEDS[0], True, 2.0), _row(SEEDS[1], traced_success, 9.0),
+                           _row(SEEDS[2], False, None)])  # fmt: skip
+    _own(episodes, "tacvla", {SEEDS[0], SEEDS[1]})
+    return first_hold.read_holds(out, episodes, ["tacvla"], ["press_clip"], ["nominal"])
+
+
+def test_episodes_split_by_a_near_or_far_first_hold(tmp_path: Path) -> None:
+    holds = _holds(tmp_path)
+    assert [round(h.offset_mm, 1) for h in holds[:2]] == [1.0, 8.0] and not holds[2].held
+    text = first_hold.report(holds, "full_seed4", near_mm=5.0)
+    # Solved 2/3; offsets 1 and 8 mm (median 4.5); near 1/1, far 1/1, never held 0/1.
+    assert "| TacVLA | 2/3 | 4.5 | 1/1 | 1/1 | 0/1 |" in text
+    assert "| T2 press clip | TacVLA | 2/3 | 4.5 | 1/1 | 1/1 | 0/1 |" in text
+    tight = first_hold.report(holds, "full_seed4", near_mm=10.0)
+    assert "| TacVLA | 2/3 | 4.5 | 2/2 | 0/0 | 0/1 |" in tight
+
+
+def test_a_trace_that_ends_unlike_the_benchmarks_episode_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="traced success False, the benchmark's True"):
+        _holds(tmp_path, traced_success=False)
+
+
+def test_a_missing_cell_says_to_run_first(tmp_path: Path) -> None:
+    _own(tmp_path / "episodes.jsonl", "tacvla", set())
+    with pytest.raises(FileNotFoundError, match=r"first_hold\.py run"):
+        first_hold.read_holds(tmp_path, tmp_path / "episodes.jsonl", ["tacvla"], ["press_clip"],
+                              ["nominal"])  # fmt: skip
+
+
+def test_run_traces_the_policy_from_the_start_and_the_expert_once_per_task(
+    tmp_path: Path, monkeypatch
+) -> None:
+    ran: list[tuple] = []
+
+    def cell(profile, policy, task, condition, expert_until="grasp"):
+        ran.append((task, condition, expert_until))
+        return []
+
+    monkeypatch.setattr(first_hold, "run_cell", cell)
+    monkeypatch.setattr(first_hold, "expert_rows", lambda p, t: ran.append((t, EXPERT)) or [])
+    monkeypatch.setattr(first_hold, "policy_path", lambda *a: tmp_path)  # exists
+    args = first_hold.Args(
+        "run", profile="full_seed2", out=str(tmp_path / "out"), methods=("tacvla", "no_tactile"),
+        tasks=("slide_pull", "in_box"),
+    )  # fmt: skip
+    first_hold.run(args)
+    assert ran == [  # in-box is never run with the front camera blocked
+        ("slide_pull", EXPERT),
+        ("slide_pull", "nominal", None), ("slide_pull", "block_camera", None),
+        ("slide_pull", "nominal", None), ("slide_pull", "block_camera", None),
+        ("in_box", EXPERT), ("in_box", "nominal", None), ("in_box", "nominal", None),
+    ]  # fmt: skip
