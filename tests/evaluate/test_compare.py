@@ -48,10 +48,27 @@ def _one_rate_by_brute_force(cells):
 
 @pytest.mark.parametrize(
     "cells",
-    [[(4, 20), (1, 20), (1, 20)], [(6, 20), (0, 20), (6, 20)], [(3, 5), (0, 7), (2, 4), (5, 6)]],
+    [
+        [(4, 20), (1, 20), (1, 20)],
+        [(6, 20), (0, 20), (6, 20)],
+        [(3, 5), (0, 7), (2, 4), (5, 6)],
+        [(2, 4), (0, 5), (3, 3), (1, 6), (4, 5)],
+    ],
 )
 def test_one_rate_exact_sums_every_table_no_more_probable_than_the_observed(cells):
     assert one_rate_exact(cells) == pytest.approx(_one_rate_by_brute_force(cells), rel=1e-12)
+
+
+def test_one_rate_exact_takes_five_training_seeds_of_80_episodes_in_any_order():
+    # 81^5 fillings by brute force; the halves meet at 81^2 and 81^3. Reordering the cells
+    # splits them into other halves and must not change p.
+    cells = [(51, 80), (48, 80), (26, 80), (36, 80), (39, 80)]
+    p = one_rate_exact(cells)
+    assert 1e-4 < p < 1e-3
+    assert one_rate_exact(cells[::-1]) == pytest.approx(p, rel=1e-12)
+    assert one_rate_exact([cells[2], cells[0], cells[4], cells[1], cells[3]]) == pytest.approx(
+        p, rel=1e-12
+    )
 
 
 def test_one_rate_exact_is_fishers_test_for_two_cells_and_one_for_equal_cells():

@@ -20,7 +20,10 @@ of one recipe, so a table of rates says little without a test. The tests are exa
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from collections.abc import Sequence
+from dataclasses import dataclass
+from itertools import accumulate
 from math import comb, prod
 
 
@@ -60,8 +63,14 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
 def one_rate_exact(cells: Sequence[tuple[int, int]], max_tables: int = 2_000_000) -> float:
     """Two-sided p-value of the Freeman-Halton exact test on the 2 x k table of `cells`, each
     (successes, trials): under one success rate and the observed margins, the probability of
-    every table no more probable than the observed one. Refuses a table with more than
-    `max_tables` fillings rather than run for minutes."""
+    every table no more probable than the observed one.
+
+    Exact in integers, by meeting in the middle: the fillings of the first half of the cells
+    and of the second are listed apart, by their successes, and each first-half filling is
+    joined with the second-half fillings that complete the total and keep the product of
+    weights at most the observed one (a binary search in their sorted weights). So five
+    training seeds of 80 episodes cost two lists of 81^2 and 81^3 fillings, not 81^5.
+    Refuses a half with more than `max_tables` fillings rather than run for minutes."""
     if len(cells) < 2:
         raise ValueError(f"expected at least two cells, got {len(cells)}")
     for k, n in cells:
@@ -69,23 +78,38 @@ def one_rate_exact(cells: Sequence[tuple[int, int]], max_tables: int = 2_000_000
     sizes = [n for _, n in cells]
     total = sum(k for k, _ in cells)
     observed = prod(comb(n, k) for k, n in cells)
-    # capacity[i]: the most successes cells i.. can hold, to prune fillings that cannot
-    # reach the total.
-    capacity = [sum(sizes[i:]) for i in range(len(sizes))] + [0]
-    extreme, tables = 0, 0
-
-    def fill(i: int, left: int, weight: int) -> None:
-        nonlocal extreme, tables
-        if i == len(sizes):
-            tables += 1
-            if tables > max_tables:
-                raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
-            if weight <= observed:
-                extreme += weight
-            return
-        low = max(0, left - capacity[i + 1])
-        for k in range(low, min(sizes[i], left) + 1):
-            fill(i + 1, left - k, weight * comb(sizes[i], k))
-
-    fill(0, total, 1)
+    half = len(sizes) // 2
+    first = _fillings(sizes[:half], total, max_tables)
+    second = _fillings(sizes[half:], total, max_tables)
+    extreme = 0
+    for successes, weights in first.items():
+        if total - successes not in second:
+            continue
+        others = second[total - successes]
+        for weight in weights.weights:
+            # Second-half weights w with weight * w <= observed: w <= observed // weight.
+            extreme += weight * others.prefix[bisect_right(others.weights, observed // weight)]
     return min(1.0, extreme / comb(sum(sizes), total))
+
+
+@dataclass(frozen=True)
+class _Weights:
+    weights: list[int]  # sorted
+    prefix: list[int]  # prefix[i]: the sum of the first i weights
+
+
+def _fillings(sizes: Sequence[int], total: int, max_tables: int) -> dict[int, _Weights]:
+    # Every filling of cells of these sizes with at most `total` successes: successes -> the
+    # fillings' weights (the product of the cells' binomial coefficients).
+    by_total: dict[int, list[int]] = {0: [1]}
+    for n in sizes:
+        grown: dict[int, list[int]] = {}
+        for successes, weights in by_total.items():
+            for k in range(min(n, total - successes) + 1):
+                c = comb(n, k)
+                grown.setdefault(successes + k, []).extend(w * c for w in weights)
+        by_total = grown
+        if sum(map(len, by_total.values())) > max_tables:
+            raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
+    sorted_weights = {s: sorted(w) for s, w in by_total.items()}
+    return {s: _Weights(w, [0, *accumulate(w)]) for s, w in sorted_weights.items()}
