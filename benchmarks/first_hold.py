@@ -50,7 +50,7 @@ from tacvla.task_facts import TASK_FACTS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grasp_trace
-from handover import FAMILY, episode_row, policy_path, run_cell
+from handover import FAMILY, episode_row, policy_path, run_cell, save_report
 
 DISASSEMBLY = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull")
 EXPERT = "expert"
@@ -230,14 +230,8 @@ def main(args: Args) -> None:
     text = report(holds, args.profile, args.near_mm)
     print(text)
     if args.results_dir:
-        results = Path(args.results_dir)
-        results.mkdir(parents=True, exist_ok=True)
-        (results / "results.md").write_text(text)
-        write_result_json(results / "summary.json", {
-            "profile": args.profile,
-            "command": "python " + " ".join(sys.argv),
-            "episodes": [dataclasses.asdict(h) for h in holds],
-        })  # fmt: skip
+        episodes = [dataclasses.asdict(h) for h in holds]
+        save_report(args.results_dir, text, {"profile": args.profile, "episodes": episodes})
 
 
 if __name__ == "__main__":

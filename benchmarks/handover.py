@@ -285,14 +285,18 @@ def main(args: Args) -> None:
     text = report(cells, args.profile)
     print(text)
     if args.results_dir:
-        results = Path(args.results_dir)
-        results.mkdir(parents=True, exist_ok=True)
-        (results / "results.md").write_text(text)
-        write_result_json(results / "summary.json", {
-            "profile": args.profile,
-            "command": "python " + " ".join(sys.argv),
-            "cells": [_jsonable(c) for c in cells],
-        })  # fmt: skip
+        save_report(args.results_dir, text, {"profile": args.profile,
+                                             "cells": [_jsonable(c) for c in cells]})  # fmt: skip
+
+
+def save_report(results_dir: str, text: str, summary: dict) -> None:
+    """A diagnosis script's report: `results.md` (the text), and `summary.json` (its numbers,
+    with the command that wrote them)."""
+    results = Path(results_dir)
+    results.mkdir(parents=True, exist_ok=True)
+    (results / "results.md").write_text(text)
+    command = "python " + " ".join(sys.argv)
+    write_result_json(results / "summary.json", {"command": command, **summary})
 
 
 if __name__ == "__main__":

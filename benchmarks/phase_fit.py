@@ -48,7 +48,7 @@ from tacvla.provenance import write_result_json
 from tacvla.task_facts import TASK_FACTS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from handover import FAMILY, policy_path  # the sibling script's model paths
+from handover import FAMILY, policy_path, save_report  # the sibling diagnosis script
 
 PHASES = ("approach", "contact")
 
@@ -171,14 +171,9 @@ def main(args: Args) -> None:
     text = report(args, scores)
     print(text)
     if args.results_dir:
-        results = Path(args.results_dir)
-        results.mkdir(parents=True, exist_ok=True)
-        (results / "results.md").write_text(text)
-        write_result_json(results / "summary.json", {
-            "command": "python " + " ".join(sys.argv),
-            "scores": [{"profile": p, "method": m, "task": t, "phase": ph, "mean": v}
-                       for (p, m, t, ph), v in scores.items()],
-        })  # fmt: skip
+        rows = [{"profile": p, "method": m, "task": t, "phase": ph, "mean": v}
+                for (p, m, t, ph), v in scores.items()]  # fmt: skip
+        save_report(args.results_dir, text, {"scores": rows})
 
 
 if __name__ == "__main__":
