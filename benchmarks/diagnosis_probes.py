@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,9 @@ from tacvla.provenance import write_result_json
 from tacvla.serve.broker import ActionChunkBroker
 from tacvla.sim import make_env
 from tacvla.sim.tasks import make_demonstrator
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import grasp_trace  # the sibling script's experts
 
 GRIP_BINS = [-1.0, 0.05, 0.55, 1.01]
 
@@ -237,14 +241,6 @@ def grasp_offsets(args: Args, task: str) -> dict[str, Any]:
     return rows
 
 
-def _offset_expert(env: Any, seed: int, offset: np.ndarray) -> Any:
-    expert = make_demonstrator(env)
-    expert.reset(seed)
-    locate = expert.locate
-    expert.locate = lambda: locate() + offset  # type: ignore[method-assign]
-    return expert.act
-
-
 def expert_offsets(args: Args, task: str) -> dict[str, Any]:
     seeds = range(SELECTION_SEED_START, SELECTION_SEED_START + args.expert_offset_seeds)
     rows: dict[str, Any] = {}
@@ -255,7 +251,7 @@ def expert_offsets(args: Args, task: str) -> dict[str, Any]:
             traces = []
             for seed in seeds:
                 env = make_env(task, image_size=32)
-                traces.append(trace_grasp(env, _offset_expert(env, seed, offset), seed))
+                traces.append(trace_grasp(env, grasp_trace._expert(env, seed, offset).act, seed))
                 env.close()
             held = [t for t in traces if t.held]
             rows.setdefault(name, {})[f"{offset_mm:g}"] = {

@@ -1,27 +1,29 @@
 """Where each model's own episodes first hold the object, and what follows from there.
 
-    python benchmarks/first_hold.py run --profile full_seed4 --out cache/first_hold/full_seed4
-    python benchmarks/first_hold.py report --profile full_seed4 --out cache/first_hold/full_seed4 \\
-        --episodes results/full_seed4/episodes.jsonl \\
-        --results-dir results/diagnosis/first_hold_full_seed4
+    python benchmarks/first_hold.py run --profiles full_seed2 full_seed3 full_seed4
+    python benchmarks/first_hold.py report --profiles full_seed2 full_seed3 full_seed4 \\
+        --results-dir results/diagnosis/first_hold
 
-`run` rolls each of the profile's trained models (`--methods`, default the TacVLA family) out
+`run` rolls each profile's trained models (`--methods`, default the TacVLA family) out
 again on the benchmark's evaluation seeds and cells (`--tasks`, `--conditions`; default T1-T4,
 nominal and with the front camera blocked, where the profile runs that cell), under the
 profile's execution, the policy acting from the start, and traces every episode
 (`grasp_trace.py --summary`: `tacvla.evaluate.grasp.GraspTrace`). It also traces the scripted
 expert on the same seeds, once per task, as the reference grasp. Each cell is written to
-`--out` as it finishes, and a cell already there is skipped.
+`--out`/PROFILE as it finishes, and a cell already there is skipped.
 
-`report` checks that every traced episode ended as the benchmark's own (`--episodes`), then
-splits each model's episodes by its first hold (both pads on the object): how far the hand
-then is from where the expert's hand is when it first holds on the same seed (horizontal
-distance to the object's centre, and the height above it relative to the expert's), within
-`--near-mm` or beyond. It asks whether a method's lead comes from reaching a better first
-hold (the approach) or from doing better after an equally good or bad one (after the first
-touch, where the pad reads the object). Almost every failure touches the object first
-(`first_contact_step` in the benchmark's episodes), so `handover.py`'s "approach" failures
-include this first touch.
+`report` checks that every traced episode ended as the benchmark's own
+(`--results-root`/PROFILE/episodes.jsonl), then splits each model's episodes by its first
+hold (both pads on the object): how far the hand then is from where the expert's hand is
+when it first holds on the same seed (horizontal distance to the object's centre, and the
+height above it relative to the expert's), within `--near-mm` or beyond. It reports this
+per profile and over all of them, and compares the methods' success after a near and after
+a far first hold (Fisher's exact test, pooled over profiles and tasks).
+
+It asks whether a method's lead comes from reaching a better first hold (the approach) or
+from doing better after an equally good or bad one (after the first touch, where the pad
+reads the object). Almost every failure touches the object first (`first_contact_step` in
+the benchmark's episodes), so `handover.py`'s "approach" failures include this first touch.
 
 Diagnosis of reported results: nothing is chosen from it.
 """
@@ -44,6 +46,7 @@ from tacvla.benchmark.profiles import PROFILES, Profile
 from tacvla.evaluate import eval_seeds
 from tacvla.evaluate.grasp import trace_grasp
 from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
+from tacvla.evaluate.significance import fisher_exact
 from tacvla.provenance import write_result_json
 from tacvla.sim import make_env
 from tacvla.task_facts import TASK_FACTS
@@ -59,15 +62,17 @@ EXPERT = "expert"
 @dataclasses.dataclass(frozen=True)
 class Args:
     command: tyro.conf.Positional[Literal["run", "report"]]
-    profile: str = "full"
-    out: str = "cache/first_hold/full"
-    """One JSON file per (method, task, condition) cell, and one per task for the expert."""
+    profiles: tuple[str, ...] = ("full",)
+    out: str = "cache/first_hold"
+    """A folder per profile: one JSON file per (method, task, condition) cell, and one per
+    task for the expert."""
     methods: tuple[str, ...] = FAMILY
     tasks: tuple[str, ...] = DISASSEMBLY
     conditions: tuple[str, ...] = ("nominal", "block_camera")
     cache_dir: str = "cache/benchmark"
-    episodes: str = ""
-    """report: the benchmark's episodes.jsonl for the same profile (each model's own run)."""
+    results_root: str = "results"
+    """report: where the benchmark wrote each profile's report (`PROFILE/episodes.jsonl`: each
+    model's own episodes)."""
     near_mm: float = 5.0
     """report: a first hold within this distance (mm) of the expert's is near."""
     results_dir: str = ""
@@ -90,13 +95,16 @@ def expert_rows(profile: Profile, task: str) -> list[dict]:
 
 
 def run(args: Args) -> None:
-    profile, out = PROFILES[args.profile], Path(args.out)
+    for name in args.profiles:
+        run_profile(args, name)
+
+
+def run_profile(args: Args, name: str) -> None:
+    profile, out = PROFILES[name], Path(args.out) / name
     for task in args.tasks:
         path = cell_file(out, EXPERT, task, "nominal")
         if not path.exists():
-            write_result_json(
-                path, {"profile": args.profile, "episodes": expert_rows(profile, task)}
-            )
+            write_result_json(path, {"profile": name, "episodes": expert_rows(profile, task)})
         for method in args.methods:
             policy = policy_path(profile, Path(args.cache_dir), method, task)
             if not policy.exists():
@@ -106,7 +114,7 @@ def run(args: Args) -> None:
                 if path.exists() or (task, condition) not in profile.cells():
                     continue
                 rows = run_cell(profile, policy, task, condition, expert_until=None)
-                write_result_json(path, {"profile": args.profile, "policy": str(policy),
+                write_result_json(path, {"profile": name, "policy": str(policy),
                                          "episodes": rows})  # fmt: skip
 
 
@@ -114,6 +122,7 @@ def run(args: Args) -> None:
 class Hold:
     """One episode of a model: where it first held, against the expert on the same seed."""
 
+    profile: str
     method: str
     task: str
     condition: str
@@ -143,7 +152,7 @@ def _rows(path: Path) -> dict[int, dict]:
 
 
 def read_holds(
-    out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
+    profile: str, out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
     conditions: Iterable[str],
 ) -> list[Hold]:  # fmt: skip
     """Every traced episode as a `Hold`. A traced episode whose outcome differs from the
@@ -167,13 +176,22 @@ def read_holds(
                             f"{own.get(key, 'missing')}"
                         )
                     offset = first_hold_offset(row, expert[seed])
-                    holds.append(Hold(method, task, condition, seed, row["success"], offset))
+                    holds.append(
+                        Hold(profile, method, task, condition, seed, row["success"], offset)
+                    )
     return holds
 
 
+def _near(holds: Sequence[Hold], near_mm: float) -> list[Hold]:
+    return [h for h in holds if h.held and h.offset_mm <= near_mm]
+
+
+def _far(holds: Sequence[Hold], near_mm: float) -> list[Hold]:
+    return [h for h in holds if h.held and h.offset_mm > near_mm]
+
+
 def _split(holds: Sequence[Hold], near_mm: float) -> str:
-    near = [h for h in holds if h.held and h.offset_mm <= near_mm]
-    far = [h for h in holds if h.held and h.offset_mm > near_mm]
+    near, far = _near(holds, near_mm), _far(holds, near_mm)
     never = [h for h in holds if not h.held]
     offsets = [h.offset_mm for h in holds if h.held]
     median = statistics.median(offsets) if offsets else math.nan
@@ -187,7 +205,8 @@ def _split(holds: Sequence[Hold], near_mm: float) -> str:
     )
 
 
-def report(holds: list[Hold], profile: str, near_mm: float) -> str:
+def report(holds: list[Hold], near_mm: float) -> str:
+    profiles = list(dict.fromkeys(h.profile for h in holds))
     methods = list(dict.fromkeys(h.method for h in holds))
     conditions = list(dict.fromkeys(h.condition for h in holds))
     tasks = list(dict.fromkeys(h.task for h in holds))
@@ -196,42 +215,75 @@ def report(holds: list[Hold], profile: str, near_mm: float) -> str:
         "| after a far one | never held |"
     )
     lines = [
-        f"# Where the first hold is: `{profile}`",
+        f"# Where the first hold is: {', '.join(f'`{p}`' for p in profiles)}",
         "",
-        f"Each model's own episodes (the benchmark's, run again: every outcome matches), split "
-        f"by the first hold's distance from the expert's on the same seed: near is within "
+        "Each model's own episodes (the benchmark's, run again: every outcome matches), split "
+        "by the first hold's distance from the expert's on the same seed: near is within "
         f"{near_mm:g} mm.",
     ]
     for condition in conditions:
+        here = [h for h in holds if h.condition == condition]
         label = CONDITION_LABELS.get(condition, condition)
-        lines += ["", f"## {label}, {', '.join(TASK_FACTS[t].label for t in tasks)}", "", head,
-                  "|---" * 6 + "|"]  # fmt: skip
+        task_labels = ", ".join(TASK_FACTS[t].label for t in tasks)
+        lines += ["", f"## {label}, {task_labels}, all profiles", "", head, "|---" * 6 + "|"]
         for m in methods:
-            mine = [h for h in holds if h.method == m and h.condition == condition]
-            lines.append(f"| {method_label(m)} | {_split(mine, near_mm)} |")
-        lines += ["", "Per task:", "", "| task " + head, "|---" * 7 + "|"]
+            lines.append(f"| {method_label(m)} | {_split(_of(here, method=m), near_mm)} |")
+        lines += ["", "Method against method, all profiles: solved after a near first hold, "
+                  "and after a far one (Fisher's exact p):", "",
+                  "| pair | near | far |", "|---|---|---|"]  # fmt: skip
+        for i, a in enumerate(methods):
+            for b in methods[i + 1 :]:
+                cells = [
+                    _fisher(
+                        group(_of(here, method=a), near_mm), group(_of(here, method=b), near_mm)
+                    )
+                    for group in (_near, _far)
+                ]
+                lines.append(
+                    f"| {method_label(a)} vs {method_label(b)} | " + " | ".join(cells) + " |"
+                )
+        lines += ["", "Per profile:", "", "| profile " + head, "|---" * 7 + "|"]
+        for p in profiles:
+            for m in methods:
+                lines.append(f"| `{p}` | {method_label(m)} | "
+                             f"{_split(_of(here, profile=p, method=m), near_mm)} |")  # fmt: skip
+        lines += ["", "Per task, all profiles:", "", "| task " + head, "|---" * 7 + "|"]
         for t in tasks:
             for m in methods:
-                mine = [h for h in holds if (h.method, h.task, h.condition) == (m, t, condition)]
-                if mine:
-                    lines.append(f"| {TASK_FACTS[t].label} | {method_label(m)} | "
-                                 f"{_split(mine, near_mm)} |")  # fmt: skip
+                lines.append(f"| {TASK_FACTS[t].label} | {method_label(m)} | "
+                             f"{_split(_of(here, task=t, method=m), near_mm)} |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _of(holds: Sequence[Hold], **fields: str) -> list[Hold]:
+    return [h for h in holds if all(getattr(h, k) == v for k, v in fields.items())]
+
+
+def _fisher(a: Sequence[Hold], b: Sequence[Hold]) -> str:
+    solved_a, solved_b = sum(h.success for h in a), sum(h.success for h in b)
+    if not a or not b:
+        return f"{solved_a}/{len(a)} vs {solved_b}/{len(b)}"
+    p = fisher_exact(solved_a, len(a), solved_b, len(b))
+    return f"{solved_a}/{len(a)} vs {solved_b}/{len(b)}, p = {p:.2g}"
 
 
 def main(args: Args) -> None:
     if args.command == "run":
         run(args)
         return
-    if not args.episodes:
-        raise SystemExit("report needs --episodes: the benchmark's episodes.jsonl for the profile")
-    holds = read_holds(Path(args.out), Path(args.episodes), args.methods, args.tasks,
-                       args.conditions)  # fmt: skip
-    text = report(holds, args.profile, args.near_mm)
+    holds = [
+        hold
+        for name in args.profiles
+        for hold in read_holds(
+            name, Path(args.out) / name, Path(args.results_root) / name / "episodes.jsonl",
+            args.methods, args.tasks, args.conditions,
+        )
+    ]  # fmt: skip
+    text = report(holds, args.near_mm)
     print(text)
     if args.results_dir:
         episodes = [dataclasses.asdict(h) for h in holds]
-        save_report(args.results_dir, text, {"profile": args.profile, "episodes": episodes})
+        save_report(args.results_dir, text, {"profiles": args.profiles, "episodes": episodes})
 
 
 if __name__ == "__main__":

@@ -102,6 +102,10 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
+    grasp_offset_mm: float = 0.0
+    """A probe, with --expert-until: the expert aims its approach and grasp this many mm off
+    the object's centre, horizontally, in a direction drawn per seed (`grasp_offset`), so the
+    policy takes over from a grasp placed wrong by that much."""
 
 
 class _ChunkPrinter:
@@ -166,9 +170,23 @@ def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> s
     )
 
 
-def _expert(env: Any, seed: int) -> Demonstrator:
+OFFSET_STREAM = 11  # the grasp offset's direction per seed: np.random.default_rng([seed, 11])
+
+
+def grasp_offset(seed: int, mm: float) -> np.ndarray:
+    """(3,) m: `mm` off horizontally, in a direction drawn from `seed`."""
+    angle = np.random.default_rng([seed, OFFSET_STREAM]).uniform(0, 2 * np.pi)
+    return mm / 1000 * np.array([np.cos(angle), np.sin(angle), 0.0])
+
+
+def _expert(env: Any, seed: int, offset: np.ndarray | None = None) -> Demonstrator:
+    """The task's scripted expert on `seed`; with `offset` ((3,) m), one that aims every move
+    that far from where it locates the object (a grasp placed wrong on purpose)."""
     expert = make_demonstrator(env)
     expert.reset(seed)
+    if offset is not None:
+        locate = expert.locate
+        expert.locate = lambda: locate() + offset  # type: ignore[method-assign]
     return expert
 
 
@@ -180,7 +198,10 @@ def _policy(
     )
     broker = ActionChunkBroker(policy, steps, args.commit_steps, execution, env.contact_rule)
     broker.reset()
-    expert = _expert(env, seed) if args.expert_until else None
+    if args.grasp_offset_mm and not args.expert_until:
+        raise ValueError("--grasp-offset-mm moves the expert's grasp: it needs --expert-until")
+    offset = grasp_offset(seed, args.grasp_offset_mm) if args.grasp_offset_mm else None
+    expert = _expert(env, seed, offset) if args.expert_until else None
 
     def act(obs: dict) -> np.ndarray:
         nonlocal expert

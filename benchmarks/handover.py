@@ -72,6 +72,10 @@ class Args:
     """report: the benchmark's episodes.jsonl for the same profile (each model's own run)."""
     results_dir: str = ""
     """report: also write results.md and summary.json here."""
+    grasp_offset_mm: float = 0.0
+    """The expert aims its grasp this far (mm) off the object's centre, horizontally, in a
+    direction drawn per seed (`grasp_trace.py --grasp-offset-mm`): how each model does from a
+    grasp placed wrong by that much. `report` checks the cells ran with it."""
 
 
 def policy_path(profile: Profile, cache_dir: Path, method: str, task: str) -> Path:
@@ -90,9 +94,11 @@ def trace_args(
     task: str,
     condition: str,
     expert_until: grasp_trace.ExpertPhase | None = PHASE,
+    grasp_offset_mm: float = 0.0,
 ) -> grasp_trace.Args:
     """`grasp_trace.py`'s settings for one cell: the profile's images and execution, handed
-    over at the grasp pose (or at `expert_until`; None: the policy acts from the start)."""
+    over at the grasp pose (or at `expert_until`; None: the policy acts from the start),
+    `grasp_offset_mm` off the object's centre."""
     execution = profile.execution
     return grasp_trace.Args(
         policy=str(policy),
@@ -104,6 +110,7 @@ def trace_args(
         ensemble=execution.ensemble,
         ensemble_statistic=execution.statistic,
         expert_until=expert_until,
+        grasp_offset_mm=grasp_offset_mm,
     )
 
 
@@ -119,10 +126,11 @@ def run_cell(
     task: str,
     condition: str,
     expert_until: grasp_trace.ExpertPhase | None = PHASE,
+    grasp_offset_mm: float = 0.0,
 ) -> list[dict]:
-    """Every evaluation seed of one cell, handed over at the grasp pose (`expert_until` as in
-    `trace_args`): one row each."""
-    args = trace_args(profile, policy, task, condition, expert_until)
+    """Every evaluation seed of one cell, handed over at the grasp pose (`expert_until` and
+    `grasp_offset_mm` as in `trace_args`): one row each."""
+    args = trace_args(profile, policy, task, condition, expert_until, grasp_offset_mm)
     method, model = load_exported(policy)
     wrapped = method.wrap(model)
     steps = args.execute_steps or method.execute_steps(model.config)
@@ -150,9 +158,11 @@ def run(args: Args) -> None:
                 path = cell_file(out, method, task, condition)
                 if path.exists() or (task, condition) not in profile.cells():
                     continue
-                rows = run_cell(profile, policy, task, condition)
+                rows = run_cell(profile, policy, task, condition,
+                                grasp_offset_mm=args.grasp_offset_mm)  # fmt: skip
                 write_result_json(path, {"profile": args.profile, "policy": str(policy),
-                                         "phase": PHASE, "episodes": rows})  # fmt: skip
+                                         "phase": PHASE, "grasp_offset_mm": args.grasp_offset_mm,
+                                         "episodes": rows})  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,11 +180,12 @@ class Cell:
 
 def read_cells(
     out: Path, episodes: Path, methods: Iterable[str], tasks: Iterable[str],
-    conditions: Iterable[str],
+    conditions: Iterable[str], grasp_offset_mm: float = 0.0,
 ) -> list[Cell]:  # fmt: skip
     """Join the handover cells in `out` with the benchmark's own episodes. A (task,
     condition) the benchmark never ran (in-box with the front camera blocked) is left out;
-    a cell missing from either side, or whose seeds differ, is an error."""
+    a cell missing from either side, whose seeds differ, or that ran with another grasp
+    offset, is an error."""
     own: dict[tuple[str, str, str], dict[int, bool]] = {}
     for r in read_records(episodes):
         own.setdefault((r.method, r.task, r.condition), {})[r.seed] = r.success
@@ -190,9 +201,13 @@ def read_cells(
                 if not path.exists() or key not in own:
                     where = path if not path.exists() else episodes
                     raise FileNotFoundError(f"no {method} {task} {condition} episodes in {where}")
-                handed = {
-                    row["seed"]: row["success"] for row in json.loads(path.read_text())["episodes"]
-                }
+                cell = json.loads(path.read_text())
+                if cell.get("grasp_offset_mm", 0.0) != grasp_offset_mm:
+                    raise ValueError(
+                        f"{path} ran with a {cell.get('grasp_offset_mm', 0.0)} mm grasp offset, "
+                        f"not {grasp_offset_mm}"
+                    )
+                handed = {row["seed"]: row["success"] for row in cell["episodes"]}
                 if set(handed) != set(own[key]):
                     raise ValueError(f"{path} and {episodes} ran different seeds for {key}")
                 cells.append(Cell(
@@ -215,7 +230,7 @@ def paired(cells: list[Cell], a: str, b: str) -> tuple[int, int, float]:
     return only_a, only_b, mcnemar_exact(only_a, only_b)
 
 
-def report(cells: list[Cell], profile: str) -> str:
+def report(cells: list[Cell], profile: str, grasp_offset_mm: float = 0.0) -> str:
     methods = list(dict.fromkeys(c.method for c in cells))
     columns = list(dict.fromkeys((c.task, c.condition) for c in cells))
     conditions = list(dict.fromkeys(c.condition for c in cells))
@@ -229,7 +244,9 @@ def report(cells: list[Cell], profile: str) -> str:
         f"# Before or after the grasp: `{profile}`",
         "",
         "Each cell: the benchmark's own count -> the count from the expert's grasp pose "
-        f"(`--expert-until {PHASE}`), of {len(cells[0].seeds)} evaluation seeds.",
+        f"(`--expert-until {PHASE}`"
+        + (f", aimed {grasp_offset_mm:g} mm off the object's centre" if grasp_offset_mm else "")
+        + f"), of {len(cells[0].seeds)} evaluation seeds.",
         "",
         "| method | " + " | ".join(head) + " | total | approach failures fixed | still failing |",
         "|---|" + "---|" * (len(columns) + 3),
@@ -281,12 +298,15 @@ def main(args: Args) -> None:
     if not args.episodes:
         raise SystemExit("report needs --episodes: the benchmark's episodes.jsonl for the profile")
     out, episodes = Path(args.out), Path(args.episodes)
-    cells = read_cells(out, episodes, args.methods, args.tasks, args.conditions)
-    text = report(cells, args.profile)
+    cells = read_cells(
+        out, episodes, args.methods, args.tasks, args.conditions, args.grasp_offset_mm
+    )
+    text = report(cells, args.profile, args.grasp_offset_mm)
     print(text)
     if args.results_dir:
-        save_report(args.results_dir, text, {"profile": args.profile,
-                                             "cells": [_jsonable(c) for c in cells]})  # fmt: skip
+        summary = {"profile": args.profile, "grasp_offset_mm": args.grasp_offset_mm,
+                   "cells": [_jsonable(c) for c in cells]}  # fmt: skip
+        save_report(args.results_dir, text, summary)
 
 
 def save_report(results_dir: str, text: str, summary: dict) -> None:

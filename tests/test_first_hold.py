@@ -54,18 +54,32 @@ def _holds(tmp_path: Path, traced_success: bool = True) -> list:
     _write(out, "tacvla", [_row(SEEDS[0], True, 2.0), _row(SEEDS[1], traced_success, 9.0),
                            _row(SEEDS[2], False, None)])  # fmt: skip
     _own(episodes, "tacvla", {SEEDS[0], SEEDS[1]})
-    return first_hold.read_holds(out, episodes, ["tacvla"], ["press_clip"], ["nominal"])
+    return first_hold.read_holds("p1", out, episodes, ["tacvla"], ["press_clip"], ["nominal"])
 
 
 def test_episodes_split_by_a_near_or_far_first_hold(tmp_path: Path) -> None:
     holds = _holds(tmp_path)
     assert [round(h.offset_mm, 1) for h in holds[:2]] == [1.0, 8.0] and not holds[2].held
-    text = first_hold.report(holds, "full_seed4", near_mm=5.0)
+    text = first_hold.report(holds, near_mm=5.0)
     # Solved 2/3; offsets 1 and 8 mm (median 4.5); near 1/1, far 1/1, never held 0/1.
     assert "| TacVLA | 2/3 | 4.5 | 1/1 | 1/1 | 0/1 |" in text
+    assert "| `p1` | TacVLA | 2/3 | 4.5 | 1/1 | 1/1 | 0/1 |" in text
     assert "| T2 press clip | TacVLA | 2/3 | 4.5 | 1/1 | 1/1 | 0/1 |" in text
-    tight = first_hold.report(holds, "full_seed4", near_mm=10.0)
+    tight = first_hold.report(holds, near_mm=10.0)
     assert "| TacVLA | 2/3 | 4.5 | 2/2 | 0/0 | 0/1 |" in tight
+
+
+def test_methods_are_compared_after_near_and_after_far_first_holds() -> None:
+    def hold(profile: str, method: str, success: bool, offset: float):
+        return first_hold.Hold(profile, method, "press_clip", "nominal", 0, success, offset)
+
+    # Near: TacVLA 6/6 over two profiles, no tactile 0/6; far: 1/2 each.
+    holds = [hold(p, "tacvla", True, 2.0) for p in ("p1", "p2") for _ in range(3)]
+    holds += [hold(p, "no_tactile", False, 2.0) for p in ("p1", "p2") for _ in range(3)]
+    holds += [hold("p1", m, ok, 9.0) for m in ("tacvla", "no_tactile") for ok in (True, False)]
+    text = first_hold.report(holds, near_mm=5.0)
+    assert "| TacVLA vs pi0.5 (no tactile) | 6/6 vs 0/6, p = 0.0022 | 1/2 vs 1/2, p = 1 |" in text
+    assert "| `p2` | pi0.5 (no tactile) | 0/3 | 2.0 | 0/3 | 0/0 | 0/0 |" in text
 
 
 def test_a_trace_that_ends_unlike_the_benchmarks_episode_is_refused(tmp_path: Path) -> None:
@@ -76,8 +90,8 @@ def test_a_trace_that_ends_unlike_the_benchmarks_episode_is_refused(tmp_path: Pa
 def test_a_missing_cell_says_to_run_first(tmp_path: Path) -> None:
     _own(tmp_path / "episodes.jsonl", "tacvla", set())
     with pytest.raises(FileNotFoundError, match=r"first_hold\.py run"):
-        first_hold.read_holds(tmp_path, tmp_path / "episodes.jsonl", ["tacvla"], ["press_clip"],
-                              ["nominal"])  # fmt: skip
+        first_hold.read_holds("p1", tmp_path, tmp_path / "episodes.jsonl", ["tacvla"],
+                              ["press_clip"], ["nominal"])  # fmt: skip
 
 
 def test_run_traces_the_policy_from_the_start_and_the_expert_once_per_task(
@@ -93,7 +107,7 @@ def test_run_traces_the_policy_from_the_start_and_the_expert_once_per_task(
     monkeypatch.setattr(first_hold, "expert_rows", lambda p, t: ran.append((t, EXPERT)) or [])
     monkeypatch.setattr(first_hold, "policy_path", lambda *a: tmp_path)  # exists
     args = first_hold.Args(
-        "run", profile="full_seed2", out=str(tmp_path / "out"), methods=("tacvla", "no_tactile"),
+        "run", profiles=("full_seed2",), out=str(tmp_path), methods=("tacvla", "no_tactile"),
         tasks=("slide_pull", "in_box"),
     )  # fmt: skip
     first_hold.run(args)
@@ -103,3 +117,4 @@ def test_run_traces_the_policy_from_the_start_and_the_expert_once_per_task(
         ("slide_pull", "nominal", None), ("slide_pull", "block_camera", None),
         ("in_box", EXPERT), ("in_box", "nominal", None), ("in_box", "nominal", None),
     ]  # fmt: skip
+    assert (tmp_path / "full_seed2" / "expert__in_box__nominal.json").exists()

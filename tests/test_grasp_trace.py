@@ -38,8 +38,10 @@ class _StillOpenPolicy:
         return {"actions": np.zeros((4, 7), np.float32), "contact": False, "tactile_activity": 0.0}
 
 
-def _trace(expert_until: str | None) -> tuple[Any, _StillOpenPolicy]:
-    args = grasp_trace.Args(policy="unused", task="press_clip", expert_until=expert_until)
+def _trace(expert_until: str | None, offset_mm: float = 0.0) -> tuple[Any, _StillOpenPolicy]:
+    args = grasp_trace.Args(
+        policy="unused", task="press_clip", expert_until=expert_until, grasp_offset_mm=offset_mm
+    )
     env, policy = make_env("press_clip", image_size=32), _StillOpenPolicy()
     act = grasp_trace._policy(args, policy, 4, TASKS["press_clip"].prompt, env, 0)
     try:
@@ -88,6 +90,16 @@ def test_handed_a_hold_the_policy_starts_from_the_experts_grasp():
     assert policy.first_tactile is not None and policy.first_tactile > 0
     assert grasp.opened >= 1 and not grasp.success
     assert policy.infers < -(-grasp.steps // 4)
+
+
+def test_an_offset_grasp_lands_that_far_off_centre_in_a_direction_per_seed():
+    grasp, _ = _trace("extract", offset_mm=6.0)
+    assert grasp.held > 0 and 0.004 < grasp.grasp_xy < 0.008  # centred: < 2 mm (above)
+    offsets = [grasp_trace.grasp_offset(seed, 6.0) for seed in (0, 1, 0)]
+    assert np.allclose([np.linalg.norm(o) for o in offsets], 0.006) and offsets[0][2] == 0
+    assert np.array_equal(offsets[0], offsets[2]) and not np.allclose(offsets[0], offsets[1])
+    with pytest.raises(ValueError, match="needs --expert-until"):
+        _trace(None, offset_mm=6.0)
 
 
 def test_the_per_step_row_reports_the_hands_height_and_the_mount():

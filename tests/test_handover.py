@@ -145,11 +145,32 @@ def test_a_task_and_condition_the_benchmark_never_ran_is_left_out(tmp_path: Path
 
 def test_run_skips_the_cells_the_profile_does_not_run(tmp_path: Path, monkeypatch) -> None:
     ran: list[tuple[str, str]] = []
-    monkeypatch.setattr(handover, "run_cell", lambda p, policy, t, k: ran.append((t, k)) or [])
+
+    def cell(profile, policy, task, condition, grasp_offset_mm=0.0):
+        ran.append((task, condition, grasp_offset_mm))
+        return []
+
+    monkeypatch.setattr(handover, "run_cell", cell)
     monkeypatch.setattr(handover, "policy_path", lambda *a: tmp_path)  # exists
     args = handover.Args(
         "run", profile="full_seed2", out=str(tmp_path / "out"), methods=("tacvla",),
-        tasks=("slide_pull", "in_box"),
+        tasks=("slide_pull", "in_box"), grasp_offset_mm=4.0,
     )  # fmt: skip
     handover.run(args)
-    assert ran == [("slide_pull", "nominal"), ("slide_pull", "block_camera"), ("in_box", "nominal")]
+    assert ran == [
+        ("slide_pull", "nominal", 4.0),
+        ("slide_pull", "block_camera", 4.0),
+        ("in_box", "nominal", 4.0),
+    ]
+    written = json.loads(
+        handover.cell_file(tmp_path / "out", "tacvla", "in_box", "nominal").read_text()
+    )
+    assert written["grasp_offset_mm"] == 4.0
+
+
+def test_cells_run_with_another_grasp_offset_are_refused(tmp_path: Path) -> None:
+    _own(tmp_path / "episodes.jsonl", "tacvla", set())
+    _handed(tmp_path / "out", "tacvla", set())  # no offset recorded: 0 mm
+    with pytest.raises(ValueError, match=r"0\.0 mm grasp offset, not 3\.0"):
+        handover.read_cells(tmp_path / "out", tmp_path / "episodes.jsonl", ("tacvla",),
+                            ("slide_pull",), ("nominal",), grasp_offset_mm=3.0)  # fmt: skip
