@@ -40,23 +40,17 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
-from tqdm import tqdm
 
-from tacvla.benchmark.profiles import PROFILES, Profile
-from tacvla.evaluate import eval_seeds
-from tacvla.evaluate.grasp import trace_grasp
+from tacvla.benchmark.profiles import PROFILES
 from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
 from tacvla.evaluate.significance import fisher_exact
 from tacvla.provenance import write_result_json
-from tacvla.sim import make_env
 from tacvla.task_facts import TASK_FACTS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import grasp_trace
-from handover import FAMILY, episode_row, policy_path, run_cell, save_report
+from handover import EXPERT, FAMILY, expert_rows, policy_path, run_cell, save_report
 
 DISASSEMBLY = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull")
-EXPERT = "expert"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,17 +75,6 @@ class Args:
 
 def cell_file(out: Path, method: str, task: str, condition: str) -> Path:
     return out / f"{method}__{task}__{condition}.json"
-
-
-def expert_rows(profile: Profile, task: str) -> list[dict]:
-    """The scripted expert's episode on every evaluation seed of `task`: one row each."""
-    rows = []
-    for seed in tqdm(eval_seeds(profile.episodes), desc=f"expert {task}"):
-        env = make_env(task, image_size=profile.image_size)
-        expert = grasp_trace._expert(env, seed)
-        rows.append(episode_row(seed, trace_grasp(env, expert.act, seed)))
-        env.close()
-    return rows
 
 
 def run(args: Args) -> None:

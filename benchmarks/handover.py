@@ -46,7 +46,7 @@ from tacvla.evaluate.report import CONDITION_LABELS, method_label, read_records
 from tacvla.evaluate.significance import mcnemar_exact
 from tacvla.methods import load_exported
 from tacvla.provenance import write_result_json
-from tacvla.sim import TASKS
+from tacvla.sim import TASKS, make_env
 from tacvla.task_facts import TASK_FACTS
 from tacvla.train.loop import POLICY_DIR
 
@@ -54,6 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import grasp_trace  # the sibling script whose handover this runs
 
 FAMILY = ("tacvla", "no_gating", "no_tactile")
+EXPERT = "expert"  # the scripted expert's own episodes, in a cell file of their own
 # The expert's phase at which it hands over: the open hand at the grasp pose.
 PHASE: grasp_trace.ExpertPhase = "grasp"
 
@@ -144,8 +145,28 @@ def run_cell(
     return rows
 
 
+def expert_rows(profile: Profile, task: str, grasp_offset_mm: float = 0.0) -> list[dict]:
+    """The scripted expert's own episode on every evaluation seed of `task`, its grasp aimed
+    `grasp_offset_mm` off the object's centre as in `trace_args`: one row each."""
+    rows = []
+    for seed in tqdm(eval_seeds(profile.episodes), desc=f"expert {task}"):
+        env = make_env(task, image_size=profile.image_size)
+        offset = grasp_trace.grasp_offset(seed, grasp_offset_mm) if grasp_offset_mm else None
+        expert = grasp_trace._expert(env, seed, offset)
+        rows.append(episode_row(seed, trace_grasp(env, expert.act, seed)))
+        env.close()
+    return rows
+
+
 def run(args: Args) -> None:
     profile, out = PROFILES[args.profile], Path(args.out)
+    if args.grasp_offset_mm:  # the control: the expert itself, from the same offset grasps
+        for task in args.tasks:
+            path = cell_file(out, EXPERT, task, "nominal")
+            if not path.exists():
+                rows = expert_rows(profile, task, args.grasp_offset_mm)
+                write_result_json(path, {"profile": args.profile, "episodes": rows,
+                                         "grasp_offset_mm": args.grasp_offset_mm})  # fmt: skip
     for method in args.methods:
         for task in args.tasks:
             policy = policy_path(profile, Path(args.cache_dir), method, task)
@@ -230,7 +251,14 @@ def paired(cells: list[Cell], a: str, b: str) -> tuple[int, int, float]:
     return only_a, only_b, mcnemar_exact(only_a, only_b)
 
 
-def report(cells: list[Cell], profile: str, grasp_offset_mm: float = 0.0) -> str:
+def report(
+    cells: list[Cell],
+    profile: str,
+    grasp_offset_mm: float = 0.0,
+    expert: dict[str, tuple[int, int]] | None = None,
+) -> str:
+    """The tables of `read_cells`'s cells; `expert` (task -> solved, episodes) adds the
+    scripted expert's own count from the same offset grasps (`read_expert`)."""
     methods = list(dict.fromkeys(c.method for c in cells))
     columns = list(dict.fromkeys((c.task, c.condition) for c in cells))
     conditions = list(dict.fromkeys(c.condition for c in cells))
@@ -262,6 +290,9 @@ def report(cells: list[Cell], profile: str, grasp_offset_mm: float = 0.0) -> str
             f"| {method_label(m)} | {counts} | {own} -> {handed} of {n} | {fixed} "
             f"| {n - handed} (own successes lost: {lost}) |"
         )
+    if expert:
+        counts = ", ".join(f"{TASK_FACTS[t].label} {k}/{n}" for t, (k, n) in expert.items())
+        lines += ["", f"The scripted expert itself, from the same grasps: {counts}."]
     lines += ["", "By condition, own -> from the grasp pose:", "",
               "| method | " + " | ".join(name for name, _ in groups) + " |",
               "|---|" + "---|" * len(groups)]  # fmt: skip
@@ -286,6 +317,18 @@ def report(cells: list[Cell], profile: str, grasp_offset_mm: float = 0.0) -> str
     return "\n".join(lines) + "\n"
 
 
+def read_expert(out: Path, tasks: Iterable[str]) -> dict[str, tuple[int, int]]:
+    """task -> (solved, episodes) of the expert's own episodes in `out`, for the tasks `run`
+    traced it on (only with a grasp offset)."""
+    counts = {}
+    for task in tasks:
+        path = cell_file(out, EXPERT, task, "nominal")
+        if path.exists():
+            rows = json.loads(path.read_text())["episodes"]
+            counts[task] = (sum(bool(r["success"]) for r in rows), len(rows))
+    return counts
+
+
 def _jsonable(cell: Cell) -> dict:
     sets = {f: sorted(getattr(cell, f)) for f in ("own", "handed", "seeds")}
     return {**dataclasses.asdict(cell), **sets}
@@ -301,11 +344,12 @@ def main(args: Args) -> None:
     cells = read_cells(
         out, episodes, args.methods, args.tasks, args.conditions, args.grasp_offset_mm
     )
-    text = report(cells, args.profile, args.grasp_offset_mm)
+    expert = read_expert(out, args.tasks) if args.grasp_offset_mm else {}
+    text = report(cells, args.profile, args.grasp_offset_mm, expert)
     print(text)
     if args.results_dir:
         summary = {"profile": args.profile, "grasp_offset_mm": args.grasp_offset_mm,
-                   "cells": [_jsonable(c) for c in cells]}  # fmt: skip
+                   "cells": [_jsonable(c) for c in cells], "expert": expert}  # fmt: skip
         save_report(args.results_dir, text, summary)
 
 

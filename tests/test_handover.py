@@ -151,6 +151,10 @@ def test_run_skips_the_cells_the_profile_does_not_run(tmp_path: Path, monkeypatc
         return []
 
     monkeypatch.setattr(handover, "run_cell", cell)
+    experts: list[tuple[str, float]] = []
+    monkeypatch.setattr(
+        handover, "expert_rows", lambda p, t, mm: experts.append((t, mm)) or [{"success": True}]
+    )
     monkeypatch.setattr(handover, "policy_path", lambda *a: tmp_path)  # exists
     args = handover.Args(
         "run", profile="full_seed2", out=str(tmp_path / "out"), methods=("tacvla",),
@@ -162,6 +166,8 @@ def test_run_skips_the_cells_the_profile_does_not_run(tmp_path: Path, monkeypatc
         ("slide_pull", "block_camera", 4.0),
         ("in_box", "nominal", 4.0),
     ]
+    assert [t for t, _ in experts] == ["slide_pull", "in_box"]  # the control, once per task
+    assert {mm for _, mm in experts} == {4.0}
     written = json.loads(
         handover.cell_file(tmp_path / "out", "tacvla", "in_box", "nominal").read_text()
     )
@@ -174,3 +180,16 @@ def test_cells_run_with_another_grasp_offset_are_refused(tmp_path: Path) -> None
     with pytest.raises(ValueError, match=r"0\.0 mm grasp offset, not 3\.0"):
         handover.read_cells(tmp_path / "out", tmp_path / "episodes.jsonl", ("tacvla",),
                             ("slide_pull",), ("nominal",), grasp_offset_mm=3.0)  # fmt: skip
+
+
+def test_the_experts_own_count_from_the_same_grasps_is_reported(tmp_path: Path) -> None:
+    path = handover.cell_file(tmp_path, handover.EXPERT, "slide_pull", "nominal")
+    path.write_text(json.dumps({"episodes": [{"success": s} for s in (True, True, False)]}))
+    expert = handover.read_expert(tmp_path, ("slide_pull", "tight_shaft"))
+    assert expert == {"slide_pull": (2, 3)}  # T1 was not traced: left out
+    cell = handover.Cell(
+        "tacvla", "slide_pull", "nominal", frozenset(), frozenset(), frozenset(SEEDS)
+    )
+    text = handover.report([cell], "full_seed4", grasp_offset_mm=4.0, expert=expert)
+    assert "aimed 4 mm off the object's centre" in text
+    assert "The scripted expert itself, from the same grasps: T4 slide pull 2/3." in text
