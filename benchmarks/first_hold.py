@@ -48,7 +48,15 @@ from tacvla.provenance import write_result_json
 from tacvla.task_facts import TASK_FACTS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from handover import EXPERT, FAMILY, expert_rows, policy_path, run_cell, save_report
+from handover import (
+    EXPERT,
+    FAMILY,
+    cell_file,
+    expert_rows,
+    policy_path,
+    run_cell,
+    save_report,
+)
 
 DISASSEMBLY = ("tight_shaft", "press_clip", "shaft_rotation", "slide_pull")
 
@@ -71,10 +79,6 @@ class Args:
     """report: a first hold within this distance (mm) of the expert's is near."""
     results_dir: str = ""
     """report: also write results.md and summary.json here."""
-
-
-def cell_file(out: Path, method: str, task: str, condition: str) -> Path:
-    return out / f"{method}__{task}__{condition}.json"
 
 
 def run(args: Args) -> None:
