@@ -13,12 +13,17 @@ the grasp pose, and the policy does the rest under the profile's execution
 (`grasp_trace.py --expert-until grasp`). Each cell is written to `--out` as it finishes,
 and a cell already there is skipped.
 
+With `--grasp-offset-mm D` the expert aims its grasp D mm off the object's centre (a
+direction drawn per seed), and `run` also traces the expert's own episodes from the same
+grasps, as the control: how each model copes with a grasp placed wrong by that much.
+
 `report` puts each cell beside the same model's own episodes from the benchmark
 (`--episodes`, its `episodes.jsonl`): "own" is the benchmark's count, and "from the grasp
 pose" is this one's.
-- A failure that the handover turns into a success lay in the approach, before anything was
-  touched. There the gate is closed and the pad reads nothing, in every method.
-- A failure that remains lies in the contact phase, where the paper says touch helps.
+- A failure that the handover turns into a success lay before the grasp: in the approach,
+  or in the first touch and the grasp's placement (almost every failing episode touches
+  the object first; `first_hold.py` tells the two apart).
+- A failure that remains lies in the contact phase after a well-placed grasp.
 Between methods, an exact McNemar test over the handover episodes (paired by task,
 condition and seed) compares them once the approach is the same. It takes the trained models
 as fixed, as the benchmark's own pooled tests do.
