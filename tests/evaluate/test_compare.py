@@ -71,6 +71,14 @@ def test_one_rate_exact_takes_five_training_seeds_of_80_episodes_in_any_order():
     )
 
 
+@pytest.mark.timeout(10)
+def test_one_rate_exact_refuses_a_too_large_half_before_listing_it():
+    # Eight cells of 100: a half is 101^4 = 1e8 fillings; listing them first would take
+    # minutes and gigabytes.
+    with pytest.raises(ValueError, match="too large"):
+        one_rate_exact([(50, 100)] * 8)
+
+
 def test_one_rate_exact_is_fishers_test_for_two_cells_and_one_for_equal_cells():
     assert one_rate_exact([(1, 12), (9, 12)]) == pytest.approx(fisher_exact(1, 12, 9, 12))
     assert one_rate_exact([(27, 40), (9, 40)]) == pytest.approx(fisher_exact(27, 40, 9, 40))

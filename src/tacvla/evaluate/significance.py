@@ -103,13 +103,13 @@ def _fillings(sizes: Sequence[int], total: int, max_tables: int) -> dict[int, _W
     # fillings' weights (the product of the cells' binomial coefficients).
     by_total: dict[int, list[int]] = {0: [1]}
     for n in sizes:
+        if sum(map(len, by_total.values())) * (n + 1) > max_tables:  # before building them
+            raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
         grown: dict[int, list[int]] = {}
         for successes, weights in by_total.items():
             for k in range(min(n, total - successes) + 1):
                 c = comb(n, k)
                 grown.setdefault(successes + k, []).extend(w * c for w in weights)
         by_total = grown
-        if sum(map(len, by_total.values())) > max_tables:
-            raise ValueError(f"more than {max_tables} tables to enumerate; too large to test")
     sorted_weights = {s: sorted(w) for s, w in by_total.items()}
     return {s: _Weights(w, [0, *accumulate(w)]) for s, w in sorted_weights.items()}
