@@ -93,7 +93,7 @@ def run(args: Args) -> None:
         profile = PROFILES[name]
         for task in args.tasks:
             held_out = cache_dir / profile.cache_name / "validation" / task
-            rows = phase_rows(LeRobotV3Dataset(held_out))
+            by_phase = phase_rows(LeRobotV3Dataset(held_out))
             for method in args.methods:
                 path = unit_file(out, name, method, task)
                 policy = policy_path(profile, cache_dir, method, task)
@@ -103,8 +103,8 @@ def run(args: Args) -> None:
                     raise FileNotFoundError(f"no trained model at {policy}: run the benchmark")
                 spec, model = load_exported(policy)
                 scores = {}
-                for phase, phase_rows_ in rows.items():
-                    fit = method_open_loop_fit(spec, model, held_out, rows=phase_rows_)
+                for phase, rows in by_phase.items():
+                    fit = method_open_loop_fit(spec, model, held_out, rows=rows)
                     scores[phase] = {"frames": fit.frames, "mean": fit.mean,
                                      "relative_mse": fit.relative_mse}  # fmt: skip
                     print(f"{name} {method} {task} {phase}: {fit.mean:.3f} ({fit.frames} frames)")
