@@ -4,7 +4,9 @@ the clip's force must hold the object without the lock ever opening (the distinc
 trace exists to show); an expert made to open its hand once while holding is counted. On
 the shaft rotation the expert's quarter turn shows in the hand's and the object's turn, and
 an expert that never turns its wrist holds the object without turning or unlocking it. An
-expert that never moves sideways once the clip is free carries it nowhere near the bowl."""
+expert that never moves sideways once the clip is free carries it nowhere near the bowl.
+The expert closes on the object at rest and square to it; made to sweep sideways while it
+closes, or to turn on the approach, its first hold is traced moving, or turned."""
 
 from __future__ import annotations
 
@@ -22,10 +24,14 @@ def _expert_trace(
     task: str = "press_clip",
     turn_wrist: bool = True,
     carry_sideways: bool = True,
+    sweep: float = 0.0,
+    approach_turn: float = 0.0,
 ):
     """The expert on seed 0, its command capped at `max_grip`, if given opened once at its
     `let_go_at`-th step holding the object, without `turn_wrist` never rotating, and without
-    `carry_sideways` moving only up or down once the object is off its mount."""
+    `carry_sideways` moving only up or down once the object is off its mount. Before the
+    first hold, `sweep` m is added to its sideways move on every step it commands the hand
+    shut, and `approach_turn` rad to its yaw move on every step."""
     env = make_env(task, image_size=32)
     expert = make_demonstrator(env)
     expert.reset(0)
@@ -33,6 +39,9 @@ def _expert_trace(
 
     def act(obs: dict) -> np.ndarray:
         action = np.asarray(expert.act(obs), dtype=np.float64).copy()
+        if not env.object_in_hand():
+            action[1] += sweep if action[6] > 0 else 0.0
+            action[5] += approach_turn
         action[6] = min(action[6], max_grip)
         holding[0] += env.object_in_hand()
         if holding[0] == let_go_at:
@@ -113,3 +122,20 @@ def test_an_open_hand_pressed_on_the_box_floor_feels_contact_holding_nothing():
     assert pressed.held == 0 and pressed.empty_touch > 10
     clean = _expert_trace(task="in_box")
     assert clean.success and clean.empty_touch <= 2
+
+
+def test_the_expert_first_holds_at_rest_and_square_to_the_object():
+    grasp = _expert_trace()
+    assert 5 < grasp.grasp_step < grasp.steps
+    assert grasp.grasp_speed < 1e-3  # m per step
+    assert abs(grasp.grasp_yaw) < 0.01  # rad
+
+
+def test_a_hand_sweeping_as_it_closes_is_traced_moving_at_the_first_hold():
+    grasp = _expert_trace(sweep=0.005)
+    assert grasp.held > 0 and grasp.grasp_speed > 2e-3
+
+
+def test_a_hand_turned_on_the_approach_is_traced_at_its_yaw():
+    grasp = _expert_trace(approach_turn=0.1)
+    assert grasp.held > 0 and 0.05 < grasp.grasp_yaw < 0.2  # rad, the way it turned

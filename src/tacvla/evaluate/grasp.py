@@ -1,5 +1,6 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
-before it first held the object, where it held it, how hard it squeezed, whether the
+before it first held the object, where, when, how fast and at what yaw it first held it,
+how hard it squeezed, whether the
 task's lock opened, whether it let go before the bowl, where it carried the freed object
 (how high, how close to the bowl), and how often the pad felt contact with nothing in hand
 (the simulated pad also reads what its edge presses, the box floor included). Diagnosis
@@ -31,6 +32,9 @@ class GraspTrace:
     held: int = 0  # steps with both pads on the object
     grasp_xy: float = np.nan  # horizontal hand-to-object distance at the first hold
     grasp_dz: float = np.nan  # the hand's height above the object's centre then
+    grasp_step: int = -1  # the control step of the first hold (-1: never held)
+    grasp_speed: float = np.nan  # how far the hand moved on that step, m per control step
+    grasp_yaw: float = np.nan  # the hand's yaw less the object's then, wrapped to [-pi, pi)
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open (every held step without one)
     opened: int = 0  # steps commanded open (< 0.05) while holding, the object not in the bowl
@@ -54,8 +58,9 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
         action = np.asarray(act(obs))
         letting_go = action[6] < OPEN_COMMAND and env.object_in_hand()
         trace.opened += letting_go and not env.task.in_bowl(env.data)
+        hand_before = env.ee_pos().copy()
         if trace.held == 0:
-            gap = env.ee_pos() - env.task.object_pos(env.data)
+            gap = hand_before - env.task.object_pos(env.data)
             trace.closest = min(trace.closest, float(np.linalg.norm(gap)))
         obs, _, terminated, truncated, info = env.step(action)
         touching = bool(SIM_PAD.contact(np.asarray(obs[keys.TACTILE])))
@@ -64,7 +69,10 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
             if trace.held == 0:
                 gap = env.ee_pos() - env.task.object_pos(env.data)
                 trace.grasp_xy, trace.grasp_dz = float(np.linalg.norm(gap[:2])), float(gap[2])
+                trace.grasp_step = trace.steps
+                trace.grasp_speed = float(np.linalg.norm(env.ee_pos() - hand_before))
                 hand_start = hand_yaw(env)
+                trace.grasp_yaw = _turn(hand_start, object_yaw(env))
             trace.held += 1
             trace.hand_turn = max(trace.hand_turn, _turn(hand_yaw(env), hand_start))
             trace.max_grip = max(trace.max_grip, float(action[6]))
