@@ -22,8 +22,13 @@ a far first hold (Fisher's exact test, pooled over profiles and tasks).
 
 It asks whether a method's lead comes from reaching a better first hold (the approach) or
 from doing better after an equally good or bad one (after the first touch, where the pad
-reads the object). Almost every failure touches the object first (`first_contact_step` in
-the benchmark's episodes), so `handover.py`'s "approach" failures include this first touch.
+reads the object). It also splits the first holds by what else the expert's have: the hand
+at rest (it moved at most `--rest-mm` on that step; the expert's move 0.2-0.4 mm) and square
+to the object (the hand's yaw less the object's within `--square-deg`; the expert's: 0),
+and gives how many steps later than the expert's each first hold came.
+
+Almost every failure touches the object first (`first_contact_step` in the benchmark's
+episodes), so `handover.py`'s "approach" failures include this first touch.
 
 Diagnosis of reported results: nothing is chosen from it.
 """
@@ -77,6 +82,10 @@ class Args:
     model's own episodes)."""
     near_mm: float = 5.0
     """report: a first hold within this distance (mm) of the expert's is near."""
+    rest_mm: float = 1.0
+    """report: a first hold on whose step the hand moved at most this (mm) is at rest."""
+    square_deg: float = 5.0
+    """report: a first hold whose hand's yaw is within this of the object's is square."""
     results_dir: str = ""
     """report: also write results.md and summary.json here."""
 
@@ -116,6 +125,9 @@ class Hold:
     seed: int
     success: bool
     offset_mm: float  # distance from the expert's first hold (nan: it never held)
+    speed_mm: float = math.nan  # how far the hand moved on the step of the first hold
+    yaw_deg: float = math.nan  # the hand's yaw less the object's then
+    delay: float = math.nan  # the first hold's step less the expert's on the same seed
 
     @property
     def held(self) -> bool:
@@ -164,9 +176,22 @@ def read_holds(
                         )
                     offset = first_hold_offset(row, expert[seed])
                     holds.append(
-                        Hold(profile, method, task, condition, seed, row["success"], offset)
-                    )
+                        Hold(profile, method, task, condition, seed, row["success"], offset,
+                             **_hand_at_hold(row, expert[seed]))
+                    )  # fmt: skip
     return holds
+
+
+def _hand_at_hold(row: dict, expert: dict) -> dict[str, float]:
+    """The hand at a first hold: its speed (mm per step), its yaw to the object (degrees) and
+    its delay after the expert's first hold (steps); nan where either never held."""
+    if not row["held"] or not expert["held"]:
+        return {}
+    return {
+        "speed_mm": 1000 * row["grasp_speed"],
+        "yaw_deg": math.degrees(row["grasp_yaw"]),
+        "delay": float(row["grasp_step"] - expert["grasp_step"]),
+    }
 
 
 def _near(holds: Sequence[Hold], near_mm: float) -> list[Hold]:
@@ -192,7 +217,26 @@ def _split(holds: Sequence[Hold], near_mm: float) -> str:
     )
 
 
-def report(holds: list[Hold], near_mm: float) -> str:
+def _median(values: Iterable[float]) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    return f"{statistics.median(values):.1f}" if values else "-"
+
+
+def _hand_row(holds: Sequence[Hold], rest_mm: float, square_deg: float) -> str:
+    """A method's first holds split at rest / moving and square / turned, with medians."""
+    held = [h for h in holds if h.held]
+    rest = [h for h in held if h.speed_mm <= rest_mm]
+    moving = [h for h in held if h.speed_mm > rest_mm]
+    square = [h for h in held if abs(h.yaw_deg) <= square_deg]
+    turned = [h for h in held if abs(h.yaw_deg) > square_deg]
+    return (
+        f"{len(held)} | {_median(h.speed_mm for h in held)} | {_fisher(rest, moving)} | "
+        f"{_median(abs(h.yaw_deg) for h in held)} | {_fisher(square, turned)} | "
+        f"{_median(h.delay for h in held)}"
+    )
+
+
+def report(holds: list[Hold], near_mm: float, rest_mm: float = 1.0, square_deg: float = 5.0) -> str:
     profiles = list(dict.fromkeys(h.profile for h in holds))
     methods = list(dict.fromkeys(h.method for h in holds))
     conditions = list(dict.fromkeys(h.condition for h in holds))
@@ -229,6 +273,25 @@ def report(holds: list[Hold], near_mm: float) -> str:
                 lines.append(
                     f"| {method_label(a)} vs {method_label(b)} | " + " | ".join(cells) + " |"
                 )
+        hand_head = (
+            "| method | first holds | median hand speed, mm/step | solved at rest vs moving "
+            "| median abs yaw to the object, deg | solved square vs turned "
+            "| median delay after the expert's, steps |"
+        )
+        lines += [
+            "", f"The hand at the first hold, all profiles: at rest is at most {rest_mm:g} mm "
+            f"moved on that step, square within {square_deg:g} degrees of the object's yaw "
+            "(Fisher's exact p between the two groups):", "", hand_head, "|---" * 7 + "|",
+        ]  # fmt: skip
+        for m in methods:
+            lines.append(
+                f"| {method_label(m)} | {_hand_row(_of(here, method=m), rest_mm, square_deg)} |"
+            )
+        lines += ["", f"The same, near first holds only (within {near_mm:g} mm):", "",
+                  hand_head, "|---" * 7 + "|"]  # fmt: skip
+        for m in methods:
+            near = _near(_of(here, method=m), near_mm)
+            lines.append(f"| {method_label(m)} | {_hand_row(near, rest_mm, square_deg)} |")
         lines += ["", "Per profile:", "", "| profile " + head, "|---" * 7 + "|"]
         for p in profiles:
             for m in methods:
@@ -266,7 +329,7 @@ def main(args: Args) -> None:
             args.methods, args.tasks, args.conditions,
         )
     ]  # fmt: skip
-    text = report(holds, args.near_mm)
+    text = report(holds, args.near_mm, args.rest_mm, args.square_deg)
     print(text)
     if args.results_dir:
         episodes = [dataclasses.asdict(h) for h in holds]
