@@ -25,7 +25,8 @@ from doing better after an equally good or bad one (after the first touch, where
 reads the object). It also splits the first holds by what else the expert's have: the hand
 at rest (it moved at most `--rest-mm` on that step; the expert's move 0.2-0.4 mm) and square
 to the object (the hand's yaw less the object's within `--square-deg`; the expert's: 0),
-and gives how many steps later than the expert's each first hold came.
+and gives how many steps later than the expert's each first hold came and how far the grip
+then slid up the object while it was still on its mount.
 
 Almost every failure touches the object first (`first_contact_step` in the benchmark's
 episodes), so `handover.py`'s "approach" failures include this first touch.
@@ -128,6 +129,7 @@ class Hold:
     speed_mm: float = math.nan  # how far the hand moved on the step of the first hold
     yaw_deg: float = math.nan  # the hand's yaw less the object's then
     delay: float = math.nan  # the first hold's step less the expert's on the same seed
+    slid_mm: float = math.nan  # how far the grip then slid up the object on its mount
 
     @property
     def held(self) -> bool:
@@ -183,14 +185,16 @@ def read_holds(
 
 
 def _hand_at_hold(row: dict, expert: dict) -> dict[str, float]:
-    """The hand at a first hold: its speed (mm per step), its yaw to the object (degrees) and
-    its delay after the expert's first hold (steps); nan where either never held."""
+    """The hand at a first hold: its speed (mm per step), its yaw to the object (degrees), its
+    delay after the expert's first hold (steps), and how far the grip then slid up the
+    object on its mount (mm); nan where either never held."""
     if not row["held"] or not expert["held"]:
         return {}
     return {
         "speed_mm": 1000 * row["grasp_speed"],
         "yaw_deg": math.degrees(row["grasp_yaw"]),
         "delay": float(row["grasp_step"] - expert["grasp_step"]),
+        "slid_mm": 1000 * row["slid_up"],
     }
 
 
@@ -232,7 +236,7 @@ def _hand_row(holds: Sequence[Hold], rest_mm: float, square_deg: float) -> str:
     return (
         f"{len(held)} | {_median(h.speed_mm for h in held)} | {_fisher(rest, moving)} | "
         f"{_median(abs(h.yaw_deg) for h in held)} | {_fisher(square, turned)} | "
-        f"{_median(h.delay for h in held)}"
+        f"{_median(h.delay for h in held)} | {_median(h.slid_mm for h in held)}"
     )
 
 
@@ -276,19 +280,19 @@ def report(holds: list[Hold], near_mm: float, rest_mm: float = 1.0, square_deg: 
         hand_head = (
             "| method | first holds | median hand speed, mm/step | solved at rest vs moving "
             "| median abs yaw to the object, deg | solved square vs turned "
-            "| median delay after the expert's, steps |"
+            "| median delay after the expert's, steps | median slide up the object held, mm |"
         )
         lines += [
             "", f"The hand at the first hold, all profiles: at rest is at most {rest_mm:g} mm "
             f"moved on that step, square within {square_deg:g} degrees of the object's yaw "
-            "(Fisher's exact p between the two groups):", "", hand_head, "|---" * 7 + "|",
+            "(Fisher's exact p between the two groups):", "", hand_head, "|---" * 8 + "|",
         ]  # fmt: skip
         for m in methods:
             lines.append(
                 f"| {method_label(m)} | {_hand_row(_of(here, method=m), rest_mm, square_deg)} |"
             )
         lines += ["", f"The same, near first holds only (within {near_mm:g} mm):", "",
-                  hand_head, "|---" * 7 + "|"]  # fmt: skip
+                  hand_head, "|---" * 8 + "|"]  # fmt: skip
         for m in methods:
             near = _near(_of(here, method=m), near_mm)
             lines.append(f"| {method_label(m)} | {_hand_row(near, rest_mm, square_deg)} |")

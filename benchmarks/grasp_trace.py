@@ -232,7 +232,7 @@ def _row(seed: int, grasp: GraspTrace) -> str:
         f"{seed:>8} {grasp.steps:>5} {grasp.closest * 1000:>10.1f} {grasp.held:>5} "
         f"{grasp.grasp_xy * 1000:>8.1f} {grasp.grasp_dz * 1000:>8.1f} "
         f"{grasp.grasp_speed * 1000:>9.2f} {np.rad2deg(grasp.grasp_yaw):>8.1f} "
-        f"{grasp.max_grip:>8.2f} "
+        f"{grasp.slid_up * 1000:>8.1f} {grasp.max_grip:>8.2f} "
         f"{grasp.unlocked:>8} {grasp.opened:>6} {np.rad2deg(grasp.hand_turn):>9.0f} "
         f"{np.rad2deg(grasp.object_turn):>9.0f} {grasp.empty_touch:>11} "
         f"{grasp.off_mount!s:>9} {grasp.carry_top * 1000:>6.0f} {grasp.bowl_gap * 1000:>7.0f} "
@@ -242,10 +242,10 @@ def _row(seed: int, grasp: GraspTrace) -> str:
 
 def summarize(args: Args, method: Any, policy: Any, steps: int, prompt: str) -> None:
     print(f"{'seed':>8} {'steps':>5} {'closest mm':>10} {'held':>5} {'grasp mm':>8} "
-          f"{'dz mm':>8} {'mm/step':>9} {'yaw deg':>8} {'max grip':>8} {'unlocked':>8} "
-          f"{'opened':>6} {'hand deg':>9} "
-          f"{'turn deg':>9} {'empty touch':>11} {'off mount':>9} {'top mm':>6} "
-          f"{'bowl mm':>7} {'in bowl':>7} {'success':>7}")  # fmt: skip
+          f"{'dz mm':>8} {'mm/step':>9} {'yaw deg':>8} {'slid mm':>8} {'max grip':>8} "
+          f"{'unlocked':>8} {'opened':>6} {'hand deg':>9} {'turn deg':>9} "
+          f"{'empty touch':>11} {'off mount':>9} {'top mm':>6} {'bowl mm':>7} {'in bowl':>7} "
+          f"{'success':>7}")  # fmt: skip
     totals = np.zeros(5)
     for seed in range(args.seed, args.seed + args.summary):
         env = _make(args, method)

@@ -21,14 +21,14 @@ EXPERT = first_hold.EXPERT
 
 def _row(
     seed: int, success: bool, xy_mm: float | None, dz_mm: float = 2.0, step: int = 12,
-    speed_mm: float = 0.3, yaw_deg: float = 0.0,
+    speed_mm: float = 0.3, yaw_deg: float = 0.0, slid_mm: float = 0.5,
 ) -> dict:  # fmt: skip
     held = xy_mm is not None
     return {
         "seed": seed, "success": success, "held": 30 if held else 0,
         "grasp_xy": xy_mm / 1000 if held else math.nan, "grasp_dz": dz_mm / 1000,
         "grasp_step": step if held else -1, "grasp_speed": speed_mm / 1000 if held else math.nan,
-        "grasp_yaw": math.radians(yaw_deg) if held else math.nan,
+        "grasp_yaw": math.radians(yaw_deg) if held else math.nan, "slid_up": slid_mm / 1000,
     }  # fmt: skip
 
 
@@ -57,7 +57,8 @@ def _holds(tmp_path: Path, traced_success: bool = True) -> list:
     out, episodes = tmp_path / "out", tmp_path / "episodes.jsonl"
     _write(out, "expert", [_row(s, True, 1.0) for s in SEEDS])
     _write(out, "tacvla", [_row(SEEDS[0], True, 2.0, step=15),
-                           _row(SEEDS[1], traced_success, 9.0, speed_mm=3.0, yaw_deg=-8.0),
+                           _row(SEEDS[1], traced_success, 9.0, speed_mm=3.0, yaw_deg=-8.0,
+                                slid_mm=10.5),
                            _row(SEEDS[2], False, None)])  # fmt: skip
     _own(episodes, "tacvla", {SEEDS[0], SEEDS[1]})
     return first_hold.read_holds("p1", out, episodes, ["tacvla"], ["press_clip"], ["nominal"])
@@ -79,13 +80,15 @@ def test_first_holds_split_by_the_hands_speed_yaw_and_delay(tmp_path: Path) -> N
     holds = _holds(tmp_path)
     assert (holds[0].speed_mm, holds[0].delay) == (pytest.approx(0.3), 3.0)
     assert holds[1].yaw_deg == pytest.approx(-8.0) and math.isnan(holds[2].speed_mm)
+    assert holds[1].slid_mm == pytest.approx(10.5) and math.isnan(holds[2].slid_mm)
     text = first_hold.report(holds, near_mm=5.0, rest_mm=1.0, square_deg=5.0)
     # Two first holds: at rest and square (solved), moving 3 mm/step and turned 8 degrees
-    # (solved); medians 1.65 mm/step, 4 degrees, 1.5 steps late. Near ones: the first only.
-    assert "| TacVLA | 2 | 1.6 | 1/1 vs 1/1, p = 1 | 4.0 | 1/1 vs 1/1, p = 1 | 1.5 |" in text
-    assert "| TacVLA | 1 | 0.3 | 1/1 vs 0/0 | 0.0 | 1/1 vs 0/0 | 3.0 |" in text
+    # (solved); medians 1.65 mm/step, 4 degrees, 1.5 steps late, a 5.5 mm slide. Near ones:
+    # the first only.
+    assert "| TacVLA | 2 | 1.6 | 1/1 vs 1/1, p = 1 | 4.0 | 1/1 vs 1/1, p = 1 | 1.5 | 5.5 |" in text
+    assert "| TacVLA | 1 | 0.3 | 1/1 vs 0/0 | 0.0 | 1/1 vs 0/0 | 3.0 | 0.5 |" in text
     moving = first_hold.report(holds, near_mm=5.0, rest_mm=5.0, square_deg=10.0)
-    assert "| TacVLA | 2 | 1.6 | 2/2 vs 0/0 | 4.0 | 2/2 vs 0/0 | 1.5 |" in moving
+    assert "| TacVLA | 2 | 1.6 | 2/2 vs 0/0 | 4.0 | 2/2 vs 0/0 | 1.5 | 5.5 |" in moving
 
 
 def test_methods_are_compared_after_near_and_after_far_first_holds() -> None:

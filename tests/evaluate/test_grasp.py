@@ -6,7 +6,8 @@ the shaft rotation the expert's quarter turn shows in the hand's and the object'
 an expert that never turns its wrist holds the object without turning or unlocking it. An
 expert that never moves sideways once the clip is free carries it nowhere near the bowl.
 The expert closes on the object at rest and square to it; made to sweep sideways while it
-closes, or to turn on the approach, its first hold is traced moving, or turned."""
+closes, or to turn on the approach, its first hold is traced moving, or turned. Its grip
+slides up the tight shaft when its first squeeze is too weak, not up the clip."""
 
 from __future__ import annotations
 
@@ -139,3 +140,12 @@ def test_a_hand_sweeping_as_it_closes_is_traced_moving_at_the_first_hold():
 def test_a_hand_turned_on_the_approach_is_traced_at_its_yaw():
     grasp = _expert_trace(approach_turn=0.1)
     assert grasp.held > 0 and 0.05 < grasp.grasp_yaw < 0.2  # rad, the way it turned
+
+
+def test_a_grip_sliding_up_the_tight_shaft_is_traced():
+    # Seed 0's expert first squeezes at 0.84 of full, below what the fit needs: the hand rises
+    # over the shaft, and at 12 mm the expert re-grasps harder (TightShaftDemonstrator).
+    slipped = _expert_trace(task="tight_shaft")
+    assert slipped.success and slipped.slid_up > 0.008  # m
+    firm = _expert_trace()  # the press clip, squeezed fully
+    assert firm.success and firm.slid_up < 0.002

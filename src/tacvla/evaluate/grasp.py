@@ -1,7 +1,7 @@
 """Where an episode's grasp goes, from privileged simulator state: how close the hand came
 before it first held the object, where, when, how fast and at what yaw it first held it,
-how hard it squeezed, whether the
-task's lock opened, whether it let go before the bowl, where it carried the freed object
+how far it slid up the object while holding it on its mount, how hard it squeezed, whether
+the task's lock opened, whether it let go before the bowl, where it carried the freed object
 (how high, how close to the bowl), and how often the pad felt contact with nothing in hand
 (the simulated pad also reads what its edge presses, the box floor included). Diagnosis
 only (`benchmarks/grasp_trace.py --summary`, the `expert_offsets` probe of
@@ -35,6 +35,9 @@ class GraspTrace:
     grasp_step: int = -1  # the control step of the first hold (-1: never held)
     grasp_speed: float = np.nan  # how far the hand moved on that step, m per control step
     grasp_yaw: float = np.nan  # the hand's yaw less the object's then, wrapped to [-pi, pi)
+    # the hand's largest rise over the object while holding it on its mount, from its height
+    # at the first hold: a grip sliding up the object (T1's slip, a T3 twist lifted early)
+    slid_up: float = 0.0
     max_grip: float = 0.0  # highest gripper command while holding
     unlocked: int = 0  # held steps with the task's lock open (every held step without one)
     opened: int = 0  # steps commanded open (< 0.05) while holding, the object not in the bowl
@@ -74,6 +77,9 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
                 hand_start = hand_yaw(env)
                 trace.grasp_yaw = _turn(hand_start, object_yaw(env))
             trace.held += 1
+            if not env.task.released(env.data):
+                rise = env.ee_pos()[2] - env.task.object_pos(env.data)[2] - trace.grasp_dz
+                trace.slid_up = max(trace.slid_up, float(rise))
             trace.hand_turn = max(trace.hand_turn, _turn(hand_yaw(env), hand_start))
             trace.max_grip = max(trace.max_grip, float(action[6]))
             trace.unlocked += env.task.unlocked(env.data)
