@@ -91,6 +91,8 @@ class Args:
     (or all) chunks, decay m (`ChunkExecution(ensemble=...)`)."""
     ensemble_statistic: Literal["mean", "median"] = "mean"
     """The ensemble's weighted mean (ACT's) or weighted median (`ChunkExecution`)."""
+    ensemble_window: int | None = None
+    """The ensemble's newest chunks only, at most this many (`ChunkExecution(window=...)`)."""
     commit_steps: int = 0
     """TacVLA: start each re-planned chunk with this many actions the last one planned and
     did not run (`ActionChunkBroker(commit_steps=...)`)."""
@@ -194,7 +196,10 @@ def _policy(
     args: Args, policy: Any, steps: int, prompt: str, env: Any, seed: int
 ) -> Callable[[dict], np.ndarray]:
     execution = ChunkExecution(
-        free_steps=args.free_steps, ensemble=args.ensemble, statistic=args.ensemble_statistic
+        free_steps=args.free_steps,
+        ensemble=args.ensemble,
+        statistic=args.ensemble_statistic,
+        window=args.ensemble_window,
     )
     broker = ActionChunkBroker(policy, steps, args.commit_steps, execution, env.contact_rule)
     broker.reset()

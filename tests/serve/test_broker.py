@@ -222,3 +222,16 @@ def test_the_median_ensemble_hands_out_one_of_the_chunks_predictions():
         ActionChunkBroker(policy, 1, execution=ChunkExecution(statistic="median"))
     with pytest.raises(ValueError, match="'mean' or 'median'"):
         ActionChunkBroker(policy, 1, execution=ChunkExecution(ensemble=0.0, statistic="mode"))
+
+
+def test_a_window_keeps_only_the_newest_chunks_in_the_ensemble():
+    policy = _policy()  # H = 5, action[t][0] = marker + t
+    execution = ChunkExecution(execute_steps=1, ensemble=0.0, window=2)
+    broker = ActionChunkBroker(policy, 1, execution=execution)
+    out = [broker.step(policy.fake_observation(10.0 * t))["action"][0] for t in range(4)]
+    # step 3 averages the chunks of steps 2 and 3 alone (20 + 1 and 30), not those of 0 and 1
+    assert out == pytest.approx([0.0, 5.5, 15.5, 25.5])
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        ActionChunkBroker(policy, 1, execution=ChunkExecution(ensemble=0.0, window=0))
+    with pytest.raises(ValueError, match="set ensemble"):
+        ActionChunkBroker(policy, 1, execution=ChunkExecution(window=3))

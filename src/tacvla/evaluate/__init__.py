@@ -75,6 +75,9 @@ class EvalArgs:
     with --execute-steps 1 (no --free-steps), every action is."""
     ensemble_statistic: Literal["mean", "median"] = "mean"
     """The ensemble's weighted mean (ACT's) or weighted median, per action dimension."""
+    ensemble_window: int | None = None
+    """The ensemble's newest chunks only, at most this many (None: every chunk whose plan
+    reaches the step, ACT's)."""
     ensemble_fresh_dims: tuple[int, ...] = ()
     """Action dimensions the ensemble takes from the newest chunk instead (6: the simulated
     arm's gripper)."""
@@ -147,6 +150,7 @@ def main(argv: list[str] | None = None) -> None:
             free_steps=args.free_steps,
             ensemble=args.ensemble,
             statistic=args.ensemble_statistic,
+            window=args.ensemble_window,
             fresh_dims=args.ensemble_fresh_dims,
         ),
         max_steps=args.max_steps,

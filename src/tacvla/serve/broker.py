@@ -14,7 +14,7 @@ actions of a chunk inferred while the pad felt nothing, and after `execute_steps
 inferred in contact: closed-loop reaching, open-loop manipulation (beyond the paper).
 With `ensemble=m` each action of a chunk that runs one action (all of them with
 `execute_steps=1`, the free-space ones with `free_steps=1`) is ACT's temporal ensemble
-(Zhao et al. 2023) of the consecutive one-action chunks, at most H back: their
+(Zhao et al. 2023) of the consecutive one-action chunks, at most H back (or `window`): their
 predictions for this step averaged with weights exp(-m * i), i = 0 the oldest chunk, or
 with `statistic="median"` their weighted median, dimension by dimension (beyond ACT: a
 median keeps one of the predictions where chunks disagree, a re-grasp's open and closed
@@ -59,6 +59,8 @@ class ChunkExecution:
         of the free-space (or all) chunks with this weight decay m (ACT's default: 0.01;
         0: equal weights) instead of the newest chunk's first action.
     statistic: the ensemble's weighted "mean" (ACT's) or "median".
+    window: the ensemble's newest chunks only, at most this many (None: every chunk whose
+        plan reaches this step, as many as the chunk has actions: ACT's).
     fresh_dims: action dimensions the ensemble leaves to the newest chunk.
     name: what results and caches call it (the benchmark's `eval_<name>/` folders).
     """
@@ -67,6 +69,7 @@ class ChunkExecution:
     free_steps: int | None = None
     ensemble: float | None = None
     statistic: Literal["mean", "median"] = "mean"
+    window: int | None = None
     fresh_dims: tuple[int, ...] = ()
     name: str = "chunked"
 
@@ -77,6 +80,7 @@ class ChunkExecution:
             "free_steps": self.free_steps,
             "ensemble": self.ensemble,
             "statistic": self.statistic,
+            "window": self.window,
             "fresh_dims": list(self.fresh_dims),
         }
 
@@ -96,8 +100,11 @@ class ChunkExecution:
             )
         if self.statistic not in ("mean", "median"):
             raise ValueError(f"statistic must be 'mean' or 'median', got {self.statistic!r}")
-        if ensemble is None and (self.fresh_dims or self.statistic != "mean"):
-            raise ValueError("fresh_dims and statistic shape the ensemble: set ensemble")
+        shaped = self.fresh_dims or self.statistic != "mean" or self.window is not None
+        if ensemble is None and shaped:
+            raise ValueError("fresh_dims, statistic and window shape the ensemble: set ensemble")
+        if self.window is not None and self.window < 1:
+            raise ValueError(f"window must be >= 1, got {self.window}")
 
 
 PAPER_EXECUTION = ChunkExecution()
@@ -168,8 +175,10 @@ class ActionChunkBroker:
                 )
             self._chunk, self._next, self._limit = chunk, 0, limit
             ensembled = self.execution.ensemble is not None and limit == 1
-            # the one-action chunks of the steps up to this one, at most H; none otherwise
-            recent = [*self._one_action_chunks, actions][-len(actions) :]
+            # the one-action chunks of the steps up to this one, at most H (or the window);
+            # none otherwise
+            window = min(len(actions), self.execution.window or len(actions))
+            recent = [*self._one_action_chunks, actions][-window:]
             self._one_action_chunks = recent if ensembled else []
         chunk, index = self._chunk, self._next
         self._next += 1
