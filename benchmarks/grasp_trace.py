@@ -104,6 +104,12 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
+    still_while_locked: bool = False
+    """A probe (privileged): the policy's position steps are dropped (its rotation and grip
+    kept) while the hand holds the object with the task's lock closed. The controller's
+    target is where the steps add up (`TacVLAEnv._move_target`), so steps the hand cannot
+    take against a locked object wind the target up, up to 4 cm from the hand, and its pull
+    slides the grip; this shows what that windup costs."""
     grasp_offset_mm: float = 0.0
     """A probe, with --expert-until: the expert aims its approach and grasp this many mm off
     the object's centre, horizontally, in a direction drawn per seed (`grasp_offset`), so the
@@ -227,7 +233,10 @@ def _policy(
             pad = torch.as_tensor(np.asarray(frame[keys.TACTILE], np.float32))[None]
             moved = shift_rows(pad, torch.tensor([args.tactile_shift_rows]))
             frame[keys.TACTILE] = moved[0].numpy()
-        return broker.step(frame)["action"]
+        action = broker.step(frame)["action"]
+        if args.still_while_locked and env.object_in_hand() and not env.task.unlocked(env.data):
+            action = np.concatenate([np.zeros(3, action.dtype), action[3:]])
+        return action
 
     return act
 

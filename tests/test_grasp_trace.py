@@ -2,7 +2,8 @@
 drives the episode until its phase machine enters the phase, and the policy only from the
 next step on. A policy that never moves and never closes the hand shows which of the two
 acted: it holds nothing alone, and holds the clip where the expert grasped it once the
-expert hands over a hold."""
+expert hands over a hold. A policy that pulls up on the locked shaft rotation slides its
+grip up the object, unless the still-while-locked probe drops its position steps there."""
 
 from __future__ import annotations
 
@@ -203,3 +204,30 @@ def test_the_state_clip_probe_reads_the_state_saturated_at_the_demonstrations_qu
     model.state_normalizer = Normalizer(keys.STATE, stats, "zscore")
     with pytest.raises(ValueError, match="quantile"):
         grasp_trace.state_clipper(recorder, model)
+
+
+class _LiftingPolicy(_StillOpenPolicy):
+    """Chunks that squeeze fully and step the hand 3 mm up."""
+
+    def infer(self, observation: Any) -> dict:
+        chunk = super().infer(observation)
+        chunk["actions"][:, 2], chunk["actions"][:, 6] = 0.003, 1.0
+        return chunk
+
+
+@pytest.mark.parametrize("still", [False, True])
+def test_the_still_while_locked_probe_drops_the_pull_on_a_locked_object(still: bool):
+    args = grasp_trace.Args(
+        policy="unused", task="shaft_rotation", expert_until="extract", still_while_locked=still
+    )
+    env = make_env("shaft_rotation", image_size=32)
+    act = grasp_trace._policy(args, _LiftingPolicy(), 4, TASKS["shaft_rotation"].prompt, env, 0)
+    try:
+        grasp = trace_grasp(env, act, seed=0)
+    finally:
+        env.close()
+    assert grasp.held > 0 and grasp.unlocked == 0  # never twisted: the lock stays closed
+    if still:
+        assert grasp.slid_up < 0.002 and grasp.held == grasp.steps - grasp.grasp_step
+    else:
+        assert grasp.slid_up > 0.01  # m: the grip slid up the shaft, and came off its top
