@@ -306,6 +306,12 @@ def report(holds: list[Hold], near_mm: float, rest_mm: float = 1.0, square_deg: 
             for m in methods:
                 lines.append(f"| {TASK_FACTS[t].label} | {method_label(m)} | "
                              f"{_split(_of(here, task=t, method=m), near_mm)} |")  # fmt: skip
+        lines += ["", "The hand at the first hold per task, all profiles:", "",
+                  "| task " + hand_head, "|---" * 9 + "|"]  # fmt: skip
+        for t in tasks:
+            for m in methods:
+                row = _hand_row(_of(here, task=t, method=m), rest_mm, square_deg)
+                lines.append(f"| {TASK_FACTS[t].label} | {method_label(m)} | {row} |")
     return "\n".join(lines) + "\n"
 
 

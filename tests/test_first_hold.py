@@ -87,6 +87,7 @@ def test_first_holds_split_by_the_hands_speed_yaw_and_delay(tmp_path: Path) -> N
     # the first only.
     assert "| TacVLA | 2 | 1.6 | 1/1 vs 1/1, p = 1 | 4.0 | 1/1 vs 1/1, p = 1 | 1.5 | 5.5 |" in text
     assert "| TacVLA | 1 | 0.3 | 1/1 vs 0/0 | 0.0 | 1/1 vs 0/0 | 3.0 | 0.5 |" in text
+    assert "| T2 press clip | TacVLA | 2 | 1.6 | 1/1 vs 1/1, p = 1 | 4.0 |" in text
     moving = first_hold.report(holds, near_mm=5.0, rest_mm=5.0, square_deg=10.0)
     assert "| TacVLA | 2 | 1.6 | 2/2 vs 0/0 | 4.0 | 2/2 vs 0/0 | 1.5 | 5.5 |" in moving
 
