@@ -169,12 +169,14 @@ def state_clipper(policy: Any, model: Any) -> _StateClipper:
 
 def _step_row(who: str, env: Any, obs: dict, action: np.ndarray, step: int) -> str:
     obj, hand = env.task.object_pos(env.data), env.ee_pos()
+    lead = env.target_pos - hand  # where the controller's target runs ahead of the hand
     return (
         f"{who:<7} {step:>4} {np.linalg.norm(hand[:2] - obj[:2]) * 1000:>8.1f} "
         f"{(hand[2] - obj[2]) * 1000:>8.1f} {action[6]:>6.2f} {env.object_in_hand()!s:>5} "
         f"{env.task.unlocked(env.data)!s:>8} {env.task.released(env.data)!s:>5} "
         f"{hand[2] * 1000:>6.0f} {obs[keys.TACTILE].sum():>7.0f} "
-        f"{np.rad2deg(hand_yaw(env)):>8.1f} {np.rad2deg(object_yaw(env)):>7.1f}"
+        f"{np.rad2deg(hand_yaw(env)):>8.1f} {np.rad2deg(object_yaw(env)):>7.1f} "
+        f"{np.linalg.norm(lead[:2]) * 1000:>7.1f} {lead[2] * 1000:>6.1f}"
     )
 
 
@@ -301,7 +303,7 @@ def trace(args: Args) -> None:
         return
     print(f"{'who':<7} {'step':>4} {'dxy mm':>8} {'dz mm':>8} {'grip':>6} {'held':>5} "
           f"{'unlocked':>8} {'off':>5} {'z mm':>6} {'tactile':>7} {'hand deg':>8} "
-          f"{'obj deg':>7}")  # fmt: skip
+          f"{'obj deg':>7} {'lead mm':>7} {'up mm':>6}")  # fmt: skip
     for who in ("expert", "policy"):
         env = _make(args, method)
         obs, info = env.reset(seed=args.seed)

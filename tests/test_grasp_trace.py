@@ -107,18 +107,21 @@ def test_the_per_step_row_reports_the_hands_height_and_the_mount():
     env = make_env("press_clip", image_size=32)
     try:
         obs, _ = env.reset(seed=0)
+        env.unwrapped.target_pos = env.unwrapped.ee_pos() + np.array([0.003, 0.004, 0.002])
         columns = grasp_trace._step_row("policy", env, obs, np.zeros(7), 0).split()
         hand_z_mm = env.unwrapped.ee_pos()[2] * 1000
         env.unwrapped.data.eq_active[env.unwrapped.task.ids["weld"]] = 0  # off its mount
         freed = grasp_trace._step_row("policy", env, obs, np.zeros(7), 0).split()
     finally:
         env.close()
-    # who, step, dxy, dz, grip, held, unlocked, off, z, tactile, hand deg, obj deg
+    # who, step, dxy, dz, grip, held, unlocked, off, z, tactile, hand deg, obj deg, and the
+    # controller target's lead over the hand: horizontal, up
     assert columns[7] == "False" and freed[7] == "True"  # on its mount, then off it
     assert abs(float(columns[10]) - np.rad2deg(hand_yaw(env.unwrapped))) < 0.1
     assert abs(float(columns[11]) - np.rad2deg(object_yaw(env.unwrapped))) < 0.1
     assert abs(float(columns[8]) - hand_z_mm) < 1  # the world-frame height, not dz
     assert abs(float(columns[8]) - float(columns[3])) > 1
+    assert (float(columns[12]), float(columns[13])) == (5.0, 2.0)  # mm
 
 
 def test_the_pad_probe_moves_rows_and_fills_with_zeros():
