@@ -1,4 +1,5 @@
-"""One suite over every task: spec, determinism, rest stability, touch, expert success."""
+"""One suite over every task: spec, determinism, rest stability, touch, expert success, and
+where position steps start (the controller's target, or the hand)."""
 
 import os
 import subprocess
@@ -129,6 +130,62 @@ def test_unknown_names_are_rejected():
         make_env("tight_shaft", condition="fog")
     with pytest.raises(ValueError, match="in-box"):
         make_env("tight_shaft", condition="human_disturbance")
+    with pytest.raises(ValueError, match="position_steps"):
+        make_env("tight_shaft", position_steps="joint")
+
+
+@pytest.mark.parametrize("origin", ["target", "hand"])
+def test_a_position_step_starts_from_the_target_or_the_hand(origin):
+    env = make_env("press_clip", image_size=32, position_steps=origin)
+    try:
+        env.reset(seed=0)
+        hand = env.unwrapped.ee_pos()
+        env.unwrapped.target_pos = hand + np.array([0.01, 0.0, 0.0])  # leading by 1 cm
+        env.step(np.array([0.0, 0.002, 0.0, 0.0, 0.0, 0.0, 0.0]))
+        lead = env.unwrapped.target_pos - hand
+    finally:
+        env.close()
+    expected = [0.01, 0.002, 0.0] if origin == "target" else [0.0, 0.002, 0.0]
+    np.testing.assert_allclose(lead, expected, atol=1e-9)
+
+
+def _pushed_lead(origin: str) -> float:
+    """The target's horizontal lead over the hand (m) after the expert grasps the locked
+    shaft rotation's object and then 10 steps of 3 mm sideways, squeezing."""
+    env = make_env("shaft_rotation", image_size=32, position_steps=origin)
+    expert = make_demonstrator(env)
+    try:
+        obs, _ = env.reset(seed=0)
+        expert.reset(seed=0)
+        while expert.phase != "extract":
+            obs, *_ = env.step(expert.act(obs))
+        for _ in range(10):
+            env.step(np.array([0.003, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+        assert env.object_in_hand() and not env.task.unlocked(env.data)
+        return float(np.linalg.norm((env.target_pos - env.ee_pos())[:2]))
+    finally:
+        env.close()
+
+
+def test_steps_from_the_hand_do_not_wind_up_against_a_locked_object():
+    assert _pushed_lead("target") > 0.015  # the steps added up: the hand could not follow
+    assert _pushed_lead("hand") < 0.004  # one step ahead, at most
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_the_expert_succeeds_stepping_from_the_hand(task):
+    env = make_env(task, image_size=32, position_steps="hand")
+    expert = make_demonstrator(env)
+    try:
+        obs, info = env.reset(seed=7)
+        expert.reset(seed=7)
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(expert.act(obs))
+            done = terminated or truncated
+        assert info["success"]
+    finally:
+        env.close()
 
 
 def test_point_cloud_observation():

@@ -149,7 +149,7 @@ class Demonstrator:
         self.closing_in = self.phase in ("descend", "grasp")  # plan() may move the phase on
         goal = self.plan(obs)
         self.free_motion = goal.noisy
-        dpos = goal.pos - self.env.target_pos
+        dpos = goal.pos - self.env.step_origin  # the target's, or the hand's position
         if goal.noisy:
             dpos = dpos + self.noise_std * self.rng.standard_normal(3)
         drot = rotation_error(yaw_rotation(goal.yaw), self.env.target_rot)

@@ -9,7 +9,13 @@ clipped, NaN or inf raise ValueError):
           force that grows with the command (a weak grip is a low command).
 The deltas move a target pose that the controller tracks at physics rate; the target is
 kept within 4 cm of the real pose so pushing against an obstacle saturates instead of
-winding up.
+winding up further. `position_steps` says where a position delta starts: "target" (the
+default) adds it to the target, so deltas the hand cannot follow (against an object it
+holds on a locked mount) add up in a target the observation does not show, up to those
+4 cm (`results/diagnosis/windup/`); "hand" (beyond the paper) starts it from the hand's
+measured position, so the target leads the hand by at most one delta, as on a robot
+whose delta controller steps from the measured pose. Rotation deltas always move the
+target's rotation.
 
 Observation (keys from `tacvla.keys`): both camera images (H, W, 3) uint8, the tactile map
 (15, 8) float32 counts, the state (17,) float32 named by STATE_NAMES, the prompt, and the
@@ -49,6 +55,7 @@ HOME_POS = np.array([0.45, 0.0, 0.25])
 TARGET_LEASH = 0.04  # m: the target pose stays this close to the real one
 TARGET_LOW = np.array([0.2, -0.4, 0.005])
 TARGET_HIGH = np.array([0.8, 0.45, 0.5])
+POSITION_STEPS = ("target", "hand")  # where a position delta starts (`TacVLAEnv`)
 RENDER_SIZE = (240, 320)
 
 
@@ -69,7 +76,13 @@ class TacVLAEnv(gym.Env):
         privileged: bool = False,
         render_mode: str | None = None,
         max_steps: int | None = None,
+        position_steps: str = "target",
     ):
+        if position_steps not in POSITION_STEPS:
+            raise ValueError(
+                f"position_steps: expected one of {POSITION_STEPS}, got {position_steps!r}"
+            )
+        self.position_steps = position_steps
         self.task = make_task(task)
         self.condition = get_condition(condition)
         if self.condition.human_disturbance and not self.task.supports_disturbance:
@@ -209,8 +222,14 @@ class TacVLAEnv(gym.Env):
     def ee_rot(self) -> np.ndarray:
         return self.data.site_xmat[self.controller.site_id].reshape(3, 3).copy()
 
+    @property
+    def step_origin(self) -> np.ndarray:
+        """(3,) where the next position delta starts (`position_steps`): the target's
+        position, or the hand's."""
+        return self.target_pos if self.position_steps == "target" else self.ee_pos()
+
     def _move_target(self, dpos: np.ndarray, drot: np.ndarray) -> None:
-        target = np.clip(self.target_pos + dpos, TARGET_LOW, TARGET_HIGH)
+        target = np.clip(self.step_origin + dpos, TARGET_LOW, TARGET_HIGH)
         offset = target - self.ee_pos()
         norm = np.linalg.norm(offset)
         if norm > TARGET_LEASH:
@@ -336,9 +355,11 @@ def make_env(
     privileged: bool = False,
     render_mode: str | None = None,
     max_steps: int | None = None,
+    position_steps: str = "target",
 ) -> TacVLAEnv:
     """Build one task's environment. `task` is one of `TASKS`; `condition` one of
-    `tacvla.sim.perturbations.CONDITIONS`. Deterministic for a seed."""
+    `tacvla.sim.perturbations.CONDITIONS`; `position_steps` one of `POSITION_STEPS`.
+    Deterministic for a seed."""
     if task not in TASKS:
         raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task!r}")
     return TacVLAEnv(
@@ -350,6 +371,7 @@ def make_env(
         privileged=privileged,
         render_mode=render_mode,
         max_steps=max_steps,
+        position_steps=position_steps,
     )
 
 
