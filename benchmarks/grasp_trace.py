@@ -104,6 +104,9 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
+    position_steps: str = "target"
+    """Where each position action starts (`tacvla.sim.env.POSITION_STEPS`): as the policy's
+    demonstrations were recorded (`tacvla collect --position-steps`)."""
     still_while_locked: bool = False
     """A probe (privileged): the policy's position steps are dropped (its rotation and grip
     kept) while the hand holds the object with the task's lock closed. The controller's
@@ -286,6 +289,7 @@ def _make(args: Args, method: Any) -> Any:
         condition=args.condition,
         point_cloud=method.point_cloud,
         privileged=method.environment_state,
+        position_steps=args.position_steps,
     )
 
 

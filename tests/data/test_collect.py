@@ -78,7 +78,7 @@ class FakeExpert:
 
 
 def _fake_sim(envs=None):
-    def make_env(task, image_size, point_cloud, privileged):
+    def make_env(task, image_size, point_cloud, privileged, position_steps="target"):
         env = FakeEnv(image_size, point_cloud)
         if envs is not None:
             envs.append(env)
@@ -89,7 +89,9 @@ def _fake_sim(envs=None):
 
 FAKE_SIM = SimpleNamespace(
     TASKS={"tight_shaft": SimpleNamespace(prompt=PROMPT)},
-    make_env=lambda task, image_size, point_cloud, privileged: FakeEnv(image_size, point_cloud),
+    make_env=lambda task, image_size, point_cloud, privileged, position_steps="target": FakeEnv(
+        image_size, point_cloud
+    ),
     make_demonstrator=lambda env: FakeExpert(),
     STATE_NAMES=("seed", "t", "half"),
     ACTION_NAMES=tuple(f"a{i}" for i in range(7)),
@@ -221,7 +223,7 @@ class TexturedEnv(FakeEnv):
 
 
 def test_lossless_collection_stores_the_rendered_frames_exactly(tmp_path):
-    def make_env(task, image_size, point_cloud, privileged):
+    def make_env(task, image_size, point_cloud, privileged, position_steps="target"):
         return TexturedEnv(image_size, point_cloud)
 
     sim = SimpleNamespace(**{**vars(FAKE_SIM), "make_env": make_env})
@@ -264,7 +266,9 @@ class DisturbableEnv(FakeEnv):
 def test_disturbed_fraction_runs_each_seed_in_its_drawn_env_and_says_so(tmp_path):
     envs = {}
 
-    def make_env(task, image_size, point_cloud, privileged, condition="nominal"):
+    def make_env(
+        task, image_size, point_cloud, privileged, condition="nominal", position_steps="target"
+    ):
         envs[condition] = DisturbableEnv(image_size, point_cloud, condition)
         return envs[condition]
 
@@ -319,6 +323,20 @@ def test_collects_one_real_episode(tmp_path):
         collect(
             CollectConfig(task="tight_shaft", episodes=1, out=tmp_path / "no", disturb_fraction=1.0)
         )
+
+
+def test_steps_from_the_hand_are_recorded_and_not_mixed(tmp_path):
+    steps = {}
+    for origin in ("target", "hand"):
+        out = tmp_path / origin
+        collect(CollectConfig(task="tight_shaft", episodes=1, out=out, position_steps=origin))
+        info = json.loads((out / "meta" / "info.json").read_text())["tacvla"]
+        assert info.get("position_steps", "target") == origin
+        steps[origin] = LeRobotV3Dataset(out).episode(0)[keys.ACTION]
+    # the same seed, another origin: the expert's actions differ (goal minus hand, not target)
+    assert not np.array_equal(steps["target"][:5], steps["hand"][:5])
+    with pytest.raises(ValueError, match=r"recorded with --position-steps hand, not target"):
+        collect(CollectConfig(task="tight_shaft", episodes=2, out=tmp_path / "hand"))
 
 
 # --- a full disk (issue 11): one line, nothing half-written, a rerun with space finishes ----

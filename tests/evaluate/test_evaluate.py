@@ -118,6 +118,23 @@ def test_evaluation_resumes_per_episode(tmp_path, exported):
     assert len(read_records(path)) == 12
 
 
+def test_the_plans_position_steps_reach_the_env_and_the_records_settings(tmp_path, exported):
+    built = []
+
+    def factory(task, condition, image_size, needs):
+        built.append(needs.position_steps)
+        return reach_env(task, condition, image_size, needs)
+
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,))
+    evaluate(PolicySource(checkpoint=exported), replace(plan, env_factory=factory), tmp_path / "t")
+    hand = replace(plan, env_factory=factory, position_steps="hand")
+    evaluate(PolicySource(checkpoint=exported), hand, tmp_path / "h")
+    assert built == ["target", "hand"]
+    # the two never share a folder: its runs.json says how its episodes stepped
+    with pytest.raises(ValueError, match="position_steps target there, hand now"):
+        evaluate(PolicySource(checkpoint=exported), replace(hand, seeds=(101,)), tmp_path / "t")
+
+
 class RobotPadReachEnv(ReachEnv):
     contact_rule = VITAC_PAD
 

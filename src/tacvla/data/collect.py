@@ -50,6 +50,7 @@ PERTURB_KEY = "executed_action_noise_std"  # info.json, under INFO_KEY: DART-sty
 GRASP_PERTURB_KEY = "grasp_action_noise_std"  # info.json, under INFO_KEY: ... on the grasp
 LOSSLESS_KEY = "lossless_video"  # info.json, under INFO_KEY: cameras stored exactly
 DISTURB_KEY = "disturbed_fraction"  # info.json, under INFO_KEY: recovery demonstrations
+POSITION_STEPS_KEY = "position_steps"  # info.json, under INFO_KEY: steps from the hand
 PERTURB_STREAM = 7  # the perturbation's random stream per seed: np.random.default_rng([seed, 7])
 DISTURB_STREAM = 8  # whether a seed's attempt is disturbed: np.random.default_rng([seed, 8])
 SEED_COLUMN = "tacvla/seed"  # extra episode-row column: the seed the episode was reset with
@@ -64,10 +65,11 @@ def dataset_info(
     lossless_video: bool = False,
     grasp_perturb_std: float = 0.0,
     disturb_fraction: float = 0.0,
+    position_steps: str = "target",
 ) -> dict[str, Any]:
     """Our info.json entry of a dataset: the pad's contact rule, the executed actions'
-    perturbations and the disturbed fraction when there are any, and whether the cameras
-    are stored losslessly."""
+    perturbations and the disturbed fraction when there are any, whether the cameras are
+    stored losslessly, and where its position actions start when not at the target."""
     entry: dict[str, Any] = {"contact_rule": rule.as_dict()}
     if perturb_std > 0:
         entry[PERTURB_KEY] = perturb_std
@@ -77,6 +79,8 @@ def dataset_info(
         entry[DISTURB_KEY] = disturb_fraction
     if lossless_video:
         entry[LOSSLESS_KEY] = True
+    if position_steps != "target":
+        entry[POSITION_STEPS_KEY] = position_steps
     return {INFO_KEY: entry}
 
 
@@ -117,6 +121,10 @@ class CollectConfig:
     # once lifting begins), so that the demonstrations show the expert finding its hand
     # empty and grasping again.
     disturb_fraction: float = 0.0
+    # Where each position action starts (`tacvla.sim.env.POSITION_STEPS`; beyond the paper):
+    # "target", the controller's target pose, or "hand", the hand's measured position. A
+    # policy must be evaluated stepping as its demonstrations did.
+    position_steps: str = "target"
 
 
 @dataclass(frozen=True)
@@ -182,6 +190,7 @@ def _next_seed(out: Path, prompt: str, seed_start: int, config: CollectConfig) -
         ("--grasp-perturb-std", GRASP_PERTURB_KEY, 0.0, config.grasp_perturb_std),
         ("--lossless-video", LOSSLESS_KEY, False, config.lossless_video),
         ("--disturb-fraction", DISTURB_KEY, 0.0, config.disturb_fraction),
+        ("--position-steps", POSITION_STEPS_KEY, "target", config.position_steps),
     ):
         if existing.episodes and recorded.get(key, default) != wanted:
             raise ValueError(
@@ -238,6 +247,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
         image_size=config.image_size,
         point_cloud=config.point_cloud,
         privileged=True,
+        position_steps=config.position_steps,
     )
     experts = {False: (env, sim.make_demonstrator(env))}
     if config.disturb_fraction > 0:  # raises for a task without the disturbance
@@ -247,6 +257,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
             point_cloud=config.point_cloud,
             privileged=True,
             condition="human_disturbance",
+            position_steps=config.position_steps,
         )
         experts[True] = (disturbed, sim.make_demonstrator(disturbed))
     observation, _ = env.reset(seed=seed)
@@ -274,6 +285,7 @@ def collect(config: CollectConfig, sim: ModuleType | None = None) -> CollectRepo
             config.lossless_video,
             config.grasp_perturb_std,
             config.disturb_fraction,
+            config.position_steps,
         ),
     ) as writer:
         progress = tqdm(

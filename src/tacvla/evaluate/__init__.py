@@ -89,6 +89,10 @@ class EvalArgs:
     videos: int = 2
     """Rollout videos (with the tactile overlay): the first seed of the first N cells."""
     image_size: int = 96
+    position_steps: str = "target"
+    """Where each position action starts: the controller's "target" or the "hand"'s measured
+    position (beyond the paper); as the policy's demonstrations were recorded
+    (`tacvla collect --position-steps`)."""
     output_dir: str = "outputs/eval"
     open_loop: tuple[str, ...] = ()
     """LeRobot v3 datasets: score the policy's predicted actions on their recorded frames
@@ -155,6 +159,7 @@ def main(argv: list[str] | None = None) -> None:
         ),
         max_steps=args.max_steps,
         image_size=args.image_size,
+        position_steps=args.position_steps,
         workers=workers,
         videos=args.videos,
     )

@@ -18,6 +18,7 @@ settings is refused rather than mixed into the same records.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
@@ -40,6 +41,8 @@ from tacvla.threads import ThreadLimits, available_cores, child_environment, lim
 
 EPISODES_FILE = "episodes.jsonl"
 RUNS_FILE = "runs.json"  # the settings of the records beside it and who ran them
+# Settings added after runs.json files were written, with what their absence meant.
+ADDED_RUN_SETTINGS = {"position_steps": "target"}
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,9 @@ class EnvNeeds:
 
     point_cloud: bool = False  # DP3
     environment_state: bool = False  # diagnostic policies: the privileged object pose
+    # where position actions start (`tacvla.sim.env.POSITION_STEPS`): as in the policy's
+    # demonstrations (the evaluation plan's `position_steps`)
+    position_steps: str = "target"
 
 
 # (task, condition, image_size, needs) -> (env, prompt)
@@ -134,6 +140,7 @@ def sim_env(task: str, condition: str, image_size: int, needs: EnvNeeds) -> tupl
         condition=condition,
         point_cloud=needs.point_cloud,
         privileged=needs.environment_state,
+        position_steps=needs.position_steps,
     )
     return env, TASK_FACTS[task].prompt
 
@@ -155,6 +162,9 @@ class EvalPlan:
     execution: ChunkExecution = PAPER_EXECUTION
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
+    # Where each position action starts (`tacvla.sim.env.POSITION_STEPS`; beyond the paper):
+    # the controller's target or the hand; a policy steps as its demonstrations did.
+    position_steps: str = "target"
     workers: int = 1
     # Each worker's threads; None pools leave a library's default (benchmarks measure that).
     worker_threads: ThreadLimits = field(default_factory=ThreadLimits)
@@ -220,6 +230,7 @@ def episode_settings(source: PolicySource, plan: EvalPlan) -> dict[str, Any]:
         "max_steps": plan.max_steps,
         "image_size": plan.image_size,
         "sampling_noise_scale": source.sampling_noise_scale,
+        "position_steps": plan.position_steps,
     }
 
 
@@ -230,7 +241,7 @@ def _log_run(output: Path, source: PolicySource, plan: EvalPlan, episodes: int) 
     runs = json.loads(path.read_text()) if path.is_file() else {}
     settings = episode_settings(source, plan)
     # a setting added after a runs.json was written: its absence meant the default
-    recorded = {**PAPER_EXECUTION.settings(), **runs.get("settings", {})}
+    recorded = {**PAPER_EXECUTION.settings(), **ADDED_RUN_SETTINGS, **runs.get("settings", {})}
     if runs and recorded != settings:
         differences = ", ".join(
             f"{k} {recorded.get(k)} there, {v} now"
@@ -321,7 +332,7 @@ def _open_run(run: _Run) -> None:
         policy=policy,
         method=run.plan.method_label or method,
         execute_steps=execute_steps,  # the method's own; the plan's execution may override it
-        needs=needs,
+        needs=dataclasses.replace(needs, position_steps=run.plan.position_steps),
         checked_cells=set(),
     )
 
