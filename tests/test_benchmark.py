@@ -786,3 +786,35 @@ def test_a_training_seed_trains_and_evaluates_beside_seed_0_in_the_same_cache(
     other = dataclasses.replace(seed0, learning_rates={"tacvla": 1.0})
     with pytest.raises(SystemExit, match="train_seed1/tacvla"):
         check_cache(other, cache)
+
+
+def test_the_hand_steps_profiles_step_from_the_hand_in_collection_and_evaluation(
+    tmp_path, monkeypatch
+):
+    import tacvla.benchmark.stages as stages
+    import tacvla.data.collect as collect_module
+
+    hand, full = PROFILES["full_hand_steps"], PROFILES["full"]
+    rest = dict(name="full", note=full.note, models_from=full.models_from)
+    assert dataclasses.replace(hand, **rest) == dataclasses.replace(full, position_steps="hand")
+    assert hand.cache_name == "full_hand_steps" != full.cache_name  # new demonstrations
+    again = PROFILES["full_hand_steps_seed3"]
+    assert (again.cache_name, again.train_seed, again.position_steps) == (hand.name, 3, "hand")
+    assert "stepping from the hand" in hand.protocol_text()
+    assert "stepping" not in full.protocol_text()
+
+    collected, plans = [], []
+
+    def fake_collect(config):
+        collected.append(config.position_steps)
+        return collect_module.CollectReport(0, 0, 0, 0.0, config.seed_start)
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    monkeypatch.setattr(stages, "evaluate", lambda source, plan, *a: plans.append(plan))
+    monkeypatch.setattr(stages, "read_records", lambda path: [])
+    for profile in (full, hand):
+        cache = tmp_path / profile.name
+        stages._collect(profile, cache, "tight_shaft", tmp_path)
+        stages._evaluate(profile, cache, "tacvla", "tight_shaft", tmp_path, tmp_path, None)
+    assert collected == ["target", "hand"]
+    assert [p.position_steps for p in plans] == ["target", "hand"]

@@ -33,7 +33,7 @@ PER_METHOD_FIELDS = {
 ADDED_METHOD_SETTINGS = {"ema_decay": None}
 PROFILE_STAMP = "profile.json"
 # Settings added after caches were stamped, with the default that stamps without them meant.
-ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False}
+ADDED_SETTINGS = {"demo_perturb_std": 0.0, "lossless_video": False, "position_steps": "target"}
 # A profile's fields that profiles sharing one cache may differ in (`Profile.models_from`).
 SHARED_CACHE_FIELDS = {"name", "note", "execution", "models_from", "train_seed"}
 

@@ -88,6 +88,11 @@ class Profile:
     # AV1, in the training and the held-out demonstrations alike: the frames the image
     # methods train on are then the frames evaluation renders.
     lossless_video: bool = False
+    # Where each position action starts, in the demonstrations and in evaluation alike
+    # (`tacvla.sim.env.POSITION_STEPS`): "target", the controller's target pose, where
+    # steps the hand cannot follow add up (`results/diagnosis/windup/`), or "hand", the
+    # hand's measured position (beyond the paper).
+    position_steps: str = "target"
     train_steps: int = 3000
     batch_size: int = 32
     warmup_steps: int = 100
@@ -180,6 +185,8 @@ class Profile:
             demos += f" (DART, free-space moves perturbed by {self.demo_perturb_std} m per step)"
         if self.lossless_video:
             demos += ", cameras stored losslessly"
+        if self.position_steps != "target":
+            demos += f", position actions stepping from the {self.position_steps}"
         default = self.execution == PAPER_EXECUTION
         execution = "" if default else f"; {execution_text(self.execution)}"
         return (
@@ -383,8 +390,26 @@ PROFILES["full"] = dataclasses.replace(
     ),
     execution=MEDIAN_ENSEMBLE,
 )
+# `full` on demonstrations and evaluations whose position actions step from the hand's
+# measured position instead of the controller's target (beyond the paper;
+# `results/diagnosis/windup/`: dropping the position steps that wind the target up behind
+# the locked T3 shaft lifted `full`'s TacVLA models from 43 to 58 of 80 validation
+# episodes). New demonstrations (the expert steps from the hand too) and new models in a
+# cache of its own; training seeds 1-5 beside seed 0's in it.
+PROFILES["full_hand_steps"] = dataclasses.replace(
+    PROFILES["full"],
+    name="full_hand_steps",
+    note=(
+        "`full` with every position action, the expert's and the policies', stepping from "
+        "the hand's measured position instead of the controller's target (new "
+        "demonstrations of the same seeds, the same recipe, execution and cells)."
+    ),
+    models_from=None,
+    position_steps="hand",
+)
 # The benchmark's models again at training seeds 1-5 (models, evaluations and fits in the
-# shared cache's `*_seed<S>/` folders; the same data, recipe, execution and cells).
+# shared cache's `*_seed<S>/` folders; the same data, recipe, execution and cells), and
+# `full_hand_steps`'s.
 for _seed in range(1, 6):
     PROFILES[f"full_seed{_seed}"] = dataclasses.replace(
         PROFILES["full"],
@@ -393,6 +418,13 @@ for _seed in range(1, 6):
             f"`full` with every model trained again from training seed {_seed} (the same "
             "demonstrations, recipe, execution, seeds and cells)."
         ),
+        train_seed=_seed,
+    )
+    PROFILES[f"full_hand_steps_seed{_seed}"] = dataclasses.replace(
+        PROFILES["full_hand_steps"],
+        name=f"full_hand_steps_seed{_seed}",
+        note=f"`full_hand_steps` with every model trained from training seed {_seed}.",
+        models_from="full_hand_steps",
         train_seed=_seed,
     )
 del _seed

@@ -123,6 +123,7 @@ def _collect(
                     point_cloud=True,  # one dataset serves every method, DP3 included
                     perturb_std=0.0 if validation else profile.demo_perturb_std,
                     lossless_video=profile.lossless_video,
+                    position_steps=profile.position_steps,
                 )
             )
         if report.saved:
@@ -199,6 +200,7 @@ def _evaluate(
         execution=profile.execution,
         max_steps=profile.max_steps,
         image_size=profile.image_size,
+        position_steps=profile.position_steps,
         workers=eval_workers(profile),
         method_label=method,
         videos=2,  # the first seed of the first two nominal cells
