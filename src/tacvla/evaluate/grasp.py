@@ -61,7 +61,7 @@ def trace_grasp(env: Any, act: Callable[[dict], np.ndarray], seed: int) -> Grasp
         action = np.asarray(act(obs))
         letting_go = action[6] < OPEN_COMMAND and env.object_in_hand()
         trace.opened += letting_go and not env.task.in_bowl(env.data)
-        hand_before = env.ee_pos().copy()
+        hand_before = env.ee_pos()  # a copy
         if trace.held == 0:
             gap = hand_before - env.task.object_pos(env.data)
             trace.closest = min(trace.closest, float(np.linalg.norm(gap)))
