@@ -42,7 +42,7 @@ import tyro
 
 from tacvla import keys
 from tacvla.evaluate.grasp import GraspTrace, hand_yaw, object_yaw, trace_grasp
-from tacvla.methods import load_exported
+from tacvla.methods import exported_position_steps, load_exported
 from tacvla.model.tactile import shift_rows
 from tacvla.serve.broker import ActionChunkBroker, ChunkExecution
 from tacvla.sim import STATE_NAMES, TASKS, make_env
@@ -104,9 +104,10 @@ class Args:
     (`descend`: hovering above the object; `grasp`: at the grasp pose, hand open; `extract`:
     holding it, before the mechanism), then the policy takes over (its chunk queue starts
     empty at the handover)."""
-    position_steps: str = "target"
-    """Where each position action starts (`tacvla.sim.env.POSITION_STEPS`): as the policy's
-    demonstrations were recorded (`tacvla collect --position-steps`)."""
+    position_steps: str | None = None
+    """Where each position action starts (`tacvla.sim.env.POSITION_STEPS`). None: as the
+    policy's demonstrations were recorded (`tacvla collect --position-steps`), which its
+    export records (the target for a policy exported before it did)."""
     still_while_locked: bool = False
     """A probe (privileged): the policy's position steps are dropped (its rotation and grip
     kept) while the hand holds the object with the task's lock closed. The controller's
@@ -294,6 +295,9 @@ def _make(args: Args, method: Any) -> Any:
 
 
 def trace(args: Args) -> None:
+    if args.position_steps is None:
+        recorded = exported_position_steps(args.policy)
+        args = dataclasses.replace(args, position_steps=recorded or "target")
     method, model = load_exported(args.policy)
     policy = method.wrap(model)
     if args.state_clip:

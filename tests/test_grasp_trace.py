@@ -7,6 +7,7 @@ grip up the object, unless the still-while-locked probe drops its position steps
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -138,14 +139,18 @@ def test_the_pad_probe_moves_rows_and_fills_with_zeros():
 def test_the_trace_runs_the_condition_it_is_given():
     method = type("Method", (), {"point_cloud": False, "environment_state": False})
     args = grasp_trace.Args(
-        policy="unused", task="in_box", condition="human_disturbance", image_size=32
+        policy="unused",
+        task="in_box",
+        condition="human_disturbance",
+        image_size=32,
+        position_steps="target",  # resolved from the policy by `trace`
     )
     env = grasp_trace._make(args, method)
     try:
         assert env.condition.human_disturbance
     finally:
         env.close()
-    env = grasp_trace._make(grasp_trace.Args(policy="unused", task="in_box", image_size=32), method)
+    env = grasp_trace._make(dataclasses.replace(args, condition="nominal"), method)
     try:
         assert not env.condition.human_disturbance
     finally:

@@ -25,6 +25,7 @@ from tacvla.checkpoint import CheckpointError, add_file, read_json
 from tacvla.interface import ChunkPolicy, PolicyModel
 
 METHOD_FILE = "method.json"  # written beside an exported policy so `tacvla eval` can load it
+POSITION_STEPS_KEY = "position_steps"  # in METHOD_FILE: where the policy's position steps start
 
 
 @dataclass(frozen=True)
@@ -142,11 +143,15 @@ class Method:
         merged.update(self.fixed_overrides)
         return merged
 
-    def export(self, model: PolicyModel, directory: str | Path) -> Path:
-        """Save `model` for evaluation and serving, tagged with this method's name."""
+    def export(
+        self, model: PolicyModel, directory: str | Path, position_steps: str = "target"
+    ) -> Path:
+        """Save `model` for evaluation and serving, tagged with this method's name and where
+        its demonstrations' position actions start (`tacvla.sim.env.POSITION_STEPS`)."""
         directory = Path(directory)
         self.save(_unwrap(model), directory)
-        add_file(directory, METHOD_FILE, json.dumps({"method": self.name}, indent=2))
+        tag = {"method": self.name, POSITION_STEPS_KEY: position_steps}
+        add_file(directory, METHOD_FILE, json.dumps(tag, indent=2))
         return directory
 
 
@@ -177,6 +182,14 @@ def get_method(name: str) -> Method:
 def method_names() -> tuple[str, ...]:
     """Every registered method id, in registration order."""
     return tuple(_REGISTRY)
+
+
+def exported_position_steps(directory: str | Path) -> str | None:
+    """Where the position actions of the policy exported to `directory` start, as its
+    demonstrations' did; None for a policy exported before `METHOD_FILE` recorded it."""
+    tag = read_json(Path(directory) / METHOD_FILE)
+    value = tag.get(POSITION_STEPS_KEY) if isinstance(tag, dict) else None
+    return None if value is None else str(value)
 
 
 def load_exported(directory: str | Path) -> tuple[Method, PolicyModel]:

@@ -135,6 +135,34 @@ def test_the_plans_position_steps_reach_the_env_and_the_records_settings(tmp_pat
         evaluate(PolicySource(checkpoint=exported), replace(hand, seeds=(101,)), tmp_path / "t")
 
 
+def test_an_evaluation_steps_as_the_policys_demonstrations_did_unless_told(tmp_path, caplog):
+    built = []
+
+    def factory(task, condition, image_size, needs):
+        built.append(needs.position_steps)
+        return reach_env(task, condition, image_size, needs)
+
+    hand = str(SCRIPTED.export(None, tmp_path / "hand", position_steps="hand"))
+    plan = _plan(tasks=("tight_shaft",), conditions=("nominal",), seeds=(100,), env_factory=factory)
+    with caplog.at_level(logging.WARNING, logger="tacvla.evaluate.runner"):
+        evaluate(PolicySource(checkpoint=hand), plan, tmp_path / "own")
+        assert not caplog.records
+        evaluate(
+            PolicySource(checkpoint=hand), replace(plan, position_steps="target"), tmp_path / "t"
+        )
+    assert built == ["hand", "target"]
+    assert json.loads((tmp_path / "own" / "runs.json").read_text())["settings"][
+        "position_steps"
+    ] == ("hand")
+    assert "stepping from the hand, and is evaluated stepping from the target" in caplog.text
+    # exported before method.json recorded it: the target, the only origin there was
+    old = tmp_path / "old"
+    SCRIPTED.export(None, old, position_steps="hand")
+    (old / "method.json").write_text(json.dumps({"method": SCRIPTED.name}))
+    evaluate(PolicySource(checkpoint=str(old)), plan, tmp_path / "o")
+    assert built[-1] == "target"
+
+
 class RobotPadReachEnv(ReachEnv):
     contact_rule = VITAC_PAD
 

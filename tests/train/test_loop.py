@@ -88,13 +88,12 @@ def test_export_holds_the_ema_weights_and_the_checkpoint_the_raw_ones(tmp_path):
     exported, _ = load_checkpoint(tmp_path / "r" / "policy")
     assert not torch.equal(raw["net.0.weight"], exported["net.0.weight"])
     assert torch.equal(raw["state_mean"], exported["state_mean"])
-    assert json.loads((tmp_path / "r" / "policy" / "method.json").read_text()) == {"method": "fake"}
+    tag = {"method": "fake", "position_steps": "target"}  # what train() is told by default
+    assert json.loads((tmp_path / "r" / "policy" / "method.json").read_text()) == tag
     # beside the average, the same run's raw final weights
     beside, _ = load_checkpoint(tmp_path / "r" / RAW_POLICY_DIR)
     assert beside.keys() == raw.keys() and all(torch.equal(beside[k], raw[k]) for k in raw)
-    assert json.loads((tmp_path / "r" / RAW_POLICY_DIR / "method.json").read_text()) == {
-        "method": "fake"
-    }
+    assert json.loads((tmp_path / "r" / RAW_POLICY_DIR / "method.json").read_text()) == tag
 
 
 def test_a_run_that_finished_before_the_raw_export_gets_it_from_its_last_checkpoint(

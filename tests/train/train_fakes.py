@@ -105,8 +105,11 @@ REAL_METHOD_OVERRIDES: dict[str, tuple[str, ...]] = {
 }
 
 
-def write_tiny_dataset(root: Path, episodes: int = 2, length: int = 10) -> Path:
-    """A LeRobot v3 dataset of random 32 px frames (state 4, action 3), pressed now and then."""
+def write_tiny_dataset(
+    root: Path, episodes: int = 2, length: int = 10, extra_info: dict | None = None
+) -> Path:
+    """A LeRobot v3 dataset of random 32 px frames (state 4, action 3), pressed now and then;
+    `extra_info` as the writer's (what `tacvla collect` records of its demonstrations)."""
     import numpy as np
 
     from tacvla.data.lerobot_v3 import LeRobotV3Writer
@@ -118,7 +121,7 @@ def write_tiny_dataset(root: Path, episodes: int = 2, length: int = 10) -> Path:
     features[keys.TACTILE] = {"dtype": "float32", "shape": list(keys.TACTILE_SHAPE)}
     features[keys.ACTION] = {"dtype": "float32", "shape": [ACTION_DIM], "names": None}
     rng = np.random.default_rng(0)
-    with LeRobotV3Writer(root, keys.FPS, features) as writer:
+    with LeRobotV3Writer(root, keys.FPS, features, extra_info=extra_info) as writer:
         for _ in range(episodes):
             for frame in range(length):
                 tactile = np.zeros(keys.TACTILE_SHAPE, np.float32)

@@ -91,6 +91,13 @@ def recorded_contact_rule(info: Mapping[str, Any]) -> ContactRule | None:
     return None if values is None else ContactRule.from_dict(values)
 
 
+def recorded_position_steps(info: Mapping[str, Any]) -> str:
+    """Where a dataset's position actions start (`tacvla.sim.env.POSITION_STEPS`): the
+    controller's target unless its info.json records otherwise (as every recorder but
+    `tacvla collect --position-steps hand` did)."""
+    return str(info.get(INFO_KEY, {}).get(POSITION_STEPS_KEY, "target"))
+
+
 @dataclass(frozen=True)
 class CollectConfig:
     """Record scripted demonstrations of one simulated task."""

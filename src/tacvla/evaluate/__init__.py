@@ -89,10 +89,11 @@ class EvalArgs:
     videos: int = 2
     """Rollout videos (with the tactile overlay): the first seed of the first N cells."""
     image_size: int = 96
-    position_steps: str = "target"
+    position_steps: str | None = None
     """Where each position action starts: the controller's "target" or the "hand"'s measured
-    position (beyond the paper); as the policy's demonstrations were recorded
-    (`tacvla collect --position-steps`)."""
+    position (beyond the paper). None: as the policy's demonstrations were recorded
+    (`tacvla collect --position-steps`), which its export records; the target for a policy
+    exported before it did, or a --remote one."""
     output_dir: str = "outputs/eval"
     open_loop: tuple[str, ...] = ()
     """LeRobot v3 datasets: score the policy's predicted actions on their recorded frames

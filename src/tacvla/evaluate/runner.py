@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import multiprocessing
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -44,6 +45,8 @@ RUNS_FILE = "runs.json"  # the settings of the records beside it and who ran the
 # Settings added after runs.json files were written, with what their absence meant.
 ADDED_RUN_SETTINGS = {"position_steps": "target"}
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class PolicySource:
@@ -56,6 +59,15 @@ class PolicySource:
     # Start the flow from `sampling_noise_scale * N(0, I)` instead of the saved config's
     # scale (`ModelConfig.sampling_noise_scale`); None keeps the trained one.
     sampling_noise_scale: float | None = None
+
+    def position_steps(self) -> str | None:
+        """Where the policy's demonstrations' position actions started, as its export
+        records; None where it records none (exported before it did, or `remote`)."""
+        if self.checkpoint is None:
+            return None
+        from tacvla.methods import exported_position_steps
+
+        return exported_position_steps(self.checkpoint)
 
     def open(self) -> tuple[ChunkPolicy, str, int, EnvNeeds]:
         """(policy, method id, default execute steps, what the env must observe)."""
@@ -163,8 +175,9 @@ class EvalPlan:
     max_steps: int | None = None  # None: the task's own time limit
     image_size: int = 96
     # Where each position action starts (`tacvla.sim.env.POSITION_STEPS`; beyond the paper):
-    # the controller's target or the hand; a policy steps as its demonstrations did.
-    position_steps: str = "target"
+    # the controller's target or the hand. None: as the policy's demonstrations did (its
+    # export's record; the target for a policy that records none).
+    position_steps: str | None = None
     workers: int = 1
     # Each worker's threads; None pools leave a library's default (benchmarks measure that).
     worker_threads: ThreadLimits = field(default_factory=ThreadLimits)
@@ -187,6 +200,7 @@ def evaluate(
     (one worker) in this process."""
     output = Path(output_dir)
     path = output / EPISODES_FILE
+    plan = stepping_as_trained(source, plan)
     jobs = [(t, c, s) for t, c in plan.cell_list() for s in plan.seeds]
     done = {(r.task, r.condition, r.seed): r for r in read_records(path)}
     todo = [job for job in jobs if job not in done]
@@ -220,6 +234,24 @@ def evaluate(
             bar.update(1)
             bar.set_postfix(success=f"{successes}/{bar.n}")
     return [done[job] for job in jobs]
+
+
+def stepping_as_trained(source: PolicySource, plan: EvalPlan) -> EvalPlan:
+    """`plan` with its `position_steps` resolved: the policy's record when None (the target
+    where it records none). An explicit value the policy's record contradicts still runs
+    (a probe may mean it), with a warning naming both."""
+    recorded = source.position_steps()
+    if plan.position_steps is None:
+        return dataclasses.replace(plan, position_steps=recorded or "target")
+    if recorded is not None and recorded != plan.position_steps:
+        log.warning(
+            "%s was trained on demonstrations stepping from the %s, and is evaluated stepping "
+            "from the %s: its position actions will not mean what they meant in training",
+            source.checkpoint,
+            recorded,
+            plan.position_steps,
+        )
+    return plan
 
 
 def episode_settings(source: PolicySource, plan: EvalPlan) -> dict[str, Any]:
@@ -325,6 +357,7 @@ def _open_run(run: _Run) -> None:
     _WORKER.clear()
     limit_process_threads(run.plan.worker_threads)  # before the policy or an env starts a pool
     policy, method, execute_steps, needs = run.source.open()
+    assert run.plan.position_steps is not None  # `evaluate` resolved it (stepping_as_trained)
     if run.plan.commit_steps:
         _check_commits(policy, method, run.plan.commit_steps)
     _WORKER.update(

@@ -26,6 +26,7 @@ from tacvla.train.loop import TrainResult, train
 __all__ = [
     "TrainConfig",
     "TrainResult",
+    "datasets_position_steps",
     "load_training_data",
     "main",
     "train",
@@ -105,17 +106,34 @@ def with_datasets_contact_rule(config: TrainConfig, infos: Mapping[str, Any]) ->
     return dataclasses.replace(config, model_override=(*config.model_override, *recorded))
 
 
+def datasets_position_steps(infos: Mapping[str, Any]) -> str:
+    """Where the position actions of datasets (root -> info.json) start; datasets that
+    step from different origins are refused: no policy can step as both did."""
+    from tacvla.data.collect import recorded_position_steps
+
+    origins = {root: recorded_position_steps(info) for root, info in infos.items()}
+    if len(set(origins.values())) > 1:
+        listed = "; ".join(f"{root}: from the {origin}" for root, origin in origins.items())
+        raise ValueError(
+            f"the training datasets' position actions start in different places ({listed}): "
+            "train on demonstrations recorded with one --position-steps"
+        )
+    return next(iter(origins.values()), "target")
+
+
 def train_on_datasets(config: TrainConfig) -> TrainResult:
     """Read `config.datasets` and run the training loop on them, with the contact rule the
-    datasets record (`with_datasets_contact_rule`)."""
+    datasets record (`with_datasets_contact_rule`); the exported policy records where
+    their position actions start (`datasets_position_steps`)."""
     method = get_method(config.method)
     dataset, collate_fn, stats = load_training_data(
         method, config.datasets, config.model_config, config.parsed_overrides()
     )
+    infos = {str(r): ds.info for r, ds in zip(config.datasets, dataset.datasets, strict=True)}
+    position_steps = datasets_position_steps(infos)
     if method.gates_on_contact:
-        infos = {str(r): ds.info for r, ds in zip(config.datasets, dataset.datasets, strict=True)}
         config = with_datasets_contact_rule(config, infos)
-    return train(config, dataset, collate_fn, stats, method)
+    return train(config, dataset, collate_fn, stats, method, position_steps)
 
 
 def main(argv: list[str] | None = None) -> None:

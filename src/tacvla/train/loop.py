@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
 from tacvla.checkpoint import load_checkpoint, recover_interrupted_save
-from tacvla.methods import Method, get_method, load_exported
+from tacvla.methods import Method, exported_position_steps, get_method, load_exported
 from tacvla.threads import ThreadLimits, limit_process_threads
 from tacvla.train.config import TrainConfig, learning_rate
 from tacvla.train.distributed import (
@@ -67,15 +67,18 @@ def train(
     collate_fn: Callable[[list[Any]], Mapping[str, Any]],
     stats: Mapping[str, Any],
     method: Method | None = None,
+    position_steps: str = "target",
 ) -> TrainResult:
     """Train `config.method` on `dataset` (samples shaped by the method's `DataSpec`).
 
     `stats` are the normalization statistics the model is built with; they are stored with
-    the checkpoint (and a resumed run reads them back from there)."""
+    the checkpoint (and a resumed run reads them back from there). `position_steps`: where
+    the demonstrations' position actions start, recorded with every exported policy so
+    that it is evaluated stepping as they did."""
     method = method or get_method(config.method)
     context = init_distributed()
     try:
-        return _run(config, method, dataset, collate_fn, dict(stats), context)
+        return _run(config, method, dataset, collate_fn, dict(stats), context, position_steps)
     finally:
         shutdown(context)
 
@@ -87,6 +90,7 @@ def _run(
     collate_fn: Callable[[list[Any]], Mapping[str, Any]],
     stats: dict[str, Any],
     context: DistContext,
+    position_steps: str,
 ) -> TrainResult:
     output = Path(config.output_dir)
     checkpoint = output / CHECKPOINT_DIR
@@ -173,9 +177,8 @@ def _run(
                 _save(checkpoint, model, run_config, optimizer, ema, state, context)
             snapshot = config.export_every and state.step % config.export_every == 0
             if snapshot and state.step < config.steps and context.is_main:
-                _export(
-                    copy.deepcopy(model), ema, config, method, output / snapshot_dir(state.step)
-                )
+                snapshot_out = output / snapshot_dir(state.step)
+                _export(copy.deepcopy(model), ema, config, method, snapshot_out, position_steps)
             if state.step >= last_step:
                 break
             tick = time.perf_counter()  # samples/s counts data + compute, not logging or saving
@@ -190,8 +193,8 @@ def _run(
         if context.is_main:
             if ema is not None:  # the raw weights first (a LoRA export merges in place)
                 raw = copy.deepcopy(model) if config.lora else model
-                _export(raw, None, config, method, output / RAW_POLICY_DIR)
-            _export(model, ema, config, method, policy_dir)
+                _export(raw, None, config, method, output / RAW_POLICY_DIR, position_steps)
+            _export(model, ema, config, method, policy_dir, position_steps)
             plot_loss_curve(output / METRICS_FILE, output / "loss_curve.png", method.name)
         barrier(context)
     return TrainResult(output, state.step, loss_value, policy_dir)
@@ -288,7 +291,12 @@ def snapshot_dir(step: int) -> str:
 
 
 def _export(
-    model: Any, ema: WeightEMA | None, config: TrainConfig, method: Method, out: Path
+    model: Any,
+    ema: WeightEMA | None,
+    config: TrainConfig,
+    method: Method,
+    out: Path,
+    position_steps: str,
 ) -> None:
     # Changes `model` in place: pass a copy for a snapshot taken while training goes on.
     if ema is not None:
@@ -297,7 +305,7 @@ def _export(
         from tacvla.model.lora import merge_lora
 
         merge_lora(model)  # the export loads into a plain model, adapters folded in
-    method.export(model, out)
+    method.export(model, out, position_steps)
 
 
 def export_raw_weights(output: str | Path) -> Path:
@@ -312,7 +320,8 @@ def export_raw_weights(output: str | Path) -> Path:
     if not isinstance(model, torch.nn.Module):
         raise TypeError(f"{output}: method {method.name!r} exports no torch module")
     model.load_state_dict(raw)  # strict: the checkpoint's model is the exported one
-    return method.export(model, output / RAW_POLICY_DIR)
+    steps = exported_position_steps(output / POLICY_DIR) or "target"
+    return method.export(model, output / RAW_POLICY_DIR, steps)
 
 
 def _build(config: TrainConfig, method: Method, stats: Mapping[str, Any]) -> Any:
