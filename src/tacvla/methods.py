@@ -186,8 +186,12 @@ def method_names() -> tuple[str, ...]:
 
 def exported_position_steps(directory: str | Path) -> str | None:
     """Where the position actions of the policy exported to `directory` start, as its
-    demonstrations' did; None for a policy exported before `METHOD_FILE` recorded it."""
-    tag = read_json(Path(directory) / METHOD_FILE)
+    demonstrations' did; None for a policy exported before `METHOD_FILE` recorded it (or
+    no exported policy: `load_exported` says why)."""
+    path = Path(directory) / METHOD_FILE
+    if not path.is_file():
+        return None
+    tag = read_json(path)
     value = tag.get(POSITION_STEPS_KEY) if isinstance(tag, dict) else None
     return None if value is None else str(value)
 
