@@ -8,6 +8,7 @@ import torch
 
 from tacvla import keys
 from tacvla.interface import ChunkPolicy
+from tacvla.methods import get_method
 from tacvla.model import save_pretrained
 from tacvla.model.inference import TacVLAChunkPolicy, load_policy, random_policy
 
@@ -97,6 +98,13 @@ def test_load_policy_and_random_policy(tmp_path, make_model, make_batch):
     policy = random_policy("tiny", state_dim=model.state_dim, action_dim=3, prompt="Pick.")
     frame.pop(keys.PROMPT)
     assert policy.infer(frame)["actions"].shape == (10, 3)
+
+
+def test_a_served_policy_publishes_where_its_position_steps_start(tmp_path, make_model):
+    get_method("tacvla").export(make_model(), tmp_path / "hand", position_steps="hand")
+    assert load_policy(tmp_path / "hand").metadata["position_steps"] == "hand"
+    save_pretrained(make_model(), tmp_path / "bare")  # no export's record: not published
+    assert "position_steps" not in load_policy(tmp_path / "bare").metadata
 
 
 @pytest.mark.parametrize("tactile_mode", ["gated", "none"])

@@ -19,6 +19,7 @@ import torch
 from tacvla import keys
 from tacvla.contact_rule import METADATA_KEY
 from tacvla.interface import InferResult
+from tacvla.methods import POSITION_STEPS_KEY, exported_position_steps
 from tacvla.model.build import build_policy_model, load_pretrained
 from tacvla.model.fakes import fake_stats
 from tacvla.model.policy import TacVLAPolicyModel
@@ -35,6 +36,9 @@ class TacVLAChunkPolicy:
     once the first chunk has compiled, for a server that runs for long. seed: the flow's
     noise comes from a generator seeded with it at `reset`, as the diffusion baselines' does:
     an episode samples the same chunks in any process, whatever else drew random numbers.
+    position_steps: where its position actions start, as its demonstrations' did
+    (`tacvla.sim.env.POSITION_STEPS`), published in the metadata for the robot's controller;
+    None: not known (a checkpoint that records none).
     """
 
     def __init__(
@@ -47,8 +51,10 @@ class TacVLAChunkPolicy:
         drop_closed_tactile: bool = True,
         compiled: bool = False,
         seed: int = 0,
+        position_steps: str | None = None,
     ) -> None:
         self.model = model.eval()
+        self.position_steps = position_steps
         self.seed = seed
         self._generator = torch.Generator(model.device).manual_seed(seed)
         self.compiled = compiled
@@ -77,6 +83,8 @@ class TacVLAChunkPolicy:
             "model_config": config.name,
             "tactile_mode": config.tactile_mode,
         }
+        if self.position_steps is not None:
+            metadata[POSITION_STEPS_KEY] = self.position_steps
         if config.tactile_mode != "none":
             spec[keys.TACTILE] = {"shape": list(keys.TACTILE_SHAPE), "dtype": "float32"}
             # The rule its gate was trained with, for `contact_rule.check_pad_rule`.
@@ -169,8 +177,12 @@ class TacVLAChunkPolicy:
 def load_policy(
     checkpoint_dir: str | Path, device: str = "cpu", **kwargs: Any
 ) -> TacVLAChunkPolicy:
-    """A `TacVLAChunkPolicy` for a checkpoint written by `save_pretrained`."""
-    return TacVLAChunkPolicy(load_pretrained(checkpoint_dir, device), **kwargs)
+    """A `TacVLAChunkPolicy` for a checkpoint written by `save_pretrained`, publishing where
+    its position actions start when its export records it (`Method.export`)."""
+    steps = exported_position_steps(checkpoint_dir)
+    return TacVLAChunkPolicy(
+        load_pretrained(checkpoint_dir, device), position_steps=steps, **kwargs
+    )
 
 
 def random_policy(
